@@ -22,6 +22,9 @@ Derivatives are exact (structured forward sensitivities of each interval, see
 Jacobian is assembled from the per-interval Jacobians by one sparse linear map,
 so its cost grows linearly with the horizon. Lifting makes the Gauss–Newton
 Hessian of the Lagrangian constant (the objective is quadratic in ã, μ).
+With many residual samples per node (the BalRoom fit) the *condensed* formulation
+(``condensed.py``: ã eliminated, Gauss–Newton Hessian 2 JᵀJ) is faster and is
+chosen by ``formulation="auto"``; docs/model.md, "The NLP", has the measurements.
 ``hessian="exact"`` instead builds the NLP from the symbolic (uncompiled)
 intervals and lets CasADi form the exact Hessian of the Lagrangian — feasible
 for small horizons only (its build time grows steeply; see ``problems/``).
@@ -176,11 +179,14 @@ class MultipleShooting:
     hessian : "gauss-newton" (default) or "exact"
     damping, damping_rel : Levenberg–Marquardt damping on θ̃: damping + damping_rel·f
     stall_tol, stall_iter : stop when f fell by less than stall_tol·f over stall_iter iterations
+    formulation : "auto" (default), "lifted" or "condensed" (Gauss–Newton only): keep the
+        lifted outputs ã as variables, or eliminate them (``condensed.py``); "auto"
+        condenses when the lifted rows outnumber the columns they couple
     """
 
     def __init__(self, simulator, objective, base, fitted=None, cycles=8, skip=1, interval=None, weights=None,
                  relative=True, hessian="gauss-newton", threads=2, damping=1e-8, damping_rel=1e-1,
-                 sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5):
+                 sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5, formulation="auto"):
         from .parameters import FITTED
 
         if not isinstance(objective, Objective):
@@ -201,6 +207,11 @@ class MultipleShooting:
         if sensitivities not in ("structured", "ad"):
             raise InputError(f"fit: sensitivities must be 'structured' or 'ad', got {sensitivities!r}")
         self.sensitivities = sensitivities
+        if formulation not in ("auto", "lifted", "condensed"):
+            raise InputError(f"fit: formulation must be 'auto', 'lifted' or 'condensed', got {formulation!r}")
+        if formulation == "condensed" and hessian == "exact":
+            raise InputError("fit: the condensed formulation is Gauss-Newton only (hessian='exact' needs 'lifted')")
+        self.formulation = formulation
         self.damping, self.damping_rel = float(damping), float(damping_rel)
         self.stall_tol, self.stall_iter = float(stall_tol), int(stall_iter)
         self.threads = threads
@@ -404,10 +415,7 @@ class MultipleShooting:
         nfree = len(self.free_nodes)
         na = obj.A.shape[0]
         self.na, self.nmu = na, obj.n_mu
-        self.off = {"X": nth, "a": nth + nx * nfree, "mu": nth + nx * nfree + na}
-        self.nv = self.off["mu"] + obj.n_mu
         self.ng_gap = nx * len(self.gap_q)
-        self.ng = self.ng_gap + na
         # per-interval blocks of A (rows of ã touched by the outputs of interval q)
         A = sp.csc_matrix(obj.A)
         self.A_blocks = []
@@ -420,7 +428,25 @@ class MultipleShooting:
         self.xscale = np.ones(nx)
         self._A_dm = [_dm_sparse(Aq[self.A_rows[q], :]) if len(self.A_rows[q]) else None
                       for q, Aq in enumerate(self.A_blocks)]
+        self._layout(lifted=False)
+        if self.hessian == "exact" or self.formulation == "lifted":
+            self.lifted = True
+        elif self.formulation == "condensed":
+            self.lifted = False
+        else:
+            from .condensed import prefer_condensed
+
+            self.lifted = not prefer_condensed(self)
+        self._layout(self.lifted)
         self._map_built = False  # the NLP's Jacobian map is built on first use (_ensure_map)
+
+    def _layout(self, lifted):
+        """Variable offsets: [θ̃, X̃, ã (lifted only), μ]; constraints: gaps, then ã rows (lifted)."""
+        nth, nx, nfree = len(self.fitted), self.model.nx, len(self.free_nodes)
+        na = self.na if lifted else 0
+        self.off = {"X": nth, "a": nth + nx * nfree, "mu": nth + nx * nfree + na}
+        self.nv = self.off["mu"] + self.nmu
+        self.ng = self.ng_gap + na
 
     def _ensure_map(self):
         """State scales from a simulation at the base values, then the Jacobian map (once).
@@ -428,7 +454,13 @@ class MultipleShooting:
         if not self._map_built:
             m = self.model
             self._simulate_outputs(self.theta_from_params(dict(zip(m.param_names, self.p_base))), set_scales=True)
-            self._build_jacobian_map()
+            if self.lifted:
+                self._build_jacobian_map()
+            else:
+                from .condensed import CondensedGN
+
+                self._cond = CondensedGN(self, self.threads)
+                self.jac_sparsity = self._cond.jac_sparsity
             self._map_built = True
 
     def _build_jacobian_map(self):
@@ -603,8 +635,11 @@ class MultipleShooting:
         starts = self._starts(Xf)
         nthr = max(1, int(self.threads))
         U = ca.DM(self.U_all)
-        f = self._objective(V)
+        f = self._objective(V) if self.lifted else None
+        # constr_mult_init_max 0: start from λ = 0 instead of a least-squares estimate (one
+        # linear solve less; the fits' trajectories are unchanged)
         opts = {"print_time": False, "calc_lam_p": False, "show_eval_warnings": False, "ipopt.sb": "yes",
+                "ipopt.constr_mult_init_max": 0.0,
                 "ipopt.print_level": 5 if verbose else 0, "ipopt.linear_solver": "mumps", "ipopt.tol": 1e-10,
                 "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 5, "ipopt.max_iter": 100,
                 "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-6,
@@ -612,6 +647,12 @@ class MultipleShooting:
         if self.hessian == "exact":
             outs = self.phi_symbolic.map(self.Q)(starts, U, th)
             g = self._g_expr(V, outs)
+        elif not self.lifted:
+            fns = self._cond.functions(self.damping, self.damping_rel)
+            f, g = fns["nlp_fg"](V)
+            opts.update(grad_f=fns["nlp_grad_f"], jac_g=fns["nlp_jac_g"], hess_lag=fns["nlp_hess_l"],
+                        no_nlp_grad=True)
+            self.hess_sparsity = self._cond.hess_sparsity
         else:
             # map the compiled cores directly (base values and scales as broadcast inputs)
             pb, sc = ca.DM(self.p_base), ca.DM(self.scale)
@@ -630,6 +671,7 @@ class MultipleShooting:
                          + ca.diagcat(lm * ca.MX.eye(nth), ca.MX(self.nv - nth, self.nv - nth)))
             opts["hess_lag"] = ca.Function("nlp_hess_l", [V, P, lam_f, lam_g], [ca.triu(H)],
                                            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+            self.hess_sparsity = opts["hess_lag"].sparsity_out(0)
             opts["grad_f"] = ca.Function("nlp_grad_f", [V, P], [f, ca.gradient(f, V)], ["x", "p"], ["f", "grad_f_x"])
             opts["no_nlp_grad"] = True
         for k, v in (ipopt_options or {}).items():
@@ -641,7 +683,7 @@ class MultipleShooting:
         t0 = time.perf_counter()
         self._solver = ca.nlpsol("dec_ms", "ipopt", {"x": V, "f": f, "g": g}, opts)
         self.solver_build_s = time.perf_counter() - t0
-        self._g_fun = ca.Function("g", [V], [g])
+        self._g_fun = ca.Function("g", [V], [g]) if self.lifted else (lambda v: self._cond.fg(v)[1])
         return self._solver
 
     # --- initial guess and solving -----------------------------------------------------
@@ -680,7 +722,8 @@ class MultipleShooting:
         V[:nth] = theta_s
         V[self.off["X"]:self.off["a"]] = (starts[:, self.free_nodes] / self.xscale[:, None]).ravel(order="F")
         a = self.lifted_values(outs)
-        V[self.off["a"]:self.off["mu"]] = a / self.obj.a_scale
+        if self.lifted:
+            V[self.off["a"]:self.off["mu"]] = a / self.obj.a_scale
         V[self.off["mu"]:] = self.obj.mu_start(a)
         return V
 

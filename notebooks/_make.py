@@ -56,16 +56,21 @@ x = np.zeros(model.nx); u = st.cycle()[:, 100]
 J = np.asarray(Jf(x, u, p, w))
 plt.figure(figsize=(4, 6)); plt.spy(Jf.sparsity_out(0), markersize=3, aspect="auto")
 plt.xticks(range(len(names)), names, rotation=90); plt.ylabel("state"); plt.title("∂x_next/∂p: structure")""",
-        "md:## The sparsity of the identification NLP's constraint Jacobian (a small problem)",
+        "md:## The sparsity of the identification NLP (a small problem), in its two transcriptions",
         """from deccasadi.identify import IdentificationProblem
 from deccasadi.transcription import FitCondition
 conds = [FitCondition(c, s, sim.run(P, s, 3).average()) for c in ("low", "high") for s in [condition(c, period=4.0)]]
 prob = IdentificationProblem(conds, base=P, fitted=("g_fs", "g_ls", "td_a"), cycles=3)
-ms = prob.transcription()
-ms.build_solver()
-print(ms.nv, "variables,", ms.ng, "constraints,", ms.jac_sparsity.nnz(), "nonzeros")
-plt.figure(figsize=(6, 5)); plt.spy(ms.jac_sparsity, markersize=0.2, aspect="auto")
-plt.title("constraint Jacobian: gaps (top), lifted averages (bottom)")""",
+from deccasadi.transcription import MultipleShooting
+fig, ax = plt.subplots(2, 2, figsize=(9, 8))
+for j, form in enumerate(("lifted", "condensed")):  # two transcriptions of one NLP (docs/model.md)
+    ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, prob.fitted, formulation=form)
+    ms.build_solver()
+    print(f"{form}: {ms.nv} variables, {ms.ng} constraints, {ms.jac_sparsity.nnz()} Jacobian and "
+          f"{ms.hess_sparsity.nnz()} Hessian nonzeros")
+    ax[0, j].spy(ms.jac_sparsity, markersize=0.2, aspect="auto"); ax[0, j].set_title(f"{form}: constraint Jacobian")
+    ax[1, j].spy(ms.hess_sparsity, markersize=0.2, aspect="auto"); ax[1, j].set_title(f"{form}: Gauss-Newton Hessian")
+print("chosen by default:", "lifted" if prob.transcription().lifted else "condensed")""",
         "md:## Named parameter sensitivities of the fitted sway",
         """from deccasadi.identifiability import output_sensitivity
 r, Jr = output_sensitivity(prob, {k: P[k] for k in prob.fitted})

@@ -92,6 +92,37 @@ def test_nlp_frf_equals_the_forward_lab_estimator():
         np.testing.assert_allclose(H_nlp[k], H_fwd[k], rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
+def test_condensed_frf_derivatives_match_finite_differences():
+    """The condensed formulation with the marker-angle transform (the FRF objective stays
+    lifted by default): ∂g and ∇f against central differences."""
+    import casadi as ca
+
+    from deccasadi.freiburg import FreiburgProblem, load_freiburg
+    from deccasadi.parameters import ParameterSet
+    from deccasadi.transcription import MultipleShooting
+
+    prob = FreiburgProblem(load_freiburg()[("BS", "closed")], "closed", fitted=("g_fs", "td_a"))
+    assert prob.transcription().lifted  # the default for few FRF bins against many node states
+    ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, prob.fitted, formulation="condensed")
+    P = ParameterSet.from_preset("subject1")
+    th = ms.theta_from_params({**dict(zip(ms.model.param_names, ms.p_base)), **{k: P[k] for k in prob.fitted}})
+    V0 = ms.initial_guess(th)
+    rng = np.random.default_rng(0)
+    V0[ms.off["X"]:] *= 1 + 0.01 * rng.normal(size=ms.nv - ms.off["X"])
+    f0, g0, grad, jv, _, _ = ms._cond.derivatives(V0)
+    J = np.asarray(ca.densify(ca.DM(ms._cond.jac_sparsity, jv)))
+    live = np.flatnonzero(np.abs(grad) > 1e-6 * np.abs(grad).max())  # node states the FRFs see
+    cols = np.r_[0, 1, rng.choice(live[live >= 2], 8, replace=False)]
+    for c in cols:
+        e = np.zeros(ms.nv)
+        e[c] = 1e-7  # the delay's sensitivity bends fast: 1e-6 leaves a 7e-4 truncation error
+        (fp, gp), (fm, gm) = ms._cond.fg(V0 + e), ms._cond.fg(V0 - e)
+        fd = (gp - gm) / 2e-7
+        np.testing.assert_allclose(J[:, c], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(fd).max()))
+        assert grad[c] == pytest.approx((fp - fm) / 2e-7, rel=1e-4, abs=1e-6 * np.abs(grad).max())
+
+
 def test_translation_and_tilt_inputs_of_the_six_trials():
     from deccasadi.dec import INPUTS
     from deccasadi.freiburg import FreiburgExperiment

@@ -27,12 +27,16 @@ def test_structured_sensitivities_equal_plain_ad(make_small_problem, truth):
     np.testing.assert_allclose(out["structured"][1], out["ad"][1], rtol=1e-8, atol=1e-9 * np.abs(out["ad"][1]).max())
 
 
+def _transcription(prob, formulation):
+    return MultipleShooting(prob.simulator, prob.objective(), prob.base, prob.fitted, formulation=formulation)
+
+
 def test_nlp_jacobian_matches_finite_differences(make_small_problem, truth):
-    """The assembled NLP constraint Jacobian against central differences of the constraints."""
+    """The assembled NLP constraint Jacobian (lifted formulation) against central differences."""
     import casadi as ca
 
     prob = make_small_problem(FIT6, truth)
-    ms = prob.transcription()
+    ms = _transcription(prob, "lifted")
     th = ms.theta_from_params({**prob.base.values, **{k: truth[k] * 1.05 for k in FIT6}})
     V0 = ms.initial_guess(th)
     ms.build_solver()
@@ -50,6 +54,56 @@ def test_nlp_jacobian_matches_finite_differences(make_small_problem, truth):
         e[c] = h
         fd = (np.asarray(ms._g_fun(V0 + e)).ravel() - np.asarray(ms._g_fun(V0 - e)).ravel()) / (2 * h)
         np.testing.assert_allclose(J[:, c], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+def test_condensed_derivatives_match_finite_differences(make_small_problem, truth):
+    """Condensed formulation: ∂g and ∇f against central differences of g and f; the
+    Gauss–Newton Hessian against differences of ∇f where the residual vanishes (there
+    2 JᵀJ is the exact Hessian of f)."""
+    import casadi as ca
+
+    prob = make_small_problem(FIT6, truth)
+    ms = _transcription(prob, "condensed")
+    assert not ms.lifted and ms.nv < ms.ng + len(FIT6) + ms.nmu + 1  # no lifted variables
+    rng = np.random.default_rng(2)
+    th = ms.theta_from_params({**prob.base.values, **{k: truth[k] * 1.05 for k in FIT6}})
+    V0 = ms.initial_guess(th)
+    ev = ms._cond
+    V0[ms.off["X"]:ms.off["mu"]] *= 1 + 0.01 * rng.normal(size=ms.off["mu"] - ms.off["X"])  # open the gaps
+    f0, g0, grad, jv, _, _ = ev.derivatives(V0)
+    J = np.asarray(ca.densify(ca.DM(ev.jac_sparsity, jv)))
+    cols = np.r_[np.arange(len(FIT6)), rng.choice(np.arange(len(FIT6), ms.nv), 12, replace=False), ms.nv - 1]
+    h = 1e-6
+    for c in cols:
+        e = np.zeros(ms.nv)
+        e[c] = h
+        (fp, gp), (fm, gm) = ev.fg(V0 + e), ev.fg(V0 - e)
+        fd = (gp - gm) / (2 * h)
+        np.testing.assert_allclose(J[:, c], fd, rtol=1e-4, atol=1e-6 * max(1.0, np.abs(fd).max()))
+        assert grad[c] == pytest.approx((fp - fm) / (2 * h), rel=1e-4, abs=1e-7 * max(1.0, np.abs(grad).max()))
+    # at the truth (noise-free data, gaps closed, μ at its optimum) r = 0
+    V1 = ms.initial_guess(ms.theta_from_params({**prob.base.values, **{k: truth[k] for k in FIT6}}))
+    assert ev.derivatives(V1)[0] < 1e-12
+    H = np.asarray(ca.densify(ca.DM(ev.hess_sparsity, ev.hessian_values(V1, 1.0, 0.0))))
+    H = np.triu(H) + np.triu(H, 1).T
+    for c in cols:
+        e = np.zeros(ms.nv)
+        e[c] = 1e-6
+        fd = (ev.derivatives(V1 + e)[2] - ev.derivatives(V1 - e)[2]) / 2e-6
+        np.testing.assert_allclose(H[:, c], fd, rtol=1e-3, atol=1e-5 * np.abs(H).max())
+
+
+def test_lifted_and_condensed_formulations_reach_the_same_fit(make_small_problem, truth):
+    """Two transcriptions of one NLP: from the same start they must end at the same optimum."""
+    prob = make_small_problem(FIT6, truth, noise=3e-4)
+    start = {**prob.base.values, **{k: truth[k] * (1.2 if i % 2 else 0.85) for i, k in enumerate(FIT6)}}
+    sols = {f: _transcription(prob, f).solve(params_start=start) for f in ("lifted", "condensed")}
+    for f, s in sols.items():
+        assert s.success, (f, s.status)
+    a, b = sols["lifted"], sols["condensed"]
+    assert b.objective == pytest.approx(a.objective, rel=1e-5)
+    for k in FIT6:
+        assert b.params[k] == pytest.approx(a.params[k], rel=1e-3), k
 
 
 def test_noise_free_self_fit_recovers_identifiable_parameters(make_small_problem, truth, monkeypatch):
