@@ -3,8 +3,8 @@
     python problems/hessian_study.py [--quick] --out RUN_DIR
 
 A self-fit of four parameters on one condition (4-s cycles) with 2, 3, 4, 6 cycles. The
-Gauss-Newton build uses the compiled structured sensitivities and the constant lifted
-Hessian; the exact build lets CasADi differentiate the symbolic intervals twice. Both
+Gauss-Newton build uses the compiled structured sensitivities (lifted or condensed,
+whichever ``formulation="auto"`` picks for the size; the report names it); the exact build lets CasADi differentiate the symbolic intervals twice. Both
 start from the same point; reported: build time, solve time, iterations, objective.
 """
 from __future__ import annotations
@@ -46,15 +46,16 @@ def main(argv=None):
             ms.build_solver()
             build = time.perf_counter() - t0
             sol = ms.solve(params_start={**dict(zip(ms.model.param_names, ms.p_base)), **start})
-            r = {"cycles": cycles, "intervals": ms.Q, "hessian": hess, "build_s": round(build, 2),
+            form = "lifted" if ms.lifted else "condensed"
+            r = {"cycles": cycles, "intervals": ms.Q, "hessian": hess, "formulation": form, "build_s": round(build, 2),
                  "solve_s": round(sol.wall_s, 2), "iterations": sol.iterations, "objective": sol.objective,
                  "status": sol.status}
             res.append(r)
-            rows.append([cycles, ms.Q, hess, r["build_s"], r["solve_s"], r["iterations"], f"{sol.objective:.2e}"])
+            rows.append([cycles, ms.Q, hess, form, r["build_s"], r["solve_s"], r["iterations"], f"{sol.objective:.2e}"])
             print(r)
     write_result(out, {"runs": res}, options=vars(a))
     write_report(out, "Exact Hessian against Gauss-Newton", [
-        ("Build and solve time", table(rows, ["cycles", "intervals", "Hessian", "build s", "solve s", "iterations",
+        ("Build and solve time", table(rows, ["cycles", "intervals", "Hessian", "formulation", "build s", "solve s", "iterations",
                                               "objective"]), [])])
     return 0
 
