@@ -13,8 +13,9 @@ with the Gauss–Newton Hessian 2 J_rᵀ J_r (+ Levenberg–Marquardt damping on
 IPOPT through ``hess_lag``. Both formulations give IPOPT the same Gauss–Newton step
 from the same point (the lift constraint is linear in ã, so the lifted QP's ã is
 eliminated exactly); the condensed one forms J_rᵀ J_r per group of residual rows
-with dense BLAS, which is several times faster than the sparse factorisation doing
-the same elimination (measured in ``deccasadi bench --fit``; docs/model.md, "The NLP").
+with dense BLAS instead of leaving that elimination to the sparse factorisation
+(bench self-fit: 0.72 s per iteration against 1.0 s, 1.8 s to the first iterate
+against 5.3 s; docs/model.md, "The NLP").
 
 Every quantity is computed from one evaluation of the mapped interval Functions
 (outputs and exact interval Jacobians, compiled to C, threads) per point, cached by
@@ -216,7 +217,8 @@ class CondensedGN:
         return self._fg
 
     def derivatives(self, V):
-        """(f, g, ∇f, ∂g nonzeros, r, J_r) at V, from one call of the interval Jacobians."""
+        """(f, g, ∇f, ∂g nonzeros, r, [J_r block of each residual group]) at V, from one
+        call of the interval Jacobians."""
         V = np.asarray(V, float).ravel()
         key = V.tobytes()
         if key == self._jkey:
