@@ -173,6 +173,34 @@ def _attribution_match(r, corr, conds, attribute, stimulus_lines):
     return float(va @ vb / den) if den > 0 else 0.0
 
 
+STEP_FRACTIONS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)
+
+
+def _backtrack(prob, start, effect, step):
+    """The refit's start along the score test's step: the fraction of it (from the null
+    value) whose forward simulation has the smallest error. The error is far from
+    monotone along the step when the base parameters compensated for the missing effect
+    (activation lag, full-size close-the-loop case: E = 0.053 at the null, 0.11 at 1 %
+    of the step, 13 at 10 %, 2.2 at 100 %; the refit from 100 % stalled at E = 0.89,
+    from 1 % or 10 % it recovered τ = 0.0303 s, truth 0.03) — docs/model.md."""
+    from .errors import FallError
+
+    moved = [pn for pn in effect.param_names if pn in step]
+    if not moved:
+        return start
+    null = effect.null()
+    best, best_e = start, np.inf
+    for a in STEP_FRACTIONS:
+        s = {**start, **{pn: null.get(pn, 0.0) + a * (start[pn] - null.get(pn, 0.0)) for pn in moved}}
+        try:
+            err = prob.evaluate(s)["objective"]
+        except FallError:
+            continue
+        if np.isfinite(err) and err < best_e:
+            best, best_e = s, err
+    return best
+
+
 def _refit_task(shared, index, payload):
     """One candidate's full refit on A (runs in a worker process)."""
     from .identify import IdentificationProblem, run_start
@@ -251,6 +279,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 start[pn] = float(np.clip(v, p.lower + 1e-3 * span, p.upper - 1e-3 * span))
             else:  # a nuisance parameter of the score test: its default
                 start[pn] = float(p.default)
+        start = _backtrack(prob, start, e, d["step"])
         tasks.append((i, (prob.to_spec(), start)))
         names.append(d["effect"])
     recs = run_tasks(_refit_task, {"names": names, "threads": 1}, tasks, workers=workers or min(2, len(tasks)),

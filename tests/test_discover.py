@@ -99,3 +99,29 @@ def test_run_discover_writes_the_run_directory(tmp_path):
     assert all({"effect", "score"} <= set(r) for r in res["ranking"])
     assert (tmp_path / "run" / "residual_spectrum.png").exists() and (tmp_path / "run" / "fit_before_after.png").exists()
     assert res["selected"] == "force_lag"
+
+
+def test_refit_start_backtracks_along_the_score_step():
+    """The refit starts at the fraction of the score step with the smallest forward error
+    (here a fake error with its minimum at 10 % of the step; a fall is skipped)."""
+    from deccasadi.discover import STEP_FRACTIONS, _backtrack
+    from deccasadi.errors import FallError
+
+    e = EFFECTS["activation_lag"]
+    full = {"g_fs": 2.0, "tau_act_a": 0.03, "tau_act_h": 0.02}
+    seen = []
+
+    class Fake:
+        def evaluate(self, p):
+            seen.append(p)
+            a = p["tau_act_a"] / 0.03
+            if a == pytest.approx(0.5):
+                raise FallError("fell")
+            return {"objective": (a - 0.1) ** 2 + 1.0}
+
+    s = _backtrack(Fake(), full, e, {"tau_act_a": 0.1, "tau_act_h": 0.1})
+    assert len(seen) == len(STEP_FRACTIONS)
+    assert s["tau_act_a"] == pytest.approx(0.003) and s["tau_act_h"] == pytest.approx(0.002)
+    assert s["g_fs"] == 2.0  # the base parameters stay where the base fit left them
+    # an effect whose score test moved nothing keeps its start
+    assert _backtrack(Fake(), full, e, {}) is full
