@@ -27,12 +27,14 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["CondensedGN", "prefer_condensed"]
+__all__ = ["CondensedGN", "prefer_condensed", "residual_groups"]
 
 
-def _groups(ms):
+def residual_groups(ms):
     """Residual rows grouped by the set of intervals their lifted rows read, with each
-    group's columns (θ̃, the free nodes of those intervals, the μ the rows use)."""
+    group's columns in the condensed layout [θ̃, X̃, μ] (θ̃, the free nodes of those
+    intervals, the μ the rows use) and the intervals. Needs only ``ms``'s structure
+    (intervals, nodes, A blocks), not its variable layout."""
     C = sp.csr_matrix(ms.obj.C)
     na = ms.na
     Ca = C[:, :na].tocsr()
@@ -46,22 +48,22 @@ def _groups(ms):
         ints = frozenset(q for j in Ca.indices[Ca.indptr[i]:Ca.indptr[i + 1]] for q in a_int[j])
         groups.setdefault(ints, []).append(i)
     nth, nx = len(ms.fitted), ms.model.nx
+    off_mu = nth + nx * len(ms.free_nodes)
     out = []
     for ints, rows in groups.items():
         rows = np.array(rows)
         nodes = sorted(ms.node_of[q] for q in ints if q in ms.node_of)
         mu = np.unique(Cm[rows].indices)
-        cols = np.concatenate([np.arange(nth)] + [ms.off["X"] + n * nx + np.arange(nx) for n in nodes]
-                              + [ms.off["mu"] + mu])  # ascending: θ̃, then nodes, then μ
+        cols = np.concatenate([np.arange(nth)] + [nth + n * nx + np.arange(nx) for n in nodes]
+                              + [off_mu + mu])  # ascending: θ̃, then nodes, then μ
         out.append((rows, cols.astype(np.int64), sorted(ints)))
     return out
 
 
-def prefer_condensed(ms) -> bool:
-    """Condense when the lifted rows outnumber the columns they couple (per group): the
-    Jacobian block the lifted KKT carries (rows × cols) is then larger than the Hessian
-    block (cols × cols) that condensing forms."""
-    groups = _groups(ms)
+def prefer_condensed(groups) -> bool:
+    """Condense when the lifted rows outnumber the columns they couple (per group of
+    :func:`residual_groups`): the Jacobian block the lifted KKT carries (rows × cols) is
+    then larger than the Hessian block (cols × cols) that condensing forms."""
     lifted = sum(len(r) * len(c) for r, c, _ in groups)
     condensed = sum(len(c) ** 2 for _, c, _ in groups)
     return condensed < lifted
@@ -95,16 +97,7 @@ class CondensedGN:
         # against 0.40 s per call of the 24-interval Jacobian map)
         self._phi = _Buffered(phi_sel.map(ms.Q, "thread", nthr), fixed)
         self._phi_jac = _Buffered(jac_sel.map(ms.Q, "thread", nthr), fixed)
-        self._zmap = None
-        if ms.obj.transform is not None:
-            _, l_l, h1, h2 = ms.obj.transform
-            from .frf import marker_angles
-
-            ls, ts = ca.SX.sym("ls"), ca.SX.sym("ts")
-            z0, z1 = marker_angles(ls, ts, l_l, h1, h2, lib=ca)
-            self._zmap = ca.Function("z_and_derivatives", [ls, ts],
-                                     [z0, z1, *[ca.jacobian(z, v) for z in (z0, z1) for v in (ls, ts)]]
-                                     ).map(len(self.used) // 2 * ms.Q)
+        self._zmap = None if ms.obj.transform is None else ms.marker_function().map(len(self.used) // 2 * ms.Q)
         C = sp.csr_matrix(ms.obj.C)
         self.Ca, self.Cm = C[:, :ms.na].tocsr(), C[:, ms.na:].toarray()
         self.d = np.asarray(ms.obj.d, float)
@@ -140,10 +133,11 @@ class CondensedGN:
         sc = np.where(cc >= nx, 1.0 / xs[ii], xs[np.minimum(cc, nx - 1)] / xs[ii])
         self._jscale = np.concatenate([np.tile(sc.ravel(), ng), -np.ones(nx)])
         self._gap_q = np.array(ms.gap_q, dtype=np.int64)
+        self._gap_next = np.array([ms.node_of[q + 1] for q in ms.gap_q], dtype=np.int64)  # node after each gap
         # per group of residual rows: J_r block (rows × cols) from the lifted rows it reads
         nv = ms.nv
         self.groups, keys = [], []
-        for rows, cols, ints in _groups(ms):
+        for rows, cols, ints in ms._residual_groups or residual_groups(ms):
             pos = np.full(nv, -1, dtype=np.int64)
             pos[cols] = np.arange(len(cols))
             CaG = self.Ca[rows]
@@ -201,8 +195,7 @@ class CondensedGN:
             a[rq] += Aq @ Y[:, q]
         r = self.Ca @ a + self.Cm @ mu - self.d
         XE = outs[:nx, self._gap_q]
-        nxt = [ms.node_of[q + 1] for q in ms.gap_q]
-        g = ((XE - X[:, nxt] * ms.xscale[:, None]) / ms.xscale[:, None]).ravel(order="F")
+        g = ((XE - X[:, self._gap_next] * ms.xscale[:, None]) / ms.xscale[:, None]).ravel(order="F")
         return r, g, zs
 
     def fg(self, V):
@@ -312,14 +305,12 @@ class _Buffered:
         self._buf, self._eval = fun.buffer()
         self._in = [np.zeros(fun.size_in(i), order="F") for i in range(fun.n_in())]
         self._out = [np.zeros(fun.size_out(i), order="F") for i in range(fun.n_out())]
-        for i, a in enumerate(self._in):
-            if fun.sparsity_in(i).nnz() != a.size or fun.sparsity_out(0).nnz() != self._out[0].size:
-                raise ValueError(f"{fun.name()}: buffered evaluation needs dense inputs and outputs")
-            self._buf.set_arg(i, memoryview(a.reshape(-1, order="F")))
-        for i, a in enumerate(self._out):
-            if fun.sparsity_out(i).nnz() != a.size:
-                raise ValueError(f"{fun.name()}: buffered evaluation needs dense outputs")
-            self._buf.set_res(i, memoryview(a.reshape(-1, order="F")))
+        for bufs, sparsity, bind in ((self._in, fun.sparsity_in, self._buf.set_arg),
+                                     (self._out, fun.sparsity_out, self._buf.set_res)):
+            for i, a in enumerate(bufs):
+                if sparsity(i).nnz() != a.size:
+                    raise ValueError(f"{fun.name()}: buffered evaluation needs dense inputs and outputs")
+                bind(i, memoryview(a.reshape(-1, order="F")))
         self._set(fixed)
 
     def _set(self, values):

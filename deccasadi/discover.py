@@ -173,6 +173,26 @@ def _attribution_match(r, corr, conds, attribute, stimulus_lines):
     return float(va @ vb / den) if den > 0 else 0.0
 
 
+def score_step_start(base_start: dict, effect, step: dict) -> dict:
+    """``base_start`` with the effect's parameters at the score test's linear prediction
+    from their null values, no larger than the documented moderate magnitude (a linear
+    step can overshoot into a fall) and inside the bounds; a nuisance parameter of the
+    score test (not in ``step``) at its default."""
+    from .parameters import REGISTRY
+
+    start = dict(base_start)
+    for pn in effect.param_names:
+        p = REGISTRY[pn]
+        span = p.upper - p.lower
+        if pn in step:
+            size = abs(effect.moderate.get(pn, p.default) - p.default) or 0.1 * span
+            v = p.default + float(np.clip(step[pn], -size, size))
+            start[pn] = float(np.clip(v, p.lower + 1e-3 * span, p.upper - 1e-3 * span))
+        else:
+            start[pn] = float(p.default)
+    return start
+
+
 STEP_FRACTIONS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01)
 
 
@@ -191,7 +211,7 @@ def _backtrack(prob, start, effect, step):
     null = effect.null()
     best, best_e = start, np.inf
     for a in STEP_FRACTIONS:
-        s = {**start, **{pn: null.get(pn, 0.0) + a * (start[pn] - null.get(pn, 0.0)) for pn in moved}}
+        s = {**start, **{pn: null[pn] + a * (start[pn] - null[pn]) for pn in moved}}
         try:
             err = prob.evaluate(s)["objective"]
         except FallError:
@@ -265,20 +285,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         e = EFFECTS[d["effect"]]
         bp = base_params.replace(**e.null())
         prob = _problem(condsA, bp, FITTED + e.param_names, (e.name,), cyc)
-        start = {k: base_fit["params"][k] for k in FITTED}
-        from .parameters import REGISTRY
-
-        for pn in e.param_names:
-            p = REGISTRY[pn]
-            span = p.upper - p.lower
-            if pn in d["step"]:
-                # the score test's linear prediction, no larger than the documented moderate
-                # magnitude (a linear step can overshoot into a fall) and inside the bounds
-                size = abs(e.moderate.get(pn, p.default) - p.default) or 0.1 * span
-                v = p.default + float(np.clip(d["step"][pn], -size, size))
-                start[pn] = float(np.clip(v, p.lower + 1e-3 * span, p.upper - 1e-3 * span))
-            else:  # a nuisance parameter of the score test: its default
-                start[pn] = float(p.default)
+        start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"])
         start = _backtrack(prob, start, e, d["step"])
         tasks.append((i, (prob.to_spec(), start)))
         names.append(d["effect"])

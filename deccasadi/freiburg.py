@@ -221,14 +221,11 @@ class FRFObjective(Objective):
                 for i, key in enumerate(self.keys)}
 
 
-_OBJECTIVES: dict = {}
-
-
 class FreiburgProblem:
     """Fit one person and eye condition (both amplitudes at once, or the given ones)."""
 
     def __init__(self, measured: dict, eyes: str, body=None, base=None, fitted=FRF_FITTED, effects=(),
-                 amplitudes=AMPS, weighting="relative", translation_shift=0.0):
+                 amplitudes=AMPS, weighting="relative", translation_shift=0.0, objectives=None):
         from .body import Body
         from .parameters import ParameterSet
 
@@ -242,6 +239,9 @@ class FreiburgProblem:
         self.amplitudes = tuple(amplitudes)
         self.exp = FreiburgExperiment(translation_shift=translation_shift)
         self.weighting = weighting
+        # FRF objectives by (leg length, weighting, amplitudes, translation shift): a dict
+        # shared by the problems of one person's data (effects do not change the objective)
+        self._objectives = {} if objectives is None else objectives
         self._ms = None
         self._sim = None
 
@@ -254,16 +254,14 @@ class FreiburgProblem:
         return self._sim
 
     def objective(self):
-        """The lifted FRF objective (built once per stimulus set, amplitudes and weighting,
-        and shared by every problem of the same person: effects do not change it)."""
-        key = (id(self.measured), self.base["l_l"], self.weighting, self.amplitudes, self.exp.translation_shift)
-        obj = _OBJECTIVES.get(key)
-        if obj is None or obj.measured is not self.measured:
-            obj = FRFObjective(self.exp, self.measured, self.base["l_l"], self.weighting, self.amplitudes)
-            if len(_OBJECTIVES) > 8:
-                _OBJECTIVES.clear()
-            _OBJECTIVES[key] = obj
-        return obj
+        """The lifted FRF objective (built once per leg length, weighting, amplitudes and
+        translation timing, and shared through ``objectives`` with the other problems of
+        the same person's data)."""
+        key = (self.base["l_l"], self.weighting, self.amplitudes, self.exp.translation_shift)
+        if key not in self._objectives:
+            self._objectives[key] = FRFObjective(self.exp, self.measured, self.base["l_l"], self.weighting,
+                                                 self.amplitudes)
+        return self._objectives[key]
 
     def transcription(self, threads=2):
         if self._ms is None:
@@ -361,7 +359,7 @@ def person_task(shared, index, payload) -> dict:
     """
     import time as _time
 
-    from .discover import HELDOUT_GAIN, lm_score
+    from .discover import HELDOUT_GAIN, lm_score, score_step_start
     from .effects import EFFECTS, LIBRARY
     from .errors import FallError
     from .identifiability import analyze  # noqa: F401  (import early: clear failure if missing)
@@ -374,8 +372,12 @@ def person_task(shared, index, payload) -> dict:
     try:
         from .body import Body
 
+        from functools import partial
+
         body = Body.winter(shared.get("height", 1.70), shared.get("mass", 68.0))
-        base = FreiburgProblem(measured, eyes, body=body)
+        # every problem of this person shares one objective per amplitude set
+        Problem = partial(FreiburgProblem, measured, eyes, body=body, objectives={})
+        base = Problem()
         timing = {}
         sol = _solve(base, None, threads, max_iter)
         timing["base_fit_s"] = _time.perf_counter() - t0
@@ -386,18 +388,18 @@ def person_task(shared, index, payload) -> dict:
         rec["H_before"] = {f"{k[0]}_{k[1]}": [[z.real, z.imag] for z in v] for k, v in ev["H"].items()}
         rec["selected"], rec["after_params"], rec["frf_vaf_after"] = None, sol.params, ev["frf_vaf"]
         if shared.get("discover", True):
-            half = FreiburgProblem(measured, eyes, body=body, amplitudes=(0.5,))
+            half = Problem(amplitudes=(0.5,))
             sol_h = _solve(half, None, threads, max_iter)
             obj_fit = float(np.sum(half.residuals(sol_h.params) ** 2))
-            test = FreiburgProblem(measured, eyes, body=body, amplitudes=(1.0,))
+            test = Problem(amplitudes=(1.0,))
             obj_test = float(np.sum(test.residuals(sol_h.params) ** 2))
             # score every library effect at its null value on the 0.5° fit
             ranking = []
             base_half = half.params(sol_h.params)
             for name in shared.get("effects", FRF_CANDIDATES):
                 e = EFFECTS[name]
-                pe = FreiburgProblem(measured, eyes, body=body, amplitudes=(0.5,), effects=(name,),
-                                     base=base_half.replace(**e.null()), fitted=FRF_FITTED + e.score)
+                pe = Problem(amplitudes=(0.5,), effects=(name,),
+                             base=base_half.replace(**e.null()), fitted=FRF_FITTED + e.score)
                 ms = pe.transcription(threads=threads)
                 vals = {**dict(zip(ms.model.param_names, ms.p_base))}
                 r, J = ms.residual_jacobian(ms.theta_from_params(vals))
@@ -412,22 +414,14 @@ def person_task(shared, index, payload) -> dict:
                 if d["p_value"] > shared.get("refit_p", 0.05):
                     continue  # no evidence at the null: not worth a refit
                 e = EFFECTS[d["effect"]]
-                start = dict(sol_h.params)
-                for pn in e.param_names:
-                    from .parameters import REGISTRY
-
-                    p = REGISTRY[pn]
-                    size = abs(e.moderate.get(pn, p.default) - p.default) or 0.1 * (p.upper - p.lower)
-                    step = float(np.clip(d["step"].get(pn, 0.0), -size, size))
-                    span = p.upper - p.lower
-                    start[pn] = float(np.clip(p.default + step, p.lower + 1e-3 * span, p.upper - 1e-3 * span))
-                pe = FreiburgProblem(measured, eyes, body=body, amplitudes=(0.5,), effects=(e.name,),
-                                     base=base.base.replace(**e.null()), fitted=FRF_FITTED + e.param_names)
+                start = score_step_start(sol_h.params, e, d["step"])
+                pe = Problem(amplitudes=(0.5,), effects=(e.name,),
+                             base=base.base.replace(**e.null()), fitted=FRF_FITTED + e.param_names)
                 try:
                     s_e = _solve(pe, start, threads, max_iter)
                     fit_e = float(np.sum(pe.residuals(s_e.params) ** 2))
-                    te = FreiburgProblem(measured, eyes, body=body, amplitudes=(1.0,), effects=(e.name,),
-                                         base=base.base.replace(**e.null()), fitted=FRF_FITTED + e.param_names)
+                    te = Problem(amplitudes=(1.0,), effects=(e.name,),
+                                 base=base.base.replace(**e.null()), fitted=FRF_FITTED + e.param_names)
                     test_e = float(np.sum(te.residuals(s_e.params) ** 2))
                 except FallError as ex:
                     cands.append({"effect": e.name, "success": False, "reason": str(ex)})
@@ -444,8 +438,8 @@ def person_task(shared, index, payload) -> dict:
             if passing:
                 best = max(passing, key=lambda c: c["heldout_gain"])
                 e = EFFECTS[best["effect"]]
-                full = FreiburgProblem(measured, eyes, body=body, effects=(e.name,),
-                                       base=base.base.replace(**e.null()), fitted=FRF_FITTED + e.param_names)
+                full = Problem(effects=(e.name,),
+                               base=base.base.replace(**e.null()), fitted=FRF_FITTED + e.param_names)
                 start = {**sol.params, **best["params"]}
                 s_f = _solve(full, start, threads, max_iter)
                 ev_f = full.evaluate(s_f.params)

@@ -229,6 +229,7 @@ class MultipleShooting:
         self._build_structure()
         self.build_s = time.perf_counter() - t0
         self._solver = None
+        self._marker_fn = None
 
     # BalRoom conveniences used by the identifiability analysis and reports
     @property
@@ -428,15 +429,16 @@ class MultipleShooting:
         self.xscale = np.ones(nx)
         self._A_dm = [_dm_sparse(Aq[self.A_rows[q], :]) if len(self.A_rows[q]) else None
                       for q, Aq in enumerate(self.A_blocks)]
-        self._layout(lifted=False)
+        self._residual_groups = None  # condensed formulation only (condensed.residual_groups)
         if self.hessian == "exact" or self.formulation == "lifted":
             self.lifted = True
         elif self.formulation == "condensed":
             self.lifted = False
         else:
-            from .condensed import prefer_condensed
+            from .condensed import prefer_condensed, residual_groups
 
-            self.lifted = not prefer_condensed(self)
+            self._residual_groups = residual_groups(self)
+            self.lifted = not prefer_condensed(self._residual_groups)
         self._layout(self.lifted)
         self._map_built = False  # the NLP's Jacobian map is built on first use (_ensure_map)
 
@@ -537,20 +539,25 @@ class MultipleShooting:
     def _z(self, Yvec):
         """Pointwise transform of the interleaved outputs (LS, TS per step) and, for the
         Jacobian, the 2x2 derivative blocks as four (L,) vectors."""
-        tr = self.obj.transform
-        if tr is None:
+        if self.obj.transform is None:
             return Yvec, None
-        _, l_l, h1, h2 = tr
-        from .frf import marker_angles
-
         Y = ca.reshape(Yvec, 2, self.L)
-        LS, TS = Y[0, :], Y[1, :]
-        ls_s, ts_s = ca.MX.sym("ls"), ca.MX.sym("ts")
-        z0, z1 = marker_angles(ls_s, ts_s, l_l, h1, h2, lib=ca)
-        zf = ca.Function("markers", [ls_s, ts_s], [z0, z1, *[ca.jacobian(z, v) for z in (z0, z1) for v in (ls_s, ts_s)]])
-        zm = zf.map(self.L)(LS, TS)
+        zm = self.marker_function().map(self.L)(Y[0, :], Y[1, :])
         Z = ca.vec(ca.vertcat(zm[0], zm[1]))
         return Z, zm[2:]
+
+    def marker_function(self) -> ca.Function:
+        """(LS, TS) → (z0, z1, ∂z0/∂LS, ∂z0/∂TS, ∂z1/∂LS, ∂z1/∂TS): the objective's pointwise
+        transform (the lab's marker angles) and its 2x2 derivative, for one sample."""
+        if self._marker_fn is None:
+            from .frf import marker_angles
+
+            _, l_l, h1, h2 = self.obj.transform
+            ls, ts = ca.SX.sym("ls"), ca.SX.sym("ts")
+            z0, z1 = marker_angles(ls, ts, l_l, h1, h2, lib=ca)
+            self._marker_fn = ca.Function("markers", [ls, ts],
+                                          [z0, z1, *[ca.jacobian(z, v) for z in (z0, z1) for v in (ls, ts)]])
+        return self._marker_fn
 
     def _P(self, q, outs_q, JJ_q):
         """P_q = A_q · dz/d(x, θ̃) for interval q (only the nonzero rows of A_q)."""
