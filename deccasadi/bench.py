@@ -18,11 +18,11 @@ __all__ = ["run_bench"]
 
 
 def bench_simulate(repeats: int = 21) -> dict:
-    from .compile import cache_dir
-    from .dec import ModelSpec
-    from .parameters import ParameterSet
-    from .simulate import Simulator
-    from .stimuli import condition
+    from .sim.compile import cache_dir
+    from .model.dec import ModelSpec
+    from .model.parameters import ParameterSet
+    from .sim.simulator import Simulator
+    from .model.stimuli import condition
 
     import os
     import tempfile
@@ -59,11 +59,11 @@ def bench_simulate(repeats: int = 21) -> dict:
 
 
 def _self_fit_problem(preset="subject1"):
-    from .identify import IdentificationProblem
-    from .parameters import ParameterSet
-    from .simulate import Simulator
-    from .stimuli import condition
-    from .transcription import FitCondition
+    from .fit.identify import IdentificationProblem
+    from .model.parameters import ParameterSet
+    from .sim.simulator import Simulator
+    from .model.stimuli import condition
+    from .data.condition import FitCondition
 
     sim = Simulator()
     truth = ParameterSet.from_preset(preset)
@@ -87,7 +87,7 @@ def _time_to_target(prob, history, target=0.999):
 
 
 def bench_fit(quick: bool = False) -> dict:
-    from .identify import run_start
+    from .fit.identify import run_start
 
     prob, truth = _self_fit_problem()
     start = prob.starts(1, seed=0, center={n: truth[n] for n in prob.fitted})[0]
@@ -135,7 +135,29 @@ def run_bench(fit: bool = False, discover: bool = False, quick: bool = False) ->
     if fit:
         out.update(bench_fit(quick))
     if discover:
-        from .discover import bench_discover
-
         out.update(bench_discover(quick))
     return out
+
+
+def bench_discover(quick: bool = False) -> dict:
+    """Discovery on a 3-condition problem with an undeclared effect (force_lag, noise 2e-4 rad)."""
+    import tempfile
+
+    from .sim.synthetic import simulate_trial
+    from .model.body import Body
+    from .data.io import Trial
+    from .model.parameters import ParameterSet
+    from .loop.discover import discover
+
+    body = Body.winter()
+    truth = ParameterSet.from_preset("subject2", body)
+    trials = []
+    for i, c in enumerate(("low", "med", "high")):
+        t, data, meta = simulate_trial(truth, body, c, 8, 2e-4, 10 + i, ("force_lag",), {"tau_f": 0.08})
+        trials.append(Trial(f"<{c}>", t, data, meta))
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        res = discover(trials, starts=1, seed=0, run_dir=tmp, n_refit=2 if quick else 3)
+    return {"discover_s": round(time.perf_counter() - t0, 1), "discover_selected": res["selected"],
+            "discover_truth": "force_lag", "discover_before": res["baseline"]["objective"],
+            "discover_after": res["after"]["objective"]}

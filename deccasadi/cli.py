@@ -13,20 +13,21 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FallError, InputError
+from .sim.synthetic import simulate_trial
 
 __all__ = ["main"]
 
 
 def _params_and_body(args):
-    from .body import Body
-    from .parameters import ParameterSet
+    from .model.body import Body
+    from .model.parameters import ParameterSet
 
     body = Body.from_file(args.body) if getattr(args, "body", None) else Body.winter()
     return ParameterSet.resolve(args.params, body), body
 
 
 def cmd_params(args):
-    from .parameters import FITTED, ParameterSet
+    from .model.parameters import FITTED, ParameterSet
 
     ps = ParameterSet.resolve(args.source)
     names = FITTED + tuple(n for n in ps.overrides if n not in FITTED) if args.all is False else tuple(ps.values)
@@ -35,7 +36,7 @@ def cmd_params(args):
 
 
 def _effects_from_args(items):
-    from .effects import parse_effect_arg
+    from .model.effects import parse_effect_arg
 
     names, vals = [], {}
     for it in items or []:
@@ -47,44 +48,8 @@ def _effects_from_args(items):
     return tuple(names), vals
 
 
-def simulate_trial(params, body, condition_name, cycles=8, noise=0.0, seed=0, effects=(), effect_values=None, dt=0.01,
-                   peaks=None, period=16.0):
-    """Simulate a BalRoom-like trial; returns (t, data columns, metadata)."""
-    from dataclasses import asdict
-
-    from .dec import ModelSpec
-    from .simulate import Simulator
-    from .stimuli import condition
-
-    spec = ModelSpec(dt=dt, effects=effects)
-    sim = Simulator(spec)
-    ps = params.replace(**(effect_values or {}))
-    st = condition(condition_name, dt=dt, peaks=peaks, period=period)
-    r = sim.run(ps, st, cycles)
-    rng = np.random.default_rng(seed)
-    LS = r.LS + (rng.normal(0, noise, r.LS.shape) if noise else 0)
-    TS = r.TS + (rng.normal(0, noise, r.TS.shape) if noise else 0)
-    U = r.inputs
-    from .dec import INPUTS
-
-    data = {"FS": U[INPUTS.index("FS")], "VS": U[INPUTS.index("VS")], "Fh": U[INPUTS.index("F_h")],
-            "Fs": U[INPUTS.index("F_s")], "LS": LS, "TS": TS}
-    meta = {"condition": condition_name, "period": st.period, "cycles": cycles, "dt": dt,
-            "body": {k: v for k, v in asdict(body).items() if v is not None},
-            "noise_sd_rad": noise, "seed": seed, "effects": {n: {k: v for k, v in (effect_values or {}).items()
-                                                                 if k in _effect_params(n)} for n in effects},
-            "generator": "deccasadi simulate"}
-    return r.t, data, meta
-
-
-def _effect_params(name):
-    from .effects import EFFECTS
-
-    return EFFECTS[name].param_names
-
-
 def cmd_simulate(args):
-    from .io import write_trial
+    from .data.io import write_trial
 
     params, body = _params_and_body(args)
     effects, evals = _effects_from_args(args.effect)
@@ -107,46 +72,6 @@ def _fit_options(args):
     return opts
 
 
-def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=False, progress=True,
-            executor="local", scheduler=None, body=None, options=None, identifiability=True):
-    """Fit trial files and write the run directory; returns the result."""
-    from .dec import ModelSpec
-    from .identify import IdentificationProblem
-    from .io import ensure_writable_dir
-    from .plots import save, sway_fit
-    from .report import table, write_report, write_result
-
-    ensure_writable_dir(out)
-    prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec())
-    res = prob.fit(method, starts=starts, seed=seed, workers=workers, run_dir=out, resume=resume, progress=progress,
-                   executor=executor, scheduler=scheduler, **(options or {}))
-    d = Path(out)
-    result = res.to_json()
-    figs = []
-    if res.get("params"):
-        ev = prob.evaluate(res["params"])
-        fitted = {s.condition: s.average(prob.skip) for s in ev["simulations"]}
-        figs.append(save(sway_fit(prob.conditions, fitted, title=f"Measured and fitted sway ({method})"),
-                         d / "fit.png"))
-        if identifiability:
-            from .identifiability import analyze
-
-            try:
-                result["identifiability"] = analyze(prob, res["params"]).to_json()
-            except Exception as e:  # reported, never sinks the run
-                result["identifiability"] = {"error": f"{type(e).__name__}: {e}"}
-    result["trials"] = [str(t) for t in trials]
-    write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},
-                 seed=seed)
-    rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
-    write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
-        ("Result", f"{res['message']}. E_tot = {res.get('objective')}\n\n" + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
-         [f.name for f in figs]),
-        ("Parameters", table([[k, v] for k, v in (res.get("params") or {}).items()], ["parameter", "value"]), []),
-    ])
-    return res, result
-
-
 def _run_dir(args):
     """--out, or the directory given to --resume; one of them is needed."""
     if isinstance(args.resume, str):
@@ -159,7 +84,9 @@ def _run_dir(args):
 
 
 def cmd_fit(args):
-    from .body import Body
+    from .runs import run_fit
+
+    from .model.body import Body
 
     args.resume = _run_dir(args)
 
@@ -176,9 +103,9 @@ def cmd_fit(args):
 
 def cmd_demo(args):
     """Quick start: simulate a BalRoom-like experiment with a known subject and fit it."""
-    from .body import Body
-    from .io import ensure_writable_dir, write_trial
-    from .parameters import ParameterSet
+    from .model.body import Body
+    from .data.io import ensure_writable_dir, write_trial
+    from .model.parameters import ParameterSet
 
     out = ensure_writable_dir(args.out)
     body = Body.winter()
@@ -189,6 +116,8 @@ def cmd_demo(args):
         meta["params"] = args.subject
         trials.append(write_trial(out / f"trial_{c}.csv", t, data, meta))
     print(f"simulated 3 conditions with preset {args.subject} (noise {args.noise} rad); fitting from the start preset ...")
+    from .runs import run_fit
+
     res, result = run_fit(trials, out, args.starts, args.seed, "ipopt", progress=not args.quiet)
     print(res["message"])
     for c, v in (res.get("vaf") or {}).items():
@@ -212,7 +141,7 @@ def cmd_bench(args):
 
 
 def cmd_discover(args):
-    from .discover import run_discover
+    from .runs import run_discover
 
     args.resume = _run_dir(args)
 

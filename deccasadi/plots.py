@@ -98,7 +98,7 @@ def bode(curves: list, title="Tilt FRF", keys=(("hip", 0.5), ("hip", 1.0), ("sho
 
     ``curves``: list of (label, {(segment, amplitude): complex H (11,)}, style).
     """
-    from .frf import F_BINS
+    from .data.frf import F_BINS
 
     plt = _plt()
     segs = sorted({k[0] for k in keys}, key=lambda s: ("hip", "shoulder").index(s))

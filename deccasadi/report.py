@@ -24,17 +24,13 @@ def provenance(options: dict | None = None, seed=None) -> dict:
 
 
 def write_result(run_dir, result: dict, options=None, seed=None) -> Path:
-    from .identify import _jsonable
-    from .io import ensure_writable_dir
+    from .data.io import ensure_writable_dir
+    from .jsonio import write_json_atomic
 
     d = ensure_writable_dir(run_dir)
     out = dict(result)
     out["provenance"] = provenance(options, seed)
-    p = d / "result.json"
-    tmp = d / "result.json.tmp"
-    tmp.write_text(json.dumps(_jsonable(out), indent=2))
-    tmp.replace(p)  # atomic: an interrupted write never leaves a half file
-    return p
+    return write_json_atomic(d / "result.json", out)  # atomic: an interrupted write never leaves a half file
 
 
 def write_report(run_dir, title: str, sections: list) -> Path:

@@ -25,10 +25,10 @@ books = {
         "md:# The DEC model and its symbolic Jacobians\nThe closed loop of Fig. 4 as one CasADi Function per step; "
         "a BalRoom-like trial; the Jacobian of a step with respect to named parameters, and its sparsity.",
         SETUP,
-        """from deccasadi.dec import build_model, ModelSpec, INPUTS
-from deccasadi.parameters import ParameterSet, glossary
-from deccasadi.simulate import Simulator
-from deccasadi.stimuli import condition
+        """from deccasadi.model.dec import build_model, ModelSpec, INPUTS
+from deccasadi.model.parameters import ParameterSet, glossary
+from deccasadi.sim.simulator import Simulator
+from deccasadi.model.stimuli import condition
 model = build_model(ModelSpec())
 print(model.nx, "states,", model.np, "parameters,", model.step.n_instructions(), "instructions per step")""",
         "md:## The parameter registry (the glossary of the thesis' symbols)",
@@ -57,11 +57,11 @@ J = np.asarray(Jf(x, u, p, w))
 plt.figure(figsize=(4, 6)); plt.spy(Jf.sparsity_out(0), markersize=3, aspect="auto")
 plt.xticks(range(len(names)), names, rotation=90); plt.ylabel("state"); plt.title("∂x_next/∂p: structure")""",
         "md:## The sparsity of the identification NLP (a small problem), in its two transcriptions",
-        """from deccasadi.identify import IdentificationProblem
-from deccasadi.transcription import FitCondition
+        """from deccasadi.fit.identify import IdentificationProblem
+from deccasadi.data.condition import FitCondition
 conds = [FitCondition(c, s, sim.run(P, s, 3).average()) for c in ("low", "high") for s in [condition(c, period=4.0)]]
 prob = IdentificationProblem(conds, base=P, fitted=("g_fs", "g_ls", "td_a"), cycles=3)
-from deccasadi.transcription import MultipleShooting
+from deccasadi.fit.transcription import MultipleShooting
 fig, ax = plt.subplots(2, 2, figsize=(9, 8))
 for j, form in enumerate(("lifted", "condensed")):  # two transcriptions of one NLP (docs/model.md)
     ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, prob.fitted, formulation=form)
@@ -72,7 +72,7 @@ for j, form in enumerate(("lifted", "condensed")):  # two transcriptions of one 
     ax[1, j].spy(ms.hess_sparsity, markersize=0.2, aspect="auto"); ax[1, j].set_title(f"{form}: Gauss-Newton Hessian")
 print("chosen by default:", "lifted" if prob.transcription().lifted else "condensed")""",
         "md:## Named parameter sensitivities of the fitted sway",
-        """from deccasadi.identifiability import output_sensitivity
+        """from deccasadi.fit.identifiability import output_sensitivity
 r, Jr = output_sensitivity(prob, {k: P[k] for k in prob.fitted})
 rel = np.linalg.norm(Jr * np.array([P[k] for k in prob.fitted]), axis=0)
 plt.bar(prob.fitted, rel); plt.ylabel("‖∂r/∂log θ‖"); plt.title("sensitivity of the relative error to each parameter")""",
@@ -81,13 +81,13 @@ plt.bar(prob.fitted, rel); plt.ylabel("‖∂r/∂log θ‖"); plt.title("sensit
         "md:# Identification and identifiability\nA self-fit: data simulated with a known parameter set, fitted "
         "by the multiple-shooting NLP from a start within ±30 %, then the identifiability analysis.",
         SETUP,
-        """from deccasadi.identify import IdentificationProblem
-from deccasadi.identifiability import analyze
-from deccasadi.parameters import ParameterSet
+        """from deccasadi.fit.identify import IdentificationProblem
+from deccasadi.fit.identifiability import analyze
+from deccasadi.model.parameters import ParameterSet
 from deccasadi.plots import singular_values, correlation_heatmap, recovery, sway_fit
-from deccasadi.simulate import Simulator
-from deccasadi.stimuli import condition
-from deccasadi.transcription import FitCondition
+from deccasadi.sim.simulator import Simulator
+from deccasadi.model.stimuli import condition
+from deccasadi.data.condition import FitCondition
 sim = Simulator()
 truth = ParameterSet.from_preset("subject3")
 period, cycles = (4.0, 3) if QUICK else (16.0, 8)
@@ -111,12 +111,12 @@ sway_fit(prob.conditions, {s.condition: s.average() for s in ev['simulations']})
         "base model, attributes the residual to the perturbations' pathways, scores every library effect "
         "without refitting, refits the best and chooses on held-out cycles.",
         SETUP,
-        """from deccasadi.body import Body
-from deccasadi.cli import simulate_trial
-from deccasadi.discover import discover
-from deccasadi.effects import EFFECTS
-from deccasadi.io import Trial
-from deccasadi.parameters import ParameterSet
+        """from deccasadi.model.body import Body
+from deccasadi.sim.synthetic import simulate_trial
+from deccasadi.loop.discover import discover
+from deccasadi.model.effects import EFFECTS
+from deccasadi.data.io import Trial
+from deccasadi.model.parameters import ParameterSet
 from deccasadi.plots import residual_spectrum
 body = Body.winter(); truth = ParameterSet.from_preset("subject2", body)
 period, conds = (4.0, ("low", "high")) if QUICK else (16.0, ("low", "med", "high"))
@@ -136,7 +136,7 @@ print('before', res['baseline']['objective'], 'after', res['after']['objective']
         "md:# Measured data: the Freiburg tilt FRFs\nOne person, eyes closed: the model fitted to both amplitudes "
         "and both segments at once, compared in a Bode plot (data: `../shared/data/freiburg`, see its README).",
         SETUP,
-        """from deccasadi.freiburg import load_freiburg, FreiburgProblem
+        """from deccasadi.experiments.freiburg import load_freiburg, FreiburgProblem
 from deccasadi.plots import bode
 data = load_freiburg()
 subject = sorted({s for s, _ in data})[0]

@@ -8,10 +8,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deccasadi.identify import IdentificationProblem  # noqa: E402
-from deccasadi.simulate import Simulator  # noqa: E402
-from deccasadi.stimuli import condition  # noqa: E402
-from deccasadi.transcription import FitCondition  # noqa: E402
+from deccasadi.fit.identify import IdentificationProblem  # noqa: E402
+from deccasadi.sim.simulator import Simulator  # noqa: E402
+from deccasadi.model.stimuli import condition  # noqa: E402
+from deccasadi.fit.transcription import FitCondition  # noqa: E402
 
 #: --quick: an 8-s BalRoom-like cycle instead of 16 s, 4 cycles instead of 8
 QUICK = {"period": 8.0, "cycles": 4}

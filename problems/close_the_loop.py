@@ -16,12 +16,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deccasadi.body import Body  # noqa: E402
-from deccasadi.cli import simulate_trial  # noqa: E402
-from deccasadi.discover import discover  # noqa: E402
-from deccasadi.effects import EFFECTS, LIBRARY  # noqa: E402
-from deccasadi.io import Trial  # noqa: E402
-from deccasadi.parameters import ParameterSet  # noqa: E402
+from deccasadi.model.body import Body  # noqa: E402
+from deccasadi.sim.synthetic import simulate_trial  # noqa: E402
+from deccasadi.loop.discover import discover  # noqa: E402
+from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
+from deccasadi.data.io import Trial  # noqa: E402
+from deccasadi.model.parameters import ParameterSet  # noqa: E402
 
 QUICK_FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
@@ -34,8 +34,8 @@ def main(argv=None):
     ap.add_argument("--preset", default="subject2")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deccasadi.io import ensure_writable_dir
-    from deccasadi.discover import write_figures
+    from deccasadi.data.io import ensure_writable_dir
+    from deccasadi.runs import write_discovery_figures as write_figures
     from deccasadi.plots import error_before_after, save
     from deccasadi.report import table, write_report, write_result
 

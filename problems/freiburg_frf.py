@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
-from deccasadi.freiburg import AMPS, DEFAULT_DATA, FreiburgExperiment, FreiburgProblem, frf_vaf, load_freiburg, \
+from deccasadi.experiments.freiburg import AMPS, DEFAULT_DATA, FreiburgExperiment, FreiburgProblem, frf_vaf, load_freiburg, \
     person_task  # noqa: E402
 
 
@@ -71,10 +71,10 @@ def main(argv=None):
 
 
 def run(args):
-    from deccasadi.io import ensure_writable_dir
+    from deccasadi.data.io import ensure_writable_dir
     from deccasadi.plots import bode, save
     from deccasadi.report import table, write_report, write_result
-    from deccasadi.runner import run_tasks
+    from deccasadi.fit.runner import run_tasks
 
     out = ensure_writable_dir(args.out)
     data = load_freiburg(args.data)
@@ -155,7 +155,7 @@ def run(args):
     # relative timing of tilt and translation: how much it matters
     if ok:
         med = {k: float(np.median([p["params_before"][k] for p in ok])) for k in ok[0]["params_before"]}
-        from deccasadi.parameters import ParameterSet
+        from deccasadi.model.parameters import ParameterSet
 
         try:
             summary["translation_timing_effect"] = timing_study(ParameterSet.from_preset("start").replace(**med))

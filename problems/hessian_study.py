@@ -16,10 +16,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deccasadi.parameters import ParameterSet  # noqa: E402
-from deccasadi.simulate import Simulator  # noqa: E402
-from deccasadi.stimuli import condition  # noqa: E402
-from deccasadi.transcription import BalRoomObjective, FitCondition, MultipleShooting  # noqa: E402
+from deccasadi.model.parameters import ParameterSet  # noqa: E402
+from deccasadi.sim.simulator import Simulator  # noqa: E402
+from deccasadi.model.stimuli import condition  # noqa: E402
+from deccasadi.fit.transcription import BalRoomObjective, FitCondition, MultipleShooting  # noqa: E402
 
 FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
@@ -29,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deccasadi.io import ensure_writable_dir
+    from deccasadi.data.io import ensure_writable_dir
     from deccasadi.report import table, write_report, write_result
 
     out = ensure_writable_dir(a.out)

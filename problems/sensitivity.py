@@ -20,8 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import FULL, QUICK, synthetic_conditions  # noqa: E402
 
 from deccasadi.metrics import vaf  # noqa: E402
-from deccasadi.parameters import BIOMECHANICAL, ParameterSet  # noqa: E402
-from deccasadi.simulate import Simulator  # noqa: E402
+from deccasadi.model.parameters import BIOMECHANICAL, ParameterSet  # noqa: E402
+from deccasadi.sim.simulator import Simulator  # noqa: E402
 
 
 def main(argv=None):
@@ -31,7 +31,7 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, default=5e-4)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deccasadi.io import ensure_writable_dir
+    from deccasadi.data.io import ensure_writable_dir
     from deccasadi.plots import delta_vaf_bars, save
     from deccasadi.report import table, write_report, write_result
 

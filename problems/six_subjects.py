@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
-from deccasadi.parameters import FITTED, ParameterSet  # noqa: E402
+from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
 
 
 def main(argv=None):
@@ -30,7 +30,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deccasadi.io import ensure_writable_dir
+    from deccasadi.data.io import ensure_writable_dir
     from deccasadi.plots import save, sway_fit
     from deccasadi.report import table, write_report, write_result
 

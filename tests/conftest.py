@@ -6,10 +6,10 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from deccasadi.body import Body  # noqa: E402
-from deccasadi.dec import ModelSpec  # noqa: E402
-from deccasadi.parameters import ParameterSet  # noqa: E402
-from deccasadi.simulate import Simulator  # noqa: E402
+from deccasadi.model.body import Body  # noqa: E402
+from deccasadi.model.dec import ModelSpec  # noqa: E402
+from deccasadi.model.parameters import ParameterSet  # noqa: E402
+from deccasadi.sim.simulator import Simulator  # noqa: E402
 
 _SIMS = {}
 
@@ -51,9 +51,9 @@ def small_problem(fitted, truth, noise=0.0, seed=0, base=None, spec=None, **kw):
 
     ``truth`` is a ParameterSet that generates the data (noise: SD in rad per sample).
     """
-    from deccasadi.identify import IdentificationProblem
-    from deccasadi.stimuli import condition
-    from deccasadi.transcription import FitCondition
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.model.stimuli import condition
+    from deccasadi.data.condition import FitCondition
 
     spec = spec or ModelSpec()
     sim = simulator(**{k: getattr(spec, k) for k in ("dt", "smooth", "effects", "vision")})

@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deccasadi.blocks import (butterworth2_step, dead_zone_sharp, dead_zone_smooth, delay_length, delay_weights,
+from deccasadi.model.blocks import (butterworth2_step, dead_zone_sharp, dead_zone_smooth, delay_length, delay_weights,
                               keys_kernel, lowpass1_step, smoothing_width)
 
 finite = st.floats(-10, 10, allow_nan=False)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from deccasadi.cli import main
-from deccasadi.io import read_trial
-from deccasadi.parameters import PRESETS
+from deccasadi.data.io import read_trial
+from deccasadi.model.parameters import PRESETS
 
 
 def run(*args):

@@ -3,7 +3,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from deccasadi.compile import compiled, have_compiler
+from deccasadi.sim.compile import compiled, have_compiler
 
 pytestmark = pytest.mark.skipif(have_compiler() is None, reason="no C compiler")
 

@@ -1,7 +1,7 @@
 """The cluster executor: the same multistart run through a Dask LocalCluster."""
 import pytest
 
-from deccasadi.parameters import ParameterSet
+from deccasadi.model.parameters import ParameterSet
 
 distributed = pytest.importorskip("dask.distributed")
 

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from deccasadi import plant
-from deccasadi.dec import INPUTS, ModelSpec, build_model
+from deccasadi.model import plant
+from deccasadi.model.dec import INPUTS, ModelSpec, build_model
 from deccasadi.errors import FallError
-from deccasadi.parameters import FITTED, PRESETS, ParameterSet
-from deccasadi.stimuli import condition
+from deccasadi.model.parameters import FITTED, PRESETS, ParameterSet
+from deccasadi.model.stimuli import condition
 
 
 def _ideal(params):

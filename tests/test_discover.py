@@ -2,14 +2,14 @@
 import numpy as np
 import pytest
 
-from deccasadi.body import Body
-from deccasadi.cli import simulate_trial
-from deccasadi.discover import discover
-from deccasadi.effects import EFFECTS
-from deccasadi.io import Trial
-from deccasadi.parameters import ParameterSet
-from deccasadi.residuals import attribute, cross_correlation, stimulus_lines, whiteness
-from deccasadi.stimuli import condition
+from deccasadi.model.body import Body
+from deccasadi.sim.synthetic import simulate_trial
+from deccasadi.loop.discover import discover
+from deccasadi.model.effects import EFFECTS
+from deccasadi.data.io import Trial
+from deccasadi.model.parameters import ParameterSet
+from deccasadi.loop.residuals import attribute, cross_correlation, stimulus_lines, whiteness
+from deccasadi.model.stimuli import condition
 
 FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
@@ -84,8 +84,8 @@ def test_run_discover_writes_the_run_directory(tmp_path):
     """The CLI path: trial files in, result.json with the documented keys and figures out."""
     import json
 
-    from deccasadi.discover import run_discover
-    from deccasadi.io import write_trial
+    from deccasadi.runs import run_discover
+    from deccasadi.data.io import write_trial
 
     trials, base = _trials("force_lag", EFFECTS["force_lag"].moderate, seed=11)
     paths = [write_trial(tmp_path / f"{tr.condition}.csv", tr.t, tr.data, tr.meta) for tr in trials]
@@ -104,7 +104,7 @@ def test_run_discover_writes_the_run_directory(tmp_path):
 def test_refit_start_backtracks_along_the_score_step():
     """The refit starts at the fraction of the score step with the smallest forward error
     (here a fake error with its minimum at 10 % of the step; a fall is skipped)."""
-    from deccasadi.discover import STEP_FRACTIONS, _backtrack
+    from deccasadi.loop.discover import STEP_FRACTIONS, _backtrack
     from deccasadi.errors import FallError
 
     e = EFFECTS["activation_lag"]

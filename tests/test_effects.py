@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from deccasadi.effects import EFFECTS, LIBRARY, parse_effect_arg
+from deccasadi.model.effects import EFFECTS, LIBRARY, parse_effect_arg
 from deccasadi.errors import InputError
 from deccasadi.metrics import vaf
-from deccasadi.parameters import REGISTRY, ParameterSet
-from deccasadi.stimuli import condition
+from deccasadi.model.parameters import REGISTRY, ParameterSet
+from deccasadi.model.stimuli import condition
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deccasadi.frf import BINS, F_BINS, dft_lines, lab_frf, marker_angles
+from deccasadi.data.frf import BINS, F_BINS, dft_lines, lab_frf, marker_angles
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "freiburg"
 
@@ -21,7 +21,7 @@ def _periodic_response(x, H):
 def test_pipeline_returns_a_known_transfer_function_at_the_bins():
     """A linear system (2nd-order low-pass with a 0.1 s delay) driven by the lab's PRTS: the
     estimator returns, at each bin, H at the bin's lines weighted by the stimulus power."""
-    from deccasadi.freiburg import N_TRIAL, FreiburgExperiment
+    from deccasadi.experiments.freiburg import N_TRIAL, FreiburgExperiment
 
     wn, z, td = 2 * np.pi * 0.8, 0.4, 0.1
     H = lambda f: wn**2 / ((2j * np.pi * f) ** 2 + 2 * z * wn * 2j * np.pi * f + wn**2) * np.exp(-2j * np.pi * f * td)  # noqa: E731
@@ -75,8 +75,8 @@ def test_marker_angles_from_segment_geometry():
 @pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
 def test_nlp_frf_equals_the_forward_lab_estimator():
     """The lifted FRF objective (DFT inside the NLP) equals the lab estimator on the simulation."""
-    from deccasadi.freiburg import FreiburgProblem, load_freiburg
-    from deccasadi.parameters import ParameterSet
+    from deccasadi.experiments.freiburg import FreiburgProblem, load_freiburg
+    from deccasadi.model.parameters import ParameterSet
 
     data = load_freiburg()
     meas = data[("BS", "closed")]
@@ -98,9 +98,9 @@ def test_condensed_frf_derivatives_match_finite_differences():
     lifted by default): ∂g and ∇f against central differences."""
     import casadi as ca
 
-    from deccasadi.freiburg import FreiburgProblem, load_freiburg
-    from deccasadi.parameters import ParameterSet
-    from deccasadi.transcription import MultipleShooting
+    from deccasadi.experiments.freiburg import FreiburgProblem, load_freiburg
+    from deccasadi.model.parameters import ParameterSet
+    from deccasadi.fit.transcription import MultipleShooting
 
     prob = FreiburgProblem(load_freiburg()[("BS", "closed")], "closed", fitted=("g_fs", "td_a"))
     assert prob.transcription().lifted  # the default for few FRF bins against many node states
@@ -124,8 +124,8 @@ def test_condensed_frf_derivatives_match_finite_differences():
 
 
 def test_translation_and_tilt_inputs_of_the_six_trials():
-    from deccasadi.dec import INPUTS
-    from deccasadi.freiburg import FreiburgExperiment
+    from deccasadi.model.dec import INPUTS
+    from deccasadi.experiments.freiburg import FreiburgExperiment
 
     exp = FreiburgExperiment()
     assert len(exp.trials) == 6

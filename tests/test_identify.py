@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from deccasadi.identifiability import analyze, output_sensitivity
-from deccasadi.parameters import ParameterSet
-from deccasadi.transcription import MultipleShooting
+from deccasadi.fit.identifiability import analyze, output_sensitivity
+from deccasadi.model.parameters import ParameterSet
+from deccasadi.fit.transcription import MultipleShooting
 
 FIT6 = ("g_fs", "t_fs", "g_ls", "g_ga", "td_h", "td_a")
 
@@ -41,8 +41,8 @@ def test_nlp_jacobian_matches_finite_differences(make_small_problem, truth):
     V0 = ms.initial_guess(th)
     ms.build_solver()
     Vs = ca.MX.sym("V", ms.nv)
-    _, Xf, _, _ = ms._split(Vs)
-    starts = ms._starts(Xf)
+    _, Xf, _, _ = ms.layout.split(Vs)
+    starts = ms.layout.starts(Xf, ms.xscale)
     outs, JJ = ms.phi_jac.map(ms.Q)(starts, ca.DM(ms.U_all), Vs[:len(FIT6)])
     J = ca.Function("J", [Vs], [ca.MX(ms.jac_sparsity, ms.jacobian_nonzeros(outs, JJ))])(V0)
     J = np.asarray(ca.densify(J))
@@ -64,7 +64,7 @@ def test_condensed_derivatives_match_finite_differences(make_small_problem, trut
 
     prob = make_small_problem(FIT6, truth)
     ms = _transcription(prob, "condensed")
-    assert not ms.lifted and ms.nv < ms.ng + len(FIT6) + ms.nmu + 1  # no lifted variables
+    assert not ms.lifted and ms.nv < ms.ng + len(FIT6) + ms.layout.nmu + 1  # no lifted variables
     rng = np.random.default_rng(2)
     th = ms.theta_from_params({**prob.base.values, **{k: truth[k] * 1.05 for k in FIT6}})
     V0 = ms.initial_guess(th)
@@ -150,8 +150,8 @@ def test_output_sensitivity_matches_finite_differences(make_small_problem, truth
 
 def test_a_parameter_without_effect_is_called_unidentifiable(make_small_problem, truth):
     """With the visual scene still, the visual-fusion threshold T_f1 cannot matter."""
-    from deccasadi.identify import IdentificationProblem
-    from deccasadi.transcription import FitCondition
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.data.condition import FitCondition
 
     prob = make_small_problem(("g_fs", "g_ls", "t_f1"), truth)
     conds = [FitCondition(c.name, c.stimulus.scaled(VS=0.0), c.measured) for c in prob.conditions]

@@ -8,8 +8,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from deccasadi.errors import InputError
-from deccasadi.io import read_trial, read_trials, write_trial
-from deccasadi.parameters import ParameterSet, read_params_json
+from deccasadi.data.io import read_trial, read_trials, write_trial
+from deccasadi.model.parameters import ParameterSet, read_params_json
 
 
 def _trial(tmp_path, name="t.csv", n_cycles=3, n=40, dt=0.1, cond="high", **over):
@@ -138,7 +138,7 @@ def test_malformed_json(tmp_path):
 
 
 def test_output_directory_that_cannot_be_written(tmp_path):
-    from deccasadi.io import ensure_writable_dir
+    from deccasadi.data.io import ensure_writable_dir
 
     f = tmp_path / "a_file"
     f.write_text("x")

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from deccasadi import plant
-from deccasadi.body import Body
+from deccasadi.model import plant
+from deccasadi.model.body import Body
 
 
 def _lagrange_accelerations(body):

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from deccasadi.runner import read_journal, run_tasks
+from deccasadi.fit.runner import read_journal, run_tasks
 
 
 def _work(shared, i, p):
@@ -40,8 +40,8 @@ SCRIPT = r"""
 import sys
 sys.path.insert(0, {tests!r})
 from conftest import small_problem
-from deccasadi.parameters import ParameterSet
-from deccasadi.identify import fit
+from deccasadi.model.parameters import ParameterSet
+from deccasadi.fit.identify import fit
 
 if __name__ == "__main__":
     truth = ParameterSet.from_preset("subject2")

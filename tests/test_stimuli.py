@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deccasadi.stimuli import (BALROOM_HARMONICS, Multisine, condition, freiburg_tilt, freiburg_translation,
+from deccasadi.model.stimuli import (BALROOM_HARMONICS, Multisine, condition, freiburg_tilt, freiburg_translation,
                                prts_signal, prts_states)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "freiburg"

@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import OptimizeResult
 
-from .dec import ModelSpec
-from .errors import FallError, InputError, NotFittedError
-from .metrics import vaf
-from .parameters import FITTED, REGISTRY, ParameterSet
+from ..model.dec import ModelSpec
+from ..jsonio import jsonable
+from ..errors import FallError, InputError, NotFittedError
+from ..metrics import vaf
+from ..model.parameters import FITTED, REGISTRY, ParameterSet
 
 __all__ = ["IdentificationProblem", "IdentificationResult", "draw_starts", "fit"]
 
@@ -124,9 +125,9 @@ class IdentificationProblem:
 
     @classmethod
     def from_spec(cls, ps: ProblemSpec) -> "IdentificationProblem":
-        from .body import Body
-        from .stimuli import Stimulus
-        from .transcription import FitCondition
+        from ..model.body import Body
+        from ..model.stimuli import Stimulus
+        from ..data.condition import FitCondition
 
         conds = [FitCondition(n, Stimulus(n, per, dt, dict(ch)), dict(meas)) for n, per, dt, ch, meas in ps.conditions]
         base = ParameterSet(Body(**ps.body), ps.base)
@@ -136,7 +137,7 @@ class IdentificationProblem:
     @classmethod
     def from_trials(cls, paths, body=None, spec=None, **kw) -> "IdentificationProblem":
         """From trial files (``io.py``); the body comes from the files' headers if not given."""
-        from .io import read_trials
+        from ..data.io import read_trials
 
         trials = read_trials(paths)
         spec = spec or ModelSpec()
@@ -157,7 +158,7 @@ class IdentificationProblem:
     @property
     def simulator(self):
         if self._sim is None:
-            from .simulate import Simulator
+            from ..sim.simulator import Simulator
 
             self._sim = Simulator(self.spec)
         return self._sim
@@ -185,7 +186,7 @@ class IdentificationProblem:
 
     def residuals(self, params) -> np.ndarray:
         """The concatenated error vector of Eq. 7 (Eqs. 3–6 with the norm reading)."""
-        from .metrics import error_vector
+        from ..metrics import error_vector
 
         sims = self.simulate(params)
         return np.concatenate([error_vector(s.average(self.skip), c.measured, self.weights, self.relative)
@@ -195,7 +196,7 @@ class IdentificationProblem:
         """Objective E_tot and VAF per condition and signal, from a forward simulation."""
         sims = self.simulate(params)
         out = {"vaf": {}, "objective": 0.0}
-        from .metrics import error_vector
+        from ..metrics import error_vector
 
         for s, c in zip(sims, self.conditions):
             avg = s.average(self.skip)
@@ -234,26 +235,11 @@ class IdentificationResult(OptimizeResult):
     def to_json(self) -> dict:
         keys = ("success", "status", "message", "method", "params", "objective", "vaf", "wall_s", "starts", "seed",
                 "identifiability", "n_failed", "failures", "settings")
-        return _jsonable({k: self[k] for k in keys if k in self})
+        return jsonable({k: self[k] for k in keys if k in self})
 
     def check_fitted(self):
         if not self.get("params"):
             raise NotFittedError("no successful start: nothing fitted")
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if np.isfinite(v) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
 
 
 # --- one start (runs in a worker process) ------------------------------------------------
@@ -268,15 +254,16 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
             sol = ms.solve(params_start={**dict(zip(ms.model.param_names, ms.p_base)), **start},
                            ipopt_options=options.get("ipopt"), verbose=options.get("verbose", False))
             params = sol.params
-            off = ms._t_start - t0  # history times count from the start of this start's work
+            off = ms._recorder.t_start - t0  # history times count from the start of this start's work
             rec.update(status=sol.status, iterations=sol.iterations, nlp_objective=sol.objective,
-                       max_gap=sol.max_gap, max_gap_rel=sol.max_gap_rel,
-                       history=[(round(t + off, 4), dict(zip(prob.fitted, (th * ms.scale).tolist())))
+                       converged=sol.converged, max_gap=sol.max_gap, max_gap_rel=sol.max_gap_rel,
+                       inf_du=sol.inf_du, inf_pr=sol.inf_pr, predicted_decrease=sol.predicted_decrease,
+                       history=[(round(t + off, 4), dict(zip(prob.fitted, ms.par.values(th).tolist())))
                                 for t, th, _ in sol.history],
                        nlp_objective_history=[f for _, _, f in sol.history])
-            ok_status = sol.success or sol.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Stalled")
+            ok_status = sol.converged
             if not ok_status:
-                rec["reason"] = f"IPOPT: {sol.status}"
+                rec["reason"] = f"not converged: {sol.reason}"
         elif method == "thesis":
             from .baseline import thesis_procedure
 

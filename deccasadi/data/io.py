@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, read_json, read_text
+from ..errors import InputError, read_json, read_text
 
 __all__ = ["Trial", "read_trial", "write_trial", "COLUMNS", "ensure_writable_dir"]
 
@@ -74,7 +74,7 @@ class Trial:
 
     def cycle_average(self, column: str, skip: int = 1, zero_mean: bool = False, cycles=None) -> np.ndarray:
         """Average over the cycles after the first ``skip`` (or over the cycle indices ``cycles``)."""
-        from .simulate import cycle_average
+        from ..sim.simulator import cycle_average
 
         if cycles is None:
             return cycle_average(self.data[column], self.samples_per_cycle, skip, zero_mean)
@@ -87,7 +87,7 @@ class Trial:
         return avg - avg.mean() if zero_mean else avg
 
     def body(self):
-        from .body import Body
+        from ..model.body import Body
 
         b = self.meta.get("body")
         if b is None:
@@ -99,8 +99,8 @@ class Trial:
         cycle-averaged stimuli (rates by spectral differentiation) and responses. ``cycles``
         selects the cycles whose responses are averaged (default: all after ``skip``); the
         stimuli are always averaged over all cycles after ``skip``."""
-        from .stimuli import Stimulus
-        from .transcription import FitCondition
+        from ..model.stimuli import Stimulus
+        from .condition import FitCondition
 
         n_file = self.samples_per_cycle
         n_model = self.period / dt

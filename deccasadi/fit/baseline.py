@@ -20,7 +20,7 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
-from .errors import FallError
+from ..errors import FallError
 
 __all__ = ["thesis_procedure"]
 

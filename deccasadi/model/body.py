@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["Body", "derived", "DERIVED", "DEFAULT_HEIGHT", "DEFAULT_MASS"]
 
@@ -176,6 +176,6 @@ class Body:
 
     @classmethod
     def from_file(cls, path) -> "Body":
-        from .errors import read_json
+        from ..errors import read_json
 
         return cls.from_json(read_json(path), str(path))

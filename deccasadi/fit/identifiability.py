@@ -56,9 +56,9 @@ class Identifiability:
     notes: list = field(default_factory=list)
 
     def to_json(self) -> dict:
-        from .identify import _jsonable
+        from ..jsonio import jsonable
 
-        return _jsonable({
+        return jsonable({
             "parameters": list(self.names),
             "values": dict(zip(self.names, self.values)),
             "singular_values": self.singular_values,

@@ -14,9 +14,9 @@ import casadi as ca
 import numpy as np
 
 from .compile import compiled
-from .dec import INPUTS, ModelSpec, build_model
-from .errors import FallError, InputError
-from .metrics import vaf
+from ..model.dec import INPUTS, ModelSpec, build_model
+from ..errors import FallError, InputError
+from ..metrics import vaf
 
 __all__ = ["Simulator", "SimResult", "cycle_average", "FALL_LIMITS"]
 

@@ -27,7 +27,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = [
     "Parameter",
@@ -367,6 +367,13 @@ class ParameterSet:
         return dict(self.values)
 
 
+def resolved_bounds(name: str, values) -> tuple[float, float]:
+    """Bounds of parameter ``name`` in SI, the ``m g h``-scaled ones resolved against the
+    biomechanical values in ``values`` (a ParameterSet's ``values`` or any mapping)."""
+    p = REGISTRY[name]
+    return p.bounds_for(_BodyScale(values)) if p.mgh is not None else (p.lower, p.upper)
+
+
 class _BodyScale:
     """The two m g h scales of Table I from resolved biomechanical values."""
 
@@ -377,7 +384,7 @@ class _BodyScale:
 
 def read_params_json(path) -> dict[str, float]:
     """Read a ``{name: value}`` JSON file with a one-line error for any problem."""
-    from .errors import read_json
+    from ..errors import read_json
 
     path = Path(path)
     data = read_json(path)

@@ -31,17 +31,33 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from .dec import INPUTS, ModelSpec
-from .errors import InputError
-from .frf import BINS, HIP_MARKER, N_STEP, N_WIN, SHOULDER_MARKER, START_IDX, STIM_DELAY, dft_lines, lab_frf, \
+from ..model.dec import INPUTS, ModelSpec
+from ..errors import InputError
+from ..data.frf import BINS, HIP_MARKER, N_STEP, N_WIN, SHOULDER_MARKER, START_IDX, STIM_DELAY, dft_lines, lab_frf, \
     marker_angles, window_starts
-from .stimuli import freiburg_tilt, freiburg_translation
-from .transcription import Objective
+from ..model.stimuli import freiburg_tilt, freiburg_translation
+from ..fit.transcription import Objective
 
 __all__ = ["DEFAULT_DATA", "load_freiburg", "FreiburgExperiment", "FRFObjective", "FRF_FITTED", "frf_vaf",
            "FreiburgProblem"]
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "freiburg"
+
+
+def default_data_dir() -> Path:
+    """Where the Freiburg data are read from by default: ``$DECCASADI_DATA`` if set, else the
+    first existing of ``../shared/data/freiburg`` next to the source tree and relative to the
+    current directory (the project's layout; the package carries no data)."""
+    import os
+
+    env = os.environ.get("DECCASADI_DATA")
+    if env:
+        return Path(env)
+    cands = [Path(__file__).resolve().parents[3] / "shared" / "data" / "freiburg",
+             Path.cwd().parent / "shared" / "data" / "freiburg", Path.cwd() / "shared" / "data" / "freiburg"]
+    return next((c for c in cands if c.exists()), cands[0])
+
+
+DEFAULT_DATA = default_data_dir()
 AMPS = (0.5, 1.0)
 SEGMENTS = ("hip", "shoulder")  # LS, TS
 TRANSLATIONS = (0.0, 0.8, 1.5)  # cm peak-to-peak, pooled into each tilt FRF
@@ -59,7 +75,7 @@ FRF_FITTED = ("g_ih", "g_gh", "g_ph", "g_eh", "g_ls", "t_ls", "g_ga", "g_pa", "g
 
 def load_freiburg(data_dir=None) -> dict:
     """{(subject, eyes): {(segment, amplitude): complex H (11,)}} from ``freiburg_np_frf.csv``."""
-    d = Path(data_dir) if data_dir else DEFAULT_DATA
+    d = Path(data_dir) if data_dir else default_data_dir()
     path = d / "freiburg_np_frf.csv"
     if not path.exists():
         raise InputError(f"{path}: no such file (give --data DIR, the folder with freiburg_np_frf.csv)")
@@ -84,7 +100,7 @@ def load_freiburg(data_dir=None) -> dict:
                                  f"{row['segment']!r}/{row['eyes']!r}/{amp!r}")
             key = (row["subject"], row["eyes"])
             out.setdefault(key, {}).setdefault((row["segment"], amp), {})[round(fq, 3)] = h
-    from .frf import F_BINS
+    from ..data.frf import F_BINS
 
     res = {}
     for key, dd in out.items():
@@ -226,8 +242,8 @@ class FreiburgProblem:
 
     def __init__(self, measured: dict, eyes: str, body=None, base=None, fitted=FRF_FITTED, effects=(),
                  amplitudes=AMPS, weighting="relative", translation_shift=0.0, objectives=None):
-        from .body import Body
-        from .parameters import ParameterSet
+        from ..model.body import Body
+        from ..model.parameters import ParameterSet
 
         if eyes not in ("open", "closed"):
             raise InputError(f"eyes must be 'open' or 'closed', got {eyes!r}")
@@ -248,7 +264,7 @@ class FreiburgProblem:
     @property
     def simulator(self):
         if self._sim is None:
-            from .simulate import Simulator
+            from ..sim.simulator import Simulator
 
             self._sim = Simulator(self.spec)
         return self._sim
@@ -265,7 +281,7 @@ class FreiburgProblem:
 
     def transcription(self, threads=2):
         if self._ms is None:
-            from .transcription import MultipleShooting
+            from ..fit.transcription import MultipleShooting
 
             self._ms = MultipleShooting(self.simulator, self.objective(), self.base, self.fitted, threads=threads)
         return self._ms
@@ -288,7 +304,7 @@ class FreiburgProblem:
             Y, _ = f(m.x0(), U, p, w)
             Y = np.asarray(Y)
             if not np.all(np.isfinite(Y)) or np.max(np.abs(Y)) > 0.3:
-                from .errors import FallError
+                from ..errors import FallError
 
                 raise FallError(f"fall in Freiburg trial {nm}", condition=nm)
             ls, ts = marker_angles(Y[0], Y[1], ps["l_l"])
@@ -322,7 +338,7 @@ def _solve(prob, start: dict | None, threads: int, max_iter: int = 40, stall_tol
 
 
 def _interval_report(prob, params):
-    from .identifiability import analyze
+    from ..fit.identifiability import analyze
 
     try:
         ms = prob.transcription()
@@ -359,10 +375,10 @@ def person_task(shared, index, payload) -> dict:
     """
     import time as _time
 
-    from .discover import HELDOUT_GAIN, lm_score, score_step_start
-    from .effects import EFFECTS, LIBRARY
-    from .errors import FallError
-    from .identifiability import analyze  # noqa: F401  (import early: clear failure if missing)
+    from ..loop.discover import HELDOUT_GAIN, lm_score, score_step_start
+    from ..model.effects import EFFECTS, LIBRARY
+    from ..errors import FallError
+    from ..fit.identifiability import analyze  # noqa: F401  (import early: clear failure if missing)
 
     t0 = _time.perf_counter()
     subject, eyes, measured = payload
@@ -370,7 +386,7 @@ def person_task(shared, index, payload) -> dict:
     max_iter = shared.get("max_iter", 40)
     rec = {"index": index, "subject": subject, "eyes": eyes}
     try:
-        from .body import Body
+        from ..model.body import Body
 
         from functools import partial
 

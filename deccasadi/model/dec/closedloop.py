@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from ..blocks import SMOOTH_KAPPA, delay_length, delay_weights
-from ..errors import InputError
+from ...errors import InputError
 from ..parameters import BASE, REGISTRY
 from ..plant import tmt_accelerations
 from .context import StepContext

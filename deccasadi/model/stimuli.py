@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = [
     "Multisine",

@@ -40,10 +40,10 @@ import numpy as np
 from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
-from .effects import EFFECTS, LIBRARY
-from .errors import InputError
+from ..model.effects import EFFECTS, LIBRARY
+from ..errors import InputError
 
-__all__ = ["discover", "run_discover", "score_effects", "CYCLES_A", "CYCLES_B", "bench_discover"]
+__all__ = ["discover", "score_effects", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B"]
 
 CYCLES_A = (1, 3, 5, 7)  # 0-based: cycles 2, 4, 6, 8
 CYCLES_B = (2, 4, 6)  # cycles 3, 5, 7
@@ -57,8 +57,8 @@ def _conditions(trials, dt, cycles=None):
 
 
 def _problem(conds, base, fitted, effects=(), cycles=8):
-    from .dec import ModelSpec
-    from .identify import IdentificationProblem
+    from ..model.dec import ModelSpec
+    from ..fit.identify import IdentificationProblem
 
     return IdentificationProblem(conds, base=base, fitted=fitted, spec=ModelSpec(effects=tuple(effects)), cycles=cycles)
 
@@ -66,7 +66,7 @@ def _problem(conds, base, fitted, effects=(), cycles=8):
 def _ssr_against(prob, params, conds, with_averages=False) -> tuple:
     """(E_tot, vaf[, averages]) of ``params`` (a fitted mapping of prob) against the measured
     averages of ``conds`` (the same stimuli as prob's, other cycles)."""
-    from .metrics import error_vector, vaf
+    from ..metrics import error_vector, vaf
 
     sims = prob.simulate(params)
     e, v, avgs = 0.0, {}, {}
@@ -90,7 +90,7 @@ def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
 
 def score_effects(condsA, base_params, fitted, cycles=8, effects=None, progress=False) -> list:
     """Score test of every effect at its null value (no refit). Returns a list of dicts."""
-    from .identifiability import output_sensitivity
+    from ..fit.identifiability import output_sensitivity
     from .residuals import attribute, stimulus_lines
 
     effects = list(effects or LIBRARY)
@@ -126,7 +126,7 @@ def lm_score(r, J, nb: int, effect, sigma2: float | None = None) -> dict:
     parameters kept feasible (bounded least squares), the score ΔSSR/σ², its χ² p-value,
     the predicted step of the effect's parameters and the predicted correction J δ.
     """
-    from .parameters import REGISTRY
+    from ..model.parameters import REGISTRY
 
     lo, hi = np.full(J.shape[1], -np.inf), np.full(J.shape[1], np.inf)
     for j, pn in enumerate(effect.score):
@@ -178,7 +178,7 @@ def score_step_start(base_start: dict, effect, step: dict) -> dict:
     from their null values, no larger than the documented moderate magnitude (a linear
     step can overshoot into a fall) and inside the bounds; a nuisance parameter of the
     score test (not in ``step``) at its default."""
-    from .parameters import REGISTRY
+    from ..model.parameters import REGISTRY
 
     start = dict(base_start)
     for pn in effect.param_names:
@@ -203,7 +203,7 @@ def _backtrack(prob, start, effect, step):
     (activation lag, full-size close-the-loop case: E = 0.053 at the null, 0.11 at 1 %
     of the step, 13 at 10 %, 2.2 at 100 %; the refit from 100 % stalled at E = 0.89,
     from 1 % or 10 % it recovered τ = 0.0303 s, truth 0.03) — docs/model.md."""
-    from .errors import FallError
+    from ..errors import FallError
 
     moved = [pn for pn in effect.param_names if pn in step]
     if not moved:
@@ -223,7 +223,7 @@ def _backtrack(prob, start, effect, step):
 
 def _refit_task(shared, index, payload):
     """One candidate's full refit on A (runs in a worker process)."""
-    from .identify import IdentificationProblem, run_start
+    from ..fit.identify import IdentificationProblem, run_start
 
     ps, start = payload
     rec = run_start(ps, index, start, "ipopt", {"threads": shared.get("threads", 1)})
@@ -240,11 +240,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     ParameterSet of every other value (default the start preset with the trials' body);
     ``effects``: the candidates (default the library).
     """
-    from .identify import IdentificationProblem, fit
-    from .parameters import FITTED as FITTED_ALL
-    from .parameters import ParameterSet
+    from ..fit.identify import IdentificationProblem, fit
+    from ..model.parameters import FITTED as FITTED_ALL
+    from ..model.parameters import ParameterSet
     from .residuals import residual_analysis
-    from .runner import run_tasks
+    from ..fit.runner import run_tasks
 
     t_start = time.perf_counter()
     for tr in trials:
@@ -317,7 +317,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                      delta_bic=float(dbic), heldout_gain=float(gain), explained_fraction=float(explained),
                      passes=bool(dbic < -BIC_MARGIN and gain > HELDOUT_GAIN), all_params=rec["params"])
             try:
-                from .identifiability import analyze
+                from ..fit.identifiability import analyze
 
                 ident = analyze(probE, rec["params"])
                 c["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
@@ -369,82 +369,3 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "_conds": condsAll,
         "_fits": (fit_before, fit_after),
     }
-
-
-def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, workers=None, executor="local",
-                 scheduler=None, **kw) -> dict:
-    """CLI entry: read trials, discover, write ``out/result.json``, figures and ``report.md``
-    (``kw`` go to :func:`discover`: fitted, base, n_refit, effects)."""
-    from .io import ensure_writable_dir, read_trials
-    from .report import table, write_report, write_result
-
-    trials = read_trials(paths)
-    d = ensure_writable_dir(out)
-    res = discover(trials, starts=starts, seed=seed, run_dir=d, resume=resume, progress=progress, workers=workers,
-                   executor=executor, scheduler=scheduler, **kw)
-    figs = write_figures(res, d)
-    write_result(d, res, options={"starts": starts, "n_refit": 3}, seed=seed)
-    rows = [[r["effect"], f"{r['score']:.3g}", f"{r['p_value']:.2g}", f"{r['match']:.2f}"] for r in res["ranking"]]
-    crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), c.get("explained_fraction"), c.get("passes")]
-            for c in res["candidates"]]
-    write_report(d, "Discovery", [
-        ("Verdict", res["verdict"], []),
-        ("Error before and after", f"E_tot before {res['baseline']['objective']:.4g}, after {res['after']['objective']:.4g}",
-         [f.name for f in figs[1:]]),
-        ("Residual", "Power of the base fit's residual by perturbation pathway: " +
-         ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
-        ("Ranking (score test)", table(rows, ["effect", "score", "p", "match"]), []),
-        ("Refitted candidates", table(crow, ["effect", "ΔBIC", "held-out gain", "explained", "passes"]), []),
-    ])
-    return res
-
-
-def write_figures(res: dict, d) -> list:
-    """Write the residual spectrum and the before/after fit of a :func:`discover` result into ``d`` and
-    drop the result's non-JSON members (``_spectra``, ``_conds``, ``_fits``); returns the figure paths."""
-    from pathlib import Path
-
-    from .plots import residual_spectrum, save
-
-    d = Path(d)
-    figs = [save(residual_spectrum(res["_spectra"], "Residual of the base fit, by perturbation"), d / "residual_spectrum.png"),
-            save(_before_after_figure(res), d / "fit_before_after.png")]
-    for k in ("_spectra", "_conds", "_fits"):
-        res.pop(k, None)
-    return figs
-
-
-def _before_after_figure(res):
-    from .plots import sway_fit
-
-    before, after = res["_fits"]
-    fits, labels = [before], ["before"]
-    eff = res["selected"] or res["best_candidate"]
-    if after is not None:
-        fits.append(after)
-        labels.append(f"after (+{eff})")
-    return sway_fit(res["_conds"], fits, title="Fit before and after adding the effect", labels=labels,
-                    styles=("--", ":"))
-
-
-def bench_discover(quick: bool = False) -> dict:
-    """Discovery on a 3-condition problem with an undeclared effect (force_lag, noise 2e-4 rad)."""
-    import tempfile
-
-    from .cli import simulate_trial
-    from .body import Body
-    from .io import Trial
-    from .parameters import ParameterSet
-
-    body = Body.winter()
-    truth = ParameterSet.from_preset("subject2", body)
-    trials = []
-    for i, c in enumerate(("low", "med", "high")):
-        t, data, meta = simulate_trial(truth, body, c, 8, 2e-4, 10 + i, ("force_lag",), {"tau_f": 0.08})
-        trials.append(Trial(f"<{c}>", t, data, meta))
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        res = discover(trials, starts=1, seed=0, run_dir=tmp, n_refit=2 if quick else 3)
-    return {"discover_s": round(time.perf_counter() - t0, 1), "discover_selected": res["selected"],
-            "discover_truth": "force_lag", "discover_before": res["baseline"]["objective"],
-            "discover_after": res["after"]["objective"]}

@@ -27,7 +27,7 @@ from typing import Callable
 
 import casadi as ca
 
-from .errors import InputError
+from ..errors import InputError
 from .parameters import Parameter, register_effect_parameter
 
 __all__ = ["Effect", "EFFECTS", "LIBRARY", "parse_effect_arg", "null_values", "moderate_values"]

@@ -36,11 +36,11 @@ def residual_groups(ms):
     intervals, the μ the rows use) and the intervals. Needs only ``ms``'s structure
     (intervals, nodes, A blocks), not its variable layout."""
     C = sp.csr_matrix(ms.obj.C)
-    na = ms.na
+    na = ms.layout.na
     Ca = C[:, :na].tocsr()
     Cm = C[:, na:].tocsr()
     a_int = [[] for _ in range(na)]  # intervals feeding each lifted row
-    for q, rq in enumerate(ms.A_rows):
+    for q, rq in enumerate(ms.layout.A_rows):
         for i in rq:
             a_int[i].append(q)
     groups = {}
@@ -48,11 +48,11 @@ def residual_groups(ms):
         ints = frozenset(q for j in Ca.indices[Ca.indptr[i]:Ca.indptr[i + 1]] for q in a_int[j])
         groups.setdefault(ints, []).append(i)
     nth, nx = len(ms.fitted), ms.model.nx
-    off_mu = nth + nx * len(ms.free_nodes)
+    off_mu = nth + nx * len(ms.layout.free_nodes)
     out = []
     for ints, rows in groups.items():
         rows = np.array(rows)
-        nodes = sorted(ms.node_of[q] for q in ints if q in ms.node_of)
+        nodes = sorted(ms.layout.node_of[q] for q in ints if q in ms.layout.node_of)
         mu = np.unique(Cm[rows].indices)
         cols = np.concatenate([np.arange(nth)] + [nth + n * nx + np.arange(nx) for n in nodes]
                               + [off_mu + mu])  # ascending: θ̃, then nodes, then μ
@@ -81,16 +81,16 @@ class CondensedGN:
         nthr = max(1, int(threads))
         # only the output samples the objective reads (every 4th step in the BalRoom fit):
         # with a transform, both channels of each such step (z depends on both)
-        used = np.unique(np.concatenate([ms.A_blocks[q].nonzero()[1] for q in range(ms.Q)] + [np.zeros(0, int)]))
+        used = np.unique(np.concatenate([ms.layout.A_blocks[q].nonzero()[1] for q in range(ms.Q)] + [np.zeros(0, int)]))
         if ms.obj.transform is not None:
             steps = np.unique(used // 2)
             used = np.sort(np.concatenate([2 * steps, 2 * steps + 1]))
         self.used = used.astype(np.int64)
         sel = np.concatenate([np.arange(nx), nx + self.used]).tolist()
-        x, U = ca.MX.sym("x", nx), ca.MX.sym("U", *ms._phi_core.size_in(1))
+        x, U = ca.MX.sym("x", nx), ca.MX.sym("U", *ms.intervals.phi_core.size_in(1))
         th, pb, sc = ca.MX.sym("th", nth), ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
-        phi_sel = ca.Function("ms_phi_used", [x, U, th, pb, sc], [ms._phi_core(x, U, th, pb, sc)[sel]])
-        o, J = ms._phi_jac_core(x, U, th, pb, sc)
+        phi_sel = ca.Function("ms_phi_used", [x, U, th, pb, sc], [ms.intervals.phi_core(x, U, th, pb, sc)[sel]])
+        o, J = ms.intervals.phi_jac_core(x, U, th, pb, sc)
         jac_sel = ca.Function("ms_phi_jac_used", [x, U, th, pb, sc], [o[sel], J[sel, :]])
         fixed = {1: ms.U_all, 3: ms.p_base, 4: ms.scale}  # inputs (x, U, th, pb, sc): U, pb, sc fixed
         # (a map with θ̃, pb, sc as non-repeated inputs, reduce_in, measured slower: 0.54 s
@@ -99,10 +99,10 @@ class CondensedGN:
         self._phi_jac = _Buffered(jac_sel.map(ms.Q, "thread", nthr), fixed)
         self._zmap = None if ms.obj.transform is None else ms.marker_function().map(len(self.used) // 2 * ms.Q)
         C = sp.csr_matrix(ms.obj.C)
-        self.Ca, self.Cm = C[:, :ms.na].tocsr(), C[:, ms.na:].toarray()
+        self.Ca, self.Cm = C[:, :ms.layout.na].tocsr(), C[:, ms.layout.na:].toarray()
         self.d = np.asarray(ms.obj.d, float)
-        self.A = {q: (ms.A_rows[q], sp.csr_matrix(ms.A_blocks[q][ms.A_rows[q], :][:, self.used]))
-                  for q in range(ms.Q) if len(ms.A_rows[q])}
+        self.A = {q: (ms.layout.A_rows[q], sp.csr_matrix(ms.layout.A_blocks[q][ms.layout.A_rows[q], :][:, self.used]))
+                  for q in range(ms.Q) if len(ms.layout.A_rows[q])}
         self._structure()
         self._key = self._jkey = None
 
@@ -112,17 +112,17 @@ class CondensedGN:
         xs = ms.xscale
         # ∂gaps: per gap the θ̃ block, the own node's block (if it has one) and −I for the next
         rows, cols, src = [], [], []
-        ng = len(ms.gap_q)
+        ng = len(ms.layout.gap_q)
         ii, cc = np.meshgrid(np.arange(nx), np.arange(ncol), indexing="ij")  # (nx, ncol)
         flat = (np.arange(ng)[:, None, None] * nx * ncol + ii * ncol + cc)  # index into B (ng, nx, ncol)
-        for gi, q in enumerate(ms.gap_q):
+        for gi, q in enumerate(ms.layout.gap_q):
             r = gi * nx + ii
             mt = cc >= nx
             rows.append(r[mt]); cols.append(cc[mt] - nx); src.append(flat[gi][mt])
-            if q in ms.node_of:
+            if q in ms.layout.node_of:
                 mx = ~mt
-                rows.append(r[mx]); cols.append(ms.off["X"] + ms.node_of[q] * nx + cc[mx]); src.append(flat[gi][mx])
-            rows.append(gi * nx + np.arange(nx)); cols.append(ms.off["X"] + ms.node_of[q + 1] * nx + np.arange(nx))
+                rows.append(r[mx]); cols.append(ms.off["X"] + ms.layout.node_of[q] * nx + cc[mx]); src.append(flat[gi][mx])
+            rows.append(gi * nx + np.arange(nx)); cols.append(ms.off["X"] + ms.layout.node_of[q + 1] * nx + np.arange(nx))
             src.append(ng * nx * ncol + np.arange(nx))  # the −1 entries, after B in the source vector
         rows, cols, src = map(np.concatenate, (rows, cols, src))
         M = sp.csc_matrix((np.arange(1, len(rows) + 1, dtype=float), (rows, cols)), shape=(ms.ng, ms.nv))
@@ -132,8 +132,8 @@ class CondensedGN:
         # scale of each source entry: θ̃ columns 1/xs_i, node columns xs_j/xs_i
         sc = np.where(cc >= nx, 1.0 / xs[ii], xs[np.minimum(cc, nx - 1)] / xs[ii])
         self._jscale = np.concatenate([np.tile(sc.ravel(), ng), -np.ones(nx)])
-        self._gap_q = np.array(ms.gap_q, dtype=np.int64)
-        self._gap_next = np.array([ms.node_of[q + 1] for q in ms.gap_q], dtype=np.int64)  # node after each gap
+        self._gap_q = np.array(ms.layout.gap_q, dtype=np.int64)
+        self._gap_next = np.array([ms.layout.node_of[q + 1] for q in ms.layout.gap_q], dtype=np.int64)  # node after each gap
         # per group of residual rows: J_r block (rows × cols) from the lifted rows it reads
         nv = ms.nv
         self.groups, keys = [], []
@@ -142,7 +142,7 @@ class CondensedGN:
             pos[cols] = np.arange(len(cols))
             CaG = self.Ca[rows]
             arows = np.unique(CaG.indices)
-            apos = np.full(ms.na, -1, dtype=np.int64)
+            apos = np.full(ms.layout.na, -1, dtype=np.int64)
             apos[arows] = np.arange(len(arows))
             parts = []
             for q in ints:
@@ -150,7 +150,7 @@ class CondensedGN:
                     continue
                 lr = apos[self.A[q][0]]
                 keep = np.flatnonzero(lr >= 0)
-                npos = pos[ms.off["X"] + ms.node_of[q] * nx + np.arange(nx)] if q in ms.node_of else None
+                npos = pos[ms.off["X"] + ms.layout.node_of[q] * nx + np.arange(nx)] if q in ms.layout.node_of else None
                 parts.append((q, keep, lr[keep], npos))
             mu = cols[cols >= ms.off["mu"]]
             iu, ju = np.triu_indices(len(cols))
@@ -173,9 +173,9 @@ class CondensedGN:
     def _unpack(self, V):
         ms, nx = self.ms, self.nx
         th = V[:self.nth]
-        X = V[ms.off["X"]:ms.off["mu"]].reshape((nx, len(ms.free_nodes)), order="F")
+        X = V[ms.off["X"]:ms.off["mu"]].reshape((nx, len(ms.layout.free_nodes)), order="F")
         starts = np.zeros((nx, ms.Q))
-        starts[:, ms.free_nodes] = X * ms.xscale[:, None]
+        starts[:, ms.layout.free_nodes] = X * ms.xscale[:, None]
         return th, X, starts, V[ms.off["mu"]:]
 
     def _values(self, V, outs):
@@ -190,7 +190,7 @@ class CondensedGN:
             Y = np.empty_like(Y)
             Y[0::2], Y[1::2] = zs[0], zs[1]
             zs = zs[2:]
-        a = np.zeros(ms.na)
+        a = np.zeros(ms.layout.na)
         for q, (rq, Aq) in self.A.items():
             a[rq] += Aq @ Y[:, q]
         r = self.Ca @ a + self.Cm @ mu - self.d

@@ -39,12 +39,9 @@ def read_journal(path) -> list:
 
 
 def _append(path, rec):
-    from .identify import _jsonable
+    from ..jsonio import append_line
 
-    with open(path, "a") as f:
-        f.write(json.dumps(_jsonable(rec)) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    append_line(path, rec)
 
 
 def _child(conn, fn, shared, index, payload, args):
@@ -65,7 +62,7 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     jpath = None
     done = {}
     if run_dir is not None:
-        from .io import ensure_writable_dir
+        from ..data.io import ensure_writable_dir
 
         ensure_writable_dir(run_dir)
         jpath = Path(run_dir) / journal
@@ -103,7 +100,7 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
             else:
                 _run_local(fn, shared, todo, args, max(1, int(workers)), finish)
         else:
-            from .errors import InputError
+            from ..errors import InputError
 
             raise InputError(f"--executor must be 'local' or 'dask', got {executor!r}")
     finally:

@@ -1,0 +1,1 @@
+"""Whole experiments as problems: the Freiburg posture lab's tilt FRFs."""

@@ -1,0 +1,158 @@
+"""One shooting interval as CasADi Functions: its outputs, and their exact Jacobian.
+
+An interval of ``L`` model steps maps (start state x, inputs U, θ̃) to (end state, the
+L output samples [LS, TS]). ``phi`` evaluates it; ``phi_jac`` also returns the Jacobian
+with respect to (x, θ̃), by structured forward sensitivities (:func:`structured_jacobian`)
+or by plain AD (``sensitivities="ad"``, for checking). Both are compiled to C; the base
+parameter values and the scales are *inputs* of the compiled code (``pb``, ``sc``), so one
+library serves every start, every person and every problem of the same fitted set.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+
+from ..errors import InputError
+from ..model.dec import INPUTS
+from ..sim.compile import compiled
+
+__all__ = ["IntervalFunctions", "structured_jacobian"]
+
+
+class IntervalFunctions:
+    """The per-interval Functions of a problem.
+
+    Attributes
+    ----------
+    phi_core, phi_jac_core : ``(x, U, th, pb, sc) -> out`` / ``-> (out, J)``, compiled
+    phi, phi_jac : the same with this problem's ``pb`` and ``sc`` bound: ``(x, U, th)``
+    phi_symbolic : ``phi`` as an expression graph (for the exact-Hessian NLP)
+    n_out : nx + 2 L (end state, then LS, TS of every step interleaved)
+    """
+
+    def __init__(self, model, par, L: int, sensitivities: str = "structured", compile: bool = True,
+                 jacobian: bool = True):
+        if sensitivities not in ("structured", "ad"):
+            raise InputError(f"fit: sensitivities must be 'structured' or 'ad', got {sensitivities!r}")
+        self.model, self.par, self.L = model, par, int(L)
+        self.n_out = model.nx + 2 * self.L
+        phi = self.symbolic()
+        self.phi_symbolic = self.bind(phi, "ms_phi_sym")
+        self.phi_core = compiled(phi) if compile else phi
+        self.phi = self.bind(self.phi_core, "ms_phi_bound")
+        self.phi_jac_core = self.phi_jac = None
+        if not jacobian:
+            return
+        if sensitivities == "ad":
+            x, U, th, pb, sc = (ca.MX.sym(n, *phi.size_in(i)) for i, n in enumerate(("x", "U", "th", "pb", "sc")))
+            out = phi(x, U, th, pb, sc)
+            jac = ca.Function("ms_phi_jac", [x, U, th, pb, sc], [out, ca.densify(ca.jacobian(out, ca.vertcat(x, th)))])
+        else:
+            jac = structured_jacobian(model, par, self.L)
+        # everything the Function is built from (base values and scales are its inputs)
+        key = repr(("ms_phi_jac", sensitivities, self.L, par.key(), dataclasses.astuple(model.spec)))
+        self.phi_jac_core = compiled(jac, key=key) if compile else jac
+        self.phi_jac = self.bind(self.phi_jac_core, "ms_phi_jac_bound")
+
+    def symbolic(self) -> ca.Function:
+        m, L = self.model, self.L
+        x = ca.MX.sym("x", m.nx)
+        U = ca.MX.sym("U", len(INPUTS), L)
+        th = ca.MX.sym("th", self.par.n)
+        pb, sc = ca.MX.sym("pb", m.np), ca.MX.sym("sc", self.par.n)
+        pfull = self.par.full(th, pb, sc)
+        X, Y = m.step.mapaccum("interval_acc", L)(x, U, pfull, m.weights(pfull))
+        return ca.Function("ms_phi", [x, U, th, pb, sc], [ca.vertcat(X[:, -1], ca.vec(Y))])
+
+    def bind(self, core, name) -> ca.Function:
+        """``core(x, U, th, pb, sc)`` with this problem's base values and scales bound."""
+        x = ca.MX.sym("x", self.model.nx)
+        U = ca.MX.sym("U", len(INPUTS), self.L)
+        th = ca.MX.sym("th", self.par.n)
+        outs = core(x, U, th, ca.DM(self.par.p_base), ca.DM(self.par.scale))
+        outs = outs if isinstance(outs, (list, tuple)) else [outs]
+        return ca.Function(name, [x, U, th], list(outs))
+
+
+def structured_jacobian(model, par, L: int) -> ca.Function:
+    """Interval outputs and their exact Jacobian w.r.t. (start state, θ̃) by forward
+    sensitivities that exploit the model's structure: the delay lines only shift, and
+    they reach the core only through the two delayed torques (a weighted sum), so
+    S_next = [G_xc S_c + G_T dT + G_θ ; command rows ; shifted line rows] with
+    dT = wᵀ S_line + lineᵀ ∂w/∂θ̃. Same numbers as AD of the whole interval
+    (``sensitivities="ad"``; the tests compare them), a third of the work.
+    """
+    m, nth = model, par.n
+    nx, nc_core, D = m.nx, m.n_core, m.D
+    ncol = nx + nth
+    xs = ca.SX.sym("x", nx)
+    S = ca.SX.sym("S", nx, ncol)
+    us = ca.SX.sym("u", len(INPUTS))
+    ths = ca.SX.sym("th", nth)
+    ws = ca.SX.sym("w", 2 * D)
+    dws = ca.SX.sym("dw", 2 * D, nth)
+    pbs, scs = ca.SX.sym("pb", m.np), ca.SX.sym("sc", nth)
+    p = par.full(ths, pbs, scs)
+    xc, bh, ba = xs[:nc_core], xs[nc_core:nc_core + D], xs[nc_core + D:]
+    Th = ca.dot(ws[:D], bh)
+    Ta = ca.dot(ws[D:], ba)
+    # sensitivities of the delayed torques
+    dTh = ca.mtimes(ws[:D].T, S[nc_core:nc_core + D, :])
+    dTa = ca.mtimes(ws[D:].T, S[nc_core + D:, :])
+    dTh = dTh + ca.horzcat(ca.SX.zeros(1, nx), ca.mtimes(bh.T, dws[:D, :]))
+    dTa = dTa + ca.horzcat(ca.SX.zeros(1, nx), ca.mtimes(ba.T, dws[D:, :]))
+    # the core and its Jacobian w.r.t. its state, the two delayed torques and θ̃
+    xcs, Ths, Tas = ca.SX.sym("xc", nc_core), ca.SX.sym("Th"), ca.SX.sym("Ta")
+    c_out = m.core(xcs, Ths, Tas, us, p)
+    oc = ca.vertcat(c_out[0], c_out[2], c_out[3])
+    G = ca.Function("ms_core_jac", [xcs, Ths, Tas, us, ths, pbs, scs],
+                    [*c_out, ca.jacobian(oc, xcs), ca.jacobian(oc, ca.vertcat(Ths, Tas)), ca.jacobian(oc, ths)])
+    xcn, y, uh, ua, Gx, GT, Gth = G(xc, Th, Ta, us, ths, pbs, scs)
+    outc = ca.vertcat(xcn, uh, ua)
+    dout = ca.mtimes(Gx, S[:nc_core, :]) + ca.mtimes(GT, ca.vertcat(dTh, dTa))
+    dout = dout + ca.horzcat(ca.SX.zeros(outc.shape[0], nx), Gth)
+    dxcn, duh, dua = dout[:nc_core, :], dout[nc_core, :], dout[nc_core + 1, :]
+    xn = ca.vertcat(xcn, uh, bh[:-1], ua, ba[:-1])
+    Sn = ca.vertcat(dxcn, duh, S[nc_core:nc_core + D - 1, :], dua, S[nc_core + D:nx - 1, :])
+    acc = ca.vertcat(xs, ca.vec(S))
+    acc_next = ca.vertcat(xn, ca.vec(Sn))
+    # y = [LS, TS] is the first two states: its sensitivity is the first two rows of S
+    ystep = ca.vertcat(y, ca.vec(S[0:2, :]))
+    sens_step = ca.Function("ms_sens_step", [acc, us, ths, ws, dws, pbs, scs], [acc_next, ystep])
+    # two levels so that the per-step history of the accumulator stays small
+    B = max(b for b in range(1, 65) if L % b == 0)
+    accm = ca.MX.sym("acc", acc.shape[0])
+    Ub = ca.MX.sym("Ub", len(INPUTS), B)
+    thm, wm, dwm = ca.MX.sym("th", nth), ca.MX.sym("w", 2 * D), ca.MX.sym("dw", 2 * D, nth)
+    pbm, scm = ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
+    A, Yb = sens_step.mapaccum("ms_sens_block_acc", B)(accm, Ub, thm, wm, dwm, pbm, scm)
+    block = ca.Function("ms_sens_block", [accm, Ub, thm, wm, dwm, pbm, scm], [A[:, -1], Yb])
+    x = ca.MX.sym("x", nx)
+    U = ca.MX.sym("U", len(INPUTS), L)
+    th = ca.MX.sym("th", nth)
+    pb, sc = ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
+    pfull = par.full(th, pb, sc)
+    w = m.weights(pfull)
+    dw = ca.jacobian(w, th)
+    acc0 = ca.vertcat(x, ca.vec(ca.horzcat(ca.MX.eye(nx), ca.MX.zeros(nx, nth))))
+    Aend, Yall = block.mapaccum("ms_sens_acc", L // B)(acc0, U, th, w, ca.densify(dw), pb, sc)
+    a_end = Aend[:, -1]
+    x_end = a_end[:nx]
+    S_end = ca.reshape(a_end[nx:], nx, ncol)
+    out = ca.vertcat(x_end, ca.vec(Yall[0:2, :]))
+    # Jacobian rows: x_end, then for each step l the two outputs (LS, TS)
+    J = ca.vertcat(S_end, _stack_blocks(Yall[2:, :], L, ncol))
+    return ca.Function("ms_phi_jac", [x, U, th, pb, sc], [out, J])
+
+
+def _stack_blocks(SY, L, ncol):
+    """Column l of ``SY`` (2·ncol x L) is vec of the 2 x ncol output Jacobian of step l;
+    return them stacked as rows 2l + s of a (2L x ncol) matrix (one gather)."""
+    l, c, s = np.meshgrid(np.arange(L), np.arange(ncol), np.arange(2), indexing="ij")
+    dst = (c * (2 * L) + 2 * l + s).ravel()
+    src = (l * 2 * ncol + 2 * c + s).ravel()
+    idx = np.empty(2 * ncol * L, dtype=np.int64)
+    idx[dst] = src
+    return ca.reshape(ca.vec(SY)[idx.tolist()], 2 * L, ncol)
