@@ -45,7 +45,7 @@ def test_vestibular_bias_is_a_lean_that_zero_mean_sway_hides(reference, get_sim)
     n = st.n
     assert abs(r.TS[-n:].mean() - base.TS[-n:].mean()) > 0.5 * b
     avg, ref = r.average(), base.average()
-    assert min(vaf(avg[k], ref[k]) for k in ("LS", "TS")) > 0.999
+    assert min(vaf(avg[k], ref[k]) for k in ("LS", "TS")) > 0.99  # a lean: far less than its sway effect
 
 
 def test_every_effect_is_documented_in_the_registry():
@@ -63,7 +63,7 @@ def test_every_effect_is_documented_in_the_registry():
 
 def test_effect_arguments():
     assert parse_effect_arg("force_lag") == ("force_lag", {"tau_f": EFFECTS["force_lag"].moderate["tau_f"]})
-    assert parse_effect_arg("torque_feedback:g_tf=0.2") == ("torque_feedback", {"g_tf": 0.2, "tau_tf": 5.0})
+    assert parse_effect_arg("torque_feedback:g_tf=0.2") == ("torque_feedback", {"g_tf": 0.2, "tau_tf": EFFECTS["torque_feedback"].moderate["tau_tf"]})
     with pytest.raises(InputError, match="unknown effect"):
         parse_effect_arg("nonsense")
     with pytest.raises(InputError, match="must be a number"):

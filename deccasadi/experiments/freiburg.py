@@ -73,51 +73,40 @@ FRF_BIC_TOLERANCE = 2.0
 FRF_FITTED = ("g_ih", "g_gh", "g_ph", "g_eh", "g_ls", "t_ls", "g_ga", "g_pa", "g_ea", "g_fs", "t_fs", "td_h", "td_a")
 
 
-def load_freiburg(data_dir=None) -> dict:
-    """{(subject, eyes): {(segment, amplitude): complex H (11,)}} from ``freiburg_np_frf.csv``."""
-    d = Path(data_dir) if data_dir else default_data_dir()
-    path = d / "freiburg_np_frf.csv"
-    if not path.exists():
-        raise InputError(f"{path}: no such file (give --data DIR, the folder with freiburg_np_frf.csv)")
-    need = {"subject", "eyes", "segment", "tilt_pp_deg", "freq_hz", "frf_re", "frf_im"}
-    with open(path, newline="") as f:
-        rd = csv.DictReader(f)
-        if rd.fieldnames is None or not need <= set(rd.fieldnames):
-            missing = sorted(need - set(rd.fieldnames or []))
-            raise InputError(f"{path}: missing column {missing[0]!r}")
-        out: dict = {}
-        for i, row in enumerate(rd, start=2):
-            try:
-                amp = float(row["tilt_pp_deg"])
-                fq = float(row["freq_hz"])
-                h = complex(float(row["frf_re"]), float(row["frf_im"]))
-            except ValueError:
-                raise InputError(f"{path}: row {i}: a number field is not a number") from None
-            if not np.isfinite(h):
-                raise InputError(f"{path}: row {i}: FRF is not finite")
-            if row["segment"] not in SEGMENTS or row["eyes"] not in ("open", "closed") or amp not in AMPS:
-                raise InputError(f"{path}: row {i}: unexpected segment/eyes/amplitude "
-                                 f"{row['segment']!r}/{row['eyes']!r}/{amp!r}")
-            key = (row["subject"], row["eyes"])
-            out.setdefault(key, {}).setdefault((row["segment"], amp), {})[round(fq, 3)] = h
+def load_freiburg(data_dir=None, path=None) -> dict:
+    """{(subject, eyes): {(segment, amplitude): complex H (11,)}} from ``freiburg_np_frf.csv``
+    (or any FRF file of that schema, ``path``; ``data.frf_files``). Bins a file does not give
+    are NaN."""
+    from ..data.frf_files import read_frf_file
     from ..data.frf import F_BINS
 
-    res = {}
-    for key, dd in out.items():
-        res[key] = {}
-        for sk, byf in dd.items():
-            if len(byf) != len(F_BINS):
-                raise InputError(f"{path}: {key[0]} {key[1]} {sk}: {len(byf)} bins, expected {len(F_BINS)}")
-            res[key][sk] = np.array([byf[round(f, 3)] for f in F_BINS])
-    return res
+    if path is None:
+        d = Path(data_dir) if data_dir else default_data_dir()
+        path = d / "freiburg_np_frf.csv"
+        if not path.exists():
+            raise InputError(f"{path}: no such file (give --data DIR, the folder with freiburg_np_frf.csv)")
+    raw = read_frf_file(path)
+    out = {}
+    for key, dd in raw.items():
+        out[key] = {}
+        for sk, byb in dd.items():
+            H = np.full(len(F_BINS), np.nan + 1j * np.nan)
+            for b, h in byb.items():
+                H[b] = h
+            out[key][sk] = H
+    return out
 
 
 def frf_vaf(H_model: dict, H_meas: dict, keys=None) -> float:
-    """1 − Σ|H_model − H_meas|² / Σ|H_meas|² over bins, segments and amplitudes."""
-    keys = keys or list(H_meas)
-    num = sum(float(np.sum(np.abs(H_model[k] - H_meas[k]) ** 2)) for k in keys)
-    den = sum(float(np.sum(np.abs(H_meas[k]) ** 2)) for k in keys)
-    return 1.0 - num / den
+    """1 − Σ|H_model − H_meas|² / Σ|H_meas|² over bins, segments and amplitudes (bins missing
+    from the measurement, NaN, are left out)."""
+    keys = [k for k in (keys or list(H_meas)) if k in H_meas]
+    num = den = 0.0
+    for k in keys:
+        ok = np.isfinite(H_meas[k])
+        num += float(np.sum(np.abs(H_model[k][ok] - H_meas[k][ok]) ** 2))
+        den += float(np.sum(np.abs(H_meas[k][ok]) ** 2))
+    return 1.0 - num / den if den > 0 else float("nan")
 
 
 @dataclass
@@ -253,7 +242,7 @@ class FreiburgProblem:
         self.fitted = tuple(fitted)
         self.spec = ModelSpec(vision=(eyes == "open"), effects=tuple(effects))
         self.amplitudes = tuple(amplitudes)
-        self.exp = FreiburgExperiment(translation_shift=translation_shift)
+        self.exp = FreiburgExperiment(amplitudes=tuple(sorted(set(self.amplitudes))), translation_shift=translation_shift)
         self.weighting = weighting
         # FRF objectives by (leg length, weighting, amplitudes, translation shift): a dict
         # shared by the problems of one person's data (effects do not change the objective)
@@ -300,9 +289,8 @@ class FreiburgProblem:
         for nm, amp, tr, U in self.exp.trials:
             if amp not in (amplitudes or self.amplitudes):
                 continue
-            f = sim.trial_function(U.shape[1])
-            Y, _ = f(m.x0(), U, p, w)
-            Y = np.asarray(Y)
+            f = sim._buffered(U.shape[1])
+            Y = f({0: m.x0(), 1: U, 2: p, 3: w})[0]
             if not np.all(np.isfinite(Y)) or np.max(np.abs(Y)) > 0.3:
                 from ..errors import FallError
 

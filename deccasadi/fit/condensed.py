@@ -27,6 +27,9 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from ..sim.compile import BufferedFunction
+from .solver import NumericFunction
+
 __all__ = ["CondensedGN", "prefer_condensed", "residual_groups"]
 
 
@@ -95,8 +98,8 @@ class CondensedGN:
         fixed = {1: ms.U_all, 3: ms.p_base, 4: ms.scale}  # inputs (x, U, th, pb, sc): U, pb, sc fixed
         # (a map with θ̃, pb, sc as non-repeated inputs, reduce_in, measured slower: 0.54 s
         # against 0.40 s per call of the 24-interval Jacobian map)
-        self._phi = _Buffered(phi_sel.map(ms.Q, "thread", nthr), fixed)
-        self._phi_jac = _Buffered(jac_sel.map(ms.Q, "thread", nthr), fixed)
+        self._phi = BufferedFunction(phi_sel.map(ms.Q, "thread", nthr), fixed)
+        self._phi_jac = BufferedFunction(jac_sel.map(ms.Q, "thread", nthr), fixed)
         self._zmap = None if ms.obj.transform is None else ms.marker_function().map(len(self.used) // 2 * ms.Q)
         C = sp.csr_matrix(ms.obj.C)
         self.Ca, self.Cm = C[:, :ms.layout.na].tocsr(), C[:, ms.layout.na:].toarray()
@@ -290,69 +293,5 @@ class CondensedGN:
                            lambda x, p, lf, lg: [ca.DM(ev.hess_sparsity, ev.hessian_values(
                                x, float(lf[0]), lm(ev.derivatives(x)[0])))]),
         }
-        self._callbacks = {n: _NumericFunction(n, *s) for n, s in specs.items()}
+        self._callbacks = {n: NumericFunction(n, *s) for n, s in specs.items()}
         return self._callbacks
-
-
-class _Buffered:
-    """Evaluate a CasADi Function on numpy arrays without copies through DM (``buffer()``):
-    inputs are copied into preallocated column-major arrays (a vector given for a
-    matrix input fills every column: the mapped Functions' shared inputs), outputs are
-    returned as views of preallocated ones (overwritten by the next call)."""
-
-    def __init__(self, fun, fixed):
-        self.fun = fun
-        self._buf, self._eval = fun.buffer()
-        self._in = [np.zeros(fun.size_in(i), order="F") for i in range(fun.n_in())]
-        self._out = [np.zeros(fun.size_out(i), order="F") for i in range(fun.n_out())]
-        for bufs, sparsity, bind in ((self._in, fun.sparsity_in, self._buf.set_arg),
-                                     (self._out, fun.sparsity_out, self._buf.set_res)):
-            for i, a in enumerate(bufs):
-                if sparsity(i).nnz() != a.size:
-                    raise ValueError(f"{fun.name()}: buffered evaluation needs dense inputs and outputs")
-                bind(i, memoryview(a.reshape(-1, order="F")))
-        self._set(fixed)
-
-    def _set(self, values):
-        for i, v in values.items():
-            v, dst = np.asarray(v, float), self._in[i]
-            if v.ndim == 1 and dst.ndim == 2 and v.size == dst.shape[0]:
-                dst[...] = v[:, None]
-            else:
-                dst[...] = v.reshape(dst.shape, order="F")
-
-    def __call__(self, values):
-        self._set(values)
-        self._eval()
-        return self._out
-
-
-class _NumericFunction(ca.Callback):
-    """A CasADi Function evaluated in Python (numpy in, DM out), with fixed sparsities."""
-
-    def __init__(self, name, ins, outs, fun):
-        ca.Callback.__init__(self)
-        self._ins, self._outs, self._fun = ins, outs, fun
-        self.construct(name, {})
-
-    def get_n_in(self):
-        return len(self._ins)
-
-    def get_n_out(self):
-        return len(self._outs)
-
-    def get_name_in(self, i):
-        return self._ins[i][0]
-
-    def get_name_out(self, i):
-        return self._outs[i][0]
-
-    def get_sparsity_in(self, i):
-        return self._ins[i][1]
-
-    def get_sparsity_out(self, i):
-        return self._outs[i][1]
-
-    def eval(self, arg):
-        args = [np.asarray(a.full() if a.nnz() else np.zeros(a.shape)).ravel() for a in arg]
-        return [ca.DM(v) if not isinstance(v, ca.DM) else v for v in self._fun(*args)]

@@ -120,7 +120,8 @@ class IdentificationProblem:
                   {k: np.asarray(v) for k, v in c.measured.items()}) for c in self.conditions]
         return ProblemSpec(conds, asdict(self.base.body), dict(self.base.overrides), self.fitted,
                            {"dt": self.spec.dt, "smooth": self.spec.smooth, "effects": list(self.spec.effects),
-                            "td_max": self.spec.td_max, "vision": self.spec.vision, "kappa": self.spec.kappa},
+                            "td_max": self.spec.td_max, "vision": self.spec.vision, "kappa": self.spec.kappa,
+                            "scheme": self.spec.scheme},
                            self.cycles, self.skip, self.weights, self.relative, self.hessian, self.fit_every)
 
     @classmethod
@@ -210,7 +211,7 @@ class IdentificationProblem:
         for n in self.fitted:
             lo, hi = REGISTRY[n].lower, REGISTRY[n].upper
             if n in ("td_h", "td_a"):
-                lo, hi = max(lo, 2 * self.spec.dt), min(hi, self.spec.td_max)
+                lo, hi = max(lo, self.spec.td_min), min(hi, self.spec.td_max)
             out[n] = (lo, hi)
         return out
 

@@ -79,41 +79,44 @@ class IntervalFunctions:
 def structured_jacobian(model, par, L: int) -> ca.Function:
     """Interval outputs and their exact Jacobian w.r.t. (start state, θ̃) by forward
     sensitivities that exploit the model's structure: the delay lines only shift, and
-    they reach the core only through the two delayed torques (a weighted sum), so
-    S_next = [G_xc S_c + G_T dT + G_θ ; command rows ; shifted line rows] with
-    dT = wᵀ S_line + lineᵀ ∂w/∂θ̃. Same numbers as AD of the whole interval
+    they reach the core only through the delayed torques it reads (weighted sums of a
+    line each), so S_next = [G_xc S_c + G_T dT + G_θ ; command rows ; shifted line rows]
+    with dT = wᵀ S_line + lineᵀ ∂w/∂θ̃. Same numbers as AD of the whole interval
     (``sensitivities="ad"``; the tests compare them), a third of the work.
     """
     m, nth = model, par.n
-    nx, nc_core, D = m.nx, m.n_core, m.D
+    nx, nc_core, D, nw = m.nx, m.n_core, m.D, m.nw
     ncol = nx + nth
     xs = ca.SX.sym("x", nx)
     S = ca.SX.sym("S", nx, ncol)
     us = ca.SX.sym("u", len(INPUTS))
     ths = ca.SX.sym("th", nth)
-    ws = ca.SX.sym("w", 2 * D)
-    dws = ca.SX.sym("dw", 2 * D, nth)
+    ws = ca.SX.sym("w", nw)
+    dws = ca.SX.sym("dw", nw, nth)
     pbs, scs = ca.SX.sym("pb", m.np), ca.SX.sym("sc", nth)
     p = par.full(ths, pbs, scs)
-    xc, bh, ba = xs[:nc_core], xs[nc_core:nc_core + D], xs[nc_core + D:]
-    Th = ca.dot(ws[:D], bh)
-    Ta = ca.dot(ws[D:], ba)
-    # sensitivities of the delayed torques
-    dTh = ca.mtimes(ws[:D].T, S[nc_core:nc_core + D, :])
-    dTa = ca.mtimes(ws[D:].T, S[nc_core + D:, :])
-    dTh = dTh + ca.horzcat(ca.SX.zeros(1, nx), ca.mtimes(bh.T, dws[:D, :]))
-    dTa = dTa + ca.horzcat(ca.SX.zeros(1, nx), ca.mtimes(ba.T, dws[D:, :]))
-    # the core and its Jacobian w.r.t. its state, the two delayed torques and θ̃
-    xcs, Ths, Tas = ca.SX.sym("xc", nc_core), ca.SX.sym("Th"), ca.SX.sym("Ta")
-    c_out = m.core(xcs, Ths, Tas, us, p)
+    xc = xs[:nc_core]
+    rows = {"h": slice(nc_core, nc_core + D), "a": slice(nc_core + D, nx)}
+    lines = {k: xs[r] for k, r in rows.items()}
+    # the delayed torques the core reads (a weighted sum of a line each) and their sensitivities
+    T, dT = [], []
+    for i, (ln, _) in enumerate(m.reads):
+        wi, dwi = ws[i * D:(i + 1) * D], dws[i * D:(i + 1) * D, :]
+        T.append(ca.dot(wi, lines[ln]))
+        dT.append(ca.mtimes(wi.T, S[rows[ln], :]) + ca.horzcat(ca.SX.zeros(1, nx), ca.mtimes(lines[ln].T, dwi)))
+    T, dT = ca.vertcat(*T), ca.vertcat(*dT)
+    # the core and its Jacobian w.r.t. its state, the delayed torques and θ̃
+    xcs, Ts = ca.SX.sym("xc", nc_core), ca.SX.sym("T", len(m.reads))
+    c_out = m.core(xcs, Ts, us, p)
     oc = ca.vertcat(c_out[0], c_out[2], c_out[3])
-    G = ca.Function("ms_core_jac", [xcs, Ths, Tas, us, ths, pbs, scs],
-                    [*c_out, ca.jacobian(oc, xcs), ca.jacobian(oc, ca.vertcat(Ths, Tas)), ca.jacobian(oc, ths)])
-    xcn, y, uh, ua, Gx, GT, Gth = G(xc, Th, Ta, us, ths, pbs, scs)
+    G = ca.Function("ms_core_jac", [xcs, Ts, us, ths, pbs, scs],
+                    [*c_out, ca.jacobian(oc, xcs), ca.jacobian(oc, Ts), ca.jacobian(oc, ths)])
+    xcn, y, uh, ua, Gx, GT, Gth = G(xc, T, us, ths, pbs, scs)
     outc = ca.vertcat(xcn, uh, ua)
-    dout = ca.mtimes(Gx, S[:nc_core, :]) + ca.mtimes(GT, ca.vertcat(dTh, dTa))
+    dout = ca.mtimes(Gx, S[:nc_core, :]) + ca.mtimes(GT, dT)
     dout = dout + ca.horzcat(ca.SX.zeros(outc.shape[0], nx), Gth)
     dxcn, duh, dua = dout[:nc_core, :], dout[nc_core, :], dout[nc_core + 1, :]
+    bh, ba = lines["h"], lines["a"]
     xn = ca.vertcat(xcn, uh, bh[:-1], ua, ba[:-1])
     Sn = ca.vertcat(dxcn, duh, S[nc_core:nc_core + D - 1, :], dua, S[nc_core + D:nx - 1, :])
     acc = ca.vertcat(xs, ca.vec(S))
@@ -125,7 +128,7 @@ def structured_jacobian(model, par, L: int) -> ca.Function:
     B = max(b for b in range(1, 65) if L % b == 0)
     accm = ca.MX.sym("acc", acc.shape[0])
     Ub = ca.MX.sym("Ub", len(INPUTS), B)
-    thm, wm, dwm = ca.MX.sym("th", nth), ca.MX.sym("w", 2 * D), ca.MX.sym("dw", 2 * D, nth)
+    thm, wm, dwm = ca.MX.sym("th", nth), ca.MX.sym("w", nw), ca.MX.sym("dw", nw, nth)
     pbm, scm = ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
     A, Yb = sens_step.mapaccum("ms_sens_block_acc", B)(accm, Ub, thm, wm, dwm, pbm, scm)
     block = ca.Function("ms_sens_block", [accm, Ub, thm, wm, dwm, pbm, scm], [A[:, -1], Yb])

@@ -56,7 +56,7 @@ class Parametrization:
         for n in self.names:
             l, h = resolved_bounds(n, base.values)
             if n in ("td_h", "td_a"):
-                l, h = max(l, 2 * model.spec.dt), min(h, model.spec.td_max)
+                l, h = max(l, model.spec.td_min), min(h, model.spec.td_max)
             lo.append(l)
             hi.append(h)
         lo, hi = np.array(lo, float), np.array(hi, float)

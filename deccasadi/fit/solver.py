@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-__all__ = ["NLPSolution", "IterationRecorder", "ipopt_options", "predicted_decrease", "GAP_TOL", "STATIONARY_TOL",
+__all__ = ["NLPSolution", "IterationRecorder", "NumericFunction", "ipopt_options", "predicted_decrease", "GAP_TOL", "STATIONARY_TOL",
            "EXACT_FIT"]
 
 #: largest relative continuity gap of a converged solution
@@ -157,3 +157,34 @@ class IterationRecorder(ca.Callback):
                     return [1]
                 self._next_check = len(h) + k
         return [0]
+
+
+class NumericFunction(ca.Callback):
+    """A CasADi Function evaluated in Python (numpy in, DM out), with fixed sparsities."""
+
+    def __init__(self, name, ins, outs, fun):
+        ca.Callback.__init__(self)
+        self._ins, self._outs, self._fun = ins, outs, fun
+        self.construct(name, {})
+
+    def get_n_in(self):
+        return len(self._ins)
+
+    def get_n_out(self):
+        return len(self._outs)
+
+    def get_name_in(self, i):
+        return self._ins[i][0]
+
+    def get_name_out(self, i):
+        return self._outs[i][0]
+
+    def get_sparsity_in(self, i):
+        return self._ins[i][1]
+
+    def get_sparsity_out(self, i):
+        return self._outs[i][1]
+
+    def eval(self, arg):
+        args = [np.asarray(a.full() if a.nnz() else np.zeros(a.shape)).ravel() for a in arg]
+        return [ca.DM(v) if not isinstance(v, ca.DM) else v for v in self._fun(*args)]

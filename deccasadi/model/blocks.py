@@ -86,11 +86,19 @@ def delay_weights(td, dt: float, D: int):
     return keys_kernel(float(td) / dt - j)
 
 
-def butterworth2_step(y, v, u, fc, dt):
-    """One semi-implicit Euler step of the 2nd-order Butterworth low-pass
-    ÿ = ωc²(u − y) − √2 ωc ẏ (unit DC gain, ζ = 1/√2). Returns (y⁺, v⁺)."""
+def butterworth2_step(y, v, u, fc, dt, midpoint: bool = True):
+    """One step of the 2nd-order Butterworth low-pass ÿ = ωc²(u − y) − √2 ωc ẏ (unit DC gain,
+    ζ = 1/√2), the input held over the step. ``midpoint``: the explicit midpoint rule
+    (second order); otherwise semi-implicit Euler. Returns (y⁺, v⁺)."""
     wc = 2 * np.pi * fc
-    v_next = v + dt * (wc**2 * (u - y) - np.sqrt(2.0) * wc * v)
+
+    def acc(yy, vv):
+        return wc**2 * (u - yy) - np.sqrt(2.0) * wc * vv
+
+    if midpoint:
+        v_mid, y_mid = v + 0.5 * dt * acc(y, v), y + 0.5 * dt * v
+        return y + dt * v_mid, v + dt * acc(y_mid, v_mid)
+    v_next = v + dt * acc(y, v)
     return y + dt * v_next, v_next
 
 

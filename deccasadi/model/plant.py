@@ -31,8 +31,17 @@ PLANT_BODY = ("l_l", "h_s", "h_l", "h_t", "g", "m_l", "m_t", "j_l", "j_t")
 def tmt_accelerations(q, qd, ankle_torque, hip_torque, hip_force, shoulder_force, base_accel, b):
     """q̈ of the double pendulum as a CasADi expression (TMT method).
 
-    ``b`` maps the names in :data:`PLANT_BODY` to numbers or CasADi symbols.
+    ``b`` maps the names in :data:`PLANT_BODY` to numbers or CasADi symbols. ``q`` and ``qd``
+    may be expressions (the midpoint state of a step): the TMT transfer matrix is then formed
+    at fresh symbols and evaluated there.
     """
+    if not (q.is_valid_input() and qd.is_valid_input()):
+        qs, qds = ca.SX.sym("q", 2), ca.SX.sym("qd", 2)
+        ins = [ankle_torque, hip_torque, hip_force, shoulder_force, base_accel] + [b[n] for n in PLANT_BODY]
+        syms = [ca.SX.sym(f"a{i}") for i in range(len(ins))]
+        bs = dict(zip(PLANT_BODY, syms[5:]))
+        F = ca.Function("tmt", [qs, qds, *syms], [tmt_accelerations(qs, qds, *syms[:5], bs)])
+        return F(q, qd, *ins)
     LS, TS = q[0], q[1]
     l_l, h_s, h_l, h_t, g = b["l_l"], b["h_s"], b["h_l"], b["h_t"], b["g"]
     m_l, m_t, j_l, j_t = b["m_l"], b["m_t"], b["j_l"], b["j_t"]

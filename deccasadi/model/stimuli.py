@@ -51,7 +51,10 @@ BALROOM_PERIOD = 16.0
 _ODD = [1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31, 35, 39, 43, 47]
 BALROOM_HARMONICS = {name: tuple(_ODD[i::4]) for i, name in enumerate(("FS", "VS", "F_h", "F_s"))}
 FS_PEAK = {"low": 0.02, "med": 0.03, "high": 0.04}
-DEFAULT_PEAKS = {"VS": 0.02, "F_h": 20.0, "F_s": 10.0}
+DEFAULT_PEAKS = {"VS": 0.05, "F_h": 10.0, "F_s": 5.0}
+#: amplitude spectra (per harmonic k): FS ∝ k (a flat acceleration spectrum: its velocity reaches the
+#: foot-space tilt thresholds of Table IIa), VS ∝ 1/k, forces flat (docs/model.md, "Perturbations")
+SHAPES = {"FS": "k", "VS": "1/k", "F_h": "flat", "F_s": "flat"}
 CONDITIONS = tuple(FS_PEAK)
 
 
@@ -88,7 +91,10 @@ class Multisine:
         """Schroeder-phased multisine with ``shape`` "flat" or "1/k", shifted to start at a
         zero crossing and scaled to zero-to-peak ``peak``."""
         k = np.asarray(harmonics, float)
-        amp = np.ones_like(k) if shape == "flat" else 1.0 / k
+        shapes = {"flat": np.ones_like(k), "1/k": 1.0 / k, "k": k}
+        if shape not in shapes:
+            raise InputError(f"stimulus: amplitude shape must be one of {', '.join(shapes)}, got {shape!r}")
+        amp = shapes[shape]
         K = len(k)
         ph = -np.pi * np.arange(1, K + 1) * np.arange(K) / K  # Schroeder
         ms = cls(tuple(int(v) for v in k), tuple(amp), tuple(ph), period)
@@ -122,9 +128,8 @@ def balroom_design(peaks: dict | None = None, period: float = BALROOM_PERIOD) ->
     """The four BalRoom-like multisines (see module docstring); ``peaks`` overrides the
     zero-to-peak amplitudes (keys FS, VS, F_h, F_s)."""
     pk = {"FS": FS_PEAK["high"], **DEFAULT_PEAKS, **(peaks or {})}
-    shape = {"FS": "1/k", "VS": "1/k", "F_h": "flat", "F_s": "flat"}
     harm = harmonics_for(period)
-    return {n: Multisine.design(harm[n], shape[n], pk[n], period) for n in harm}
+    return {n: Multisine.design(harm[n], SHAPES[n], pk[n], period) for n in harm}
 
 
 @dataclass

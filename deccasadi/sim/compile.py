@@ -17,8 +17,9 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["compiled", "cache_dir", "have_compiler"]
+__all__ = ["compiled", "cache_dir", "have_compiler", "BufferedFunction"]
 
 
 def cache_dir() -> Path:
@@ -84,3 +85,36 @@ def compiled(fn: ca.Function, flags=("-O1",), key: str | None = None) -> ca.Func
             c_file.unlink(missing_ok=True)
             tmp_so.unlink(missing_ok=True)
     return ca.external(name, str(so))
+
+
+class BufferedFunction:
+    """Evaluate a CasADi Function on numpy arrays without copies through DM (``buffer()``):
+    inputs are copied into preallocated column-major arrays (a vector given for a
+    matrix input fills every column: the mapped Functions' shared inputs), outputs are
+    returned as views of preallocated ones (overwritten by the next call)."""
+
+    def __init__(self, fun, fixed):
+        self.fun = fun
+        self._buf, self._eval = fun.buffer()
+        self._in = [np.zeros(fun.size_in(i), order="F") for i in range(fun.n_in())]
+        self._out = [np.zeros(fun.size_out(i), order="F") for i in range(fun.n_out())]
+        for bufs, sparsity, bind in ((self._in, fun.sparsity_in, self._buf.set_arg),
+                                     (self._out, fun.sparsity_out, self._buf.set_res)):
+            for i, a in enumerate(bufs):
+                if sparsity(i).nnz() != a.size:
+                    raise ValueError(f"{fun.name()}: buffered evaluation needs dense inputs and outputs")
+                bind(i, memoryview(a.reshape(-1, order="F")))
+        self._set(fixed)
+
+    def _set(self, values):
+        for i, v in values.items():
+            v, dst = np.asarray(v, float), self._in[i]
+            if v.ndim == 1 and dst.ndim == 2 and v.size == dst.shape[0]:
+                dst[...] = v[:, None]
+            else:
+                dst[...] = v.reshape(dst.shape, order="F")
+
+    def __call__(self, values):
+        self._set(values)
+        self._eval()
+        return self._out

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .compile import compiled
+from .compile import BufferedFunction, compiled
 from ..model.dec import INPUTS, ModelSpec, build_model
 from ..errors import FallError, InputError
 from ..metrics import vaf
@@ -96,7 +96,7 @@ class Simulator:
             if signals:
                 # one step that also returns every internal signal
                 xs, us = ca.SX.sym("x", m.nx), ca.SX.sym("u", len(INPUTS))
-                ps, ws = ca.SX.sym("p", m.np), ca.SX.sym("w", 2 * m.D)
+                ps, ws = ca.SX.sym("p", m.np), ca.SX.sym("w", m.nw)
                 xn, y = m.step(xs, us, ps, ws)
                 sig = m.probe(xs, us, ps, ws)
                 step = ca.Function("step_sig", [xs, us, ps, ws], [xn, ca.vertcat(y, sig)])
@@ -106,11 +106,19 @@ class Simulator:
             x0 = ca.MX.sym("x0", m.nx)
             U = ca.MX.sym("U", len(INPUTS), N)
             p = ca.MX.sym("p", m.np)
-            w = ca.MX.sym("w", 2 * m.D)
+            w = ca.MX.sym("w", m.nw)
             X, Y = acc(x0, U, p, w)
             f = ca.Function(f"dec_trial_{N}_{int(signals)}", [x0, U, p, w], [Y, X[:, -1]], ["x0", "U", "p", "w"],
                             ["Y", "xN"])
             self._trial_fns[key] = compiled(f) if self.compile else f
+        return self._trial_fns[key]
+
+    def _buffered(self, N: int, signals: bool = False):
+        """The trial Function evaluated through CasADi's buffers (numpy in and out without DM
+        conversion: 13 ms against 35 ms for the 24 cycles of the bench simulation)."""
+        key = ("buffered", N, signals)
+        if key not in self._trial_fns:
+            self._trial_fns[key] = BufferedFunction(self.trial_function(N, signals), {})
         return self._trial_fns[key]
 
     # --- running ------------------------------------------------------------------------
@@ -130,12 +138,13 @@ class Simulator:
         Uc = stimulus.cycle()
         n = Uc.shape[1]
         want = signals is not None and signals is not False
-        f = self.trial_function(n, want)
+        f = self._buffered(n, want)
         x, Ys = m.x0(), []
+        f._set({1: Uc, 2: p, 3: w})
         for _ in range(cycles):  # the stimulus is periodic: one compiled cycle, run repeatedly
-            Yc, x = f(x, Uc, p, w)
-            Ys.append(np.asarray(Yc))
-            x = np.asarray(x).ravel()
+            Yc, xn = f({0: x})
+            Ys.append(Yc.copy())
+            x = xn.ravel().copy()
         Y = np.hstack(Ys)
         U = np.tile(Uc, (1, cycles))
         N = U.shape[1]

@@ -37,6 +37,10 @@ INPUTS = ("FS", "FS_dot", "VS", "VS_dot", "VS_ddot", "F_h", "F_s", "a_b")
 OUTPUTS = ("LS", "TS")
 
 #: Controller and plant states (the delay lines and effect states follow).
+SCHEMES = ("midpoint", "euler")
+#: the delayed-torque reads of each scheme: (delay line, read this many steps early)
+READS = {"euler": (("h", 0.0), ("a", 0.0)), "midpoint": (("h", 0.0), ("a", 0.0), ("h", 0.5), ("a", 0.5))}
+
 CORE_STATES = (("q", 2), ("qd", 2), ("ls_hat", 1), ("fs_hat", 1), ("bw_ih", 2), ("bw_eh", 2),
                ("bw_ea", 2), ("lp_ph", 1), ("lp_pa", 1))
 
@@ -51,6 +55,8 @@ class ModelSpec:
     td_max  : longest delay the delay lines hold (s)
     vision  : False for eyes closed (Fusion uses the vestibular channel only)
     kappa   : dead-zone smoothing width as a fraction of each threshold
+    scheme  : "midpoint" (default: second-order half-step corrections, docs/model.md
+              "Integration") or "euler" (the first-order scheme of earlier versions)
     """
 
     dt: float = 0.01
@@ -59,6 +65,7 @@ class ModelSpec:
     td_max: float = 0.25
     vision: bool = True
     kappa: float = SMOOTH_KAPPA
+    scheme: str = "midpoint"
 
     def __post_init__(self):
         from ..effects import EFFECTS
@@ -76,6 +83,20 @@ class ModelSpec:
         if len(set(eff)) != len(eff):
             raise InputError("model: an effect is given twice")
         object.__setattr__(self, "effects", tuple(sorted(eff)))
+        if self.scheme not in SCHEMES:
+            raise InputError(f"model: scheme must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
+
+    @property
+    def delay_shift(self) -> float:
+        """Steps by which the delay lines are read early: the midpoint scheme applies the delayed
+        torque of the middle of the step (t_k + dt/2) to the step from t_k to t_k+1."""
+        return 0.5 if self.scheme == "midpoint" else 0.0
+
+    @property
+    def td_min(self) -> float:
+        """Shortest delay the delay lines can represent without reading the current, not yet
+        computed command (Keys' kernel reaches two slots)."""
+        return (2.0 + self.delay_shift) * self.dt
 
 
 @dataclass
@@ -84,11 +105,13 @@ class Model:
 
     step(x, u, p, w) -> (x_next, y)     one fixed step; y = [LS, TS] at t_k
     probe(x, u, p, w) -> s              every named internal signal at t_k
-    weights(p) -> w                     delay-line weights [w_h; w_a] from td_h, td_a
-    core(xc, T_h, T_a, u, p) -> (xc_next, y, u_h, u_a)
+    weights(p) -> w                     delay-line weights, one block of D per read (``reads``)
+    core(xc, T, u, p) -> (xc_next, y, u_h, u_a)
                                         the step without its delay lines: the states
                                         before the lines (``n_core`` of them) and the
-                                        delayed active torques in, the new commands out
+                                        delayed active torques T (one per read: hip and
+                                        ankle at t_k, then at t_k + dt/2 for "midpoint")
+                                        in, the new commands out
     """
 
     spec: ModelSpec
@@ -101,6 +124,7 @@ class Model:
     signal_names: tuple
     core: ca.Function = None
     n_core: int = 0
+    reads: tuple = ()
     _slices: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -111,6 +135,11 @@ class Model:
     def np(self) -> int:
         return len(self.param_names)
 
+    @property
+    def nw(self) -> int:
+        """Length of the delay-weight vector (one block of D per read)."""
+        return len(self.reads) * self.D
+
     def state_slice(self, name: str) -> slice:
         return self._slices[name]
 
@@ -120,12 +149,12 @@ class Model:
         for i, n in enumerate(self.param_names):
             v = params.get(n)
             out[i] = REGISTRY[n].default if v is None else v
-        td_min = 2 * self.spec.dt
+        td_min = self.spec.td_min
         for n in ("td_h", "td_a"):
             v = out[self.param_names.index(n)]
             if not (td_min - 1e-12 <= v <= self.spec.td_max + 1e-12):
                 raise InputError(f"parameters: {n} = {v:g} s outside [{td_min:g}, {self.spec.td_max:g}] "
-                                 f"(two model steps to the delay line's length)")
+                                 f"({2 + self.spec.delay_shift:g} model steps to the delay line's length)")
         return out
 
     def x0(self) -> np.ndarray:
@@ -143,7 +172,7 @@ class Model:
         x = ca.SX.sym("x", self.nx)
         u = ca.SX.sym("u", len(INPUTS))
         p = ca.SX.sym("p", self.np)
-        w = ca.SX.sym("w", 2 * self.D)
+        w = ca.SX.sym("w", self.nw)
         xn, y = self.step(x, u, p, w)
         out = {"x_next": xn, "y": y}[of]
         idx = [self.param_names.index(n) for n in wrt]
@@ -151,11 +180,19 @@ class Model:
         return ca.Function(f"jac_{of}", [x, u, p, w], [J], ["x", "u", "p", "w"], ["jac"])
 
 
-def build_model(spec: ModelSpec | None = None) -> Model:
-    """Build the closed-loop step Function for ``spec``."""
+def build_model(spec: ModelSpec | None = None, gains=None):
+    """Build the closed-loop step Function for ``spec``.
+
+    With ``gains`` (a sequence of threshold names), the dead zones are replaced by linear gains
+    (describing functions, ``model/linear.py``) and only the core is returned, with an extra
+    input ``gains`` holding one gain per name."""
     from ..effects import EFFECTS
 
     spec = spec or ModelSpec()
+    gsym = None
+    if gains is not None:
+        gsym = ca.SX.sym("gains", len(gains))
+        gains = {n: gsym[i] for i, n in enumerate(gains)}
     effects = [EFFECTS[e] for e in spec.effects]
     D = delay_length(spec.td_max, spec.dt)
     param_names = tuple(BASE) + tuple(q.name for e in effects for q in e.params)
@@ -168,8 +205,11 @@ def build_model(spec: ModelSpec | None = None) -> Model:
     psym = ca.SX.sym("p", len(param_names))
     p = {n: psym[i] for i, n in enumerate(param_names)}
     n_core = sum(k for _, k in layout) - 2 * D
+    # the delayed torques the core reads from the lines: at t_k (for the sensors), and with the
+    # midpoint scheme also at t_k + dt/2 (for integrating the plant over the step)
+    reads = READS[spec.scheme]
     xcsym = ca.SX.sym("xc", n_core)
-    Th_sym, Ta_sym = ca.SX.sym("T_act_h"), ca.SX.sym("T_act_a")
+    Tsym = ca.SX.sym("T_act", len(reads))
     usym = ca.SX.sym("u", len(INPUTS))
     slices, x, i0 = {}, {}, 0
     for name, k in layout:
@@ -178,7 +218,8 @@ def build_model(spec: ModelSpec | None = None) -> Model:
             x[name] = xcsym[i0] if k == 1 else xcsym[i0:i0 + k]
         i0 += k
     u = {n: usym[i] for i, n in enumerate(INPUTS)}
-    ctx = StepContext(p=p, x=x, u=u, dt=spec.dt, smooth=spec.smooth, kappa=spec.kappa, vision=spec.vision)
+    ctx = StepContext(p=p, x=x, u=u, dt=spec.dt, smooth=spec.smooth, kappa=spec.kappa, vision=spec.vision,
+                      scheme=spec.scheme, gains=gains)
     s = ctx.sig
 
     def hook(stage):
@@ -189,21 +230,8 @@ def build_model(spec: ModelSpec | None = None) -> Model:
 
     hook("inputs")
     q, qd = x["q"], x["qd"]
-    s["LS"], s["TS"], s["LS_dot"], s["TS_dot"] = q[0], q[1], qd[0], qd[1]
-    # 2. delayed active torques: inputs of the core (the delay lines compute them)
-    s["T_act_h"], s["T_act_a"] = Th_sym, Ta_sym
-    hook("actuator")
-    # 3. passive stiffness and damping, not delayed
-    lf, lfd = s["LS"] - u["FS"], s["LS_dot"] - u["FS_dot"]
-    tl, tld = s["TS"] - s["LS"], s["TS_dot"] - s["LS_dot"]
-    s["T_pas_a"] = -p["kpas_a"] * lf - p["bpas_a"] * lfd
-    s["T_pas_h"] = -p["kpas_h"] * tl - p["bpas_h"] * tld
-    hook("passive")
-    s["T_a"] = s["T_act_a"] + s["T_pas_a"]
-    s["T_h"] = s["T_act_h"] + s["T_pas_h"]
-    # 4. plant
-    qdd = tmt_accelerations(q, qd, s["T_a"], s["T_h"], u["F_h"], u["F_s"], u["a_b"], p)
-    s["LS_ddot"], s["TS_ddot"] = qdd[0], qdd[1]
+    # 2.-4. delayed active torques at t_k, passive torques, plant accelerations at t_k
+    qdd = _plant_pass(ctx, hook, q, qd, Tsym[0], Tsym[1])
     # 5. controller
     hook("sensors")
     sense(ctx)
@@ -212,10 +240,22 @@ def build_model(spec: ModelSpec | None = None) -> Model:
     convert_and_control(ctx)
     hook("command")
     # 6. state update (the delay lines are shifted outside the core)
-    nxt = ctx.nxt
-    qd_next = qd + spec.dt * qdd
-    nxt["q"] = q + spec.dt * qd_next
-    nxt["qd"] = qd_next
+    nxt, dt = ctx.nxt, spec.dt
+    if spec.scheme == "midpoint":
+        # explicit midpoint rule for the pendulum: accelerations at t_k + dt/2 from the state
+        # predicted there and the delayed torques read at t_k + dt/2 (docs/model.md, "Integration")
+        q_mid, qd_mid = q + 0.5 * dt * qd, qd + 0.5 * dt * qdd
+        sig, uu = ctx.sig, ctx.u
+        ctx.sig = {}
+        ctx.u = {**uu, "FS": uu["FS"] + 0.5 * dt * uu["FS_dot"]}
+        qdd_mid = _plant_pass(ctx, hook, q_mid, qd_mid, Tsym[2], Tsym[3])
+        ctx.sig, ctx.u = sig, uu
+        s["LS_ddot_mid"], s["TS_ddot_mid"] = qdd_mid[0], qdd_mid[1]
+        nxt["q"] = q + dt * qd_mid
+        nxt["qd"] = qd + dt * qdd_mid
+    else:  # semi-implicit Euler
+        nxt["qd"] = qd + dt * qdd
+        nxt["q"] = q + dt * nxt["qd"]
     hook("update")
     parts = []
     for name, k in layout:
@@ -226,26 +266,47 @@ def build_model(spec: ModelSpec | None = None) -> Model:
     xc_next = ca.vertcat(*parts)
     assert xc_next.shape[0] == n_core
     y = ca.vertcat(s["LS"], s["TS"])
-    core = ca.Function("dec_core", [xcsym, Th_sym, Ta_sym, usym, psym], [xc_next, y, s["u_h"], s["u_a"]],
-                       ["xc", "T_h", "T_a", "u", "p"], ["xc_next", "y", "u_h", "u_a"])
+    extra = [] if gains is None else [gsym]
+    core = ca.Function("dec_core", [xcsym, Tsym, usym, psym, *extra], [xc_next, y, s["u_h"], s["u_a"]],
+                       ["xc", "T", "u", "p", *(["gains"] if extra else [])], ["xc_next", "y", "u_h", "u_a"])
+    if gains is not None:
+        return core
     sig_names = tuple(k for k, v in s.items() if isinstance(v, (ca.SX, float, int)) and ca.SX(v).numel() == 1)
-    core_probe = ca.Function("dec_core_probe", [xcsym, Th_sym, Ta_sym, usym, psym],
-                             [ca.vertcat(*[s[k] for k in sig_names])])
+    core_probe = ca.Function("dec_core_probe", [xcsym, Tsym, usym, psym], [ca.vertcat(*[s[k] for k in sig_names])])
 
     # the full step: delay lines (fractional read-out, shift by one slot) around the core
     xsym = ca.SX.sym("x", n_core + 2 * D)
-    wsym = ca.SX.sym("w", 2 * D)
-    bh, ba = xsym[n_core:n_core + D], xsym[n_core + D:]
-    Th = ca.dot(wsym[:D], bh)
-    Ta = ca.dot(wsym[D:], ba)
-    xcn, yy, uh, ua = core(xsym[:n_core], Th, Ta, usym, psym)
+    wsym = ca.SX.sym("w", len(reads) * D)
+    lines = {"h": xsym[n_core:n_core + D], "a": xsym[n_core + D:]}
+    T = ca.vertcat(*[ca.dot(wsym[i * D:(i + 1) * D], lines[ln]) for i, (ln, _) in enumerate(reads)])
+    xcn, yy, uh, ua = core(xsym[:n_core], T, usym, psym)
+    bh, ba = lines["h"], lines["a"]
     xnext = ca.vertcat(xcn, uh, bh[:-1], ua, ba[:-1])
     step = ca.Function("dec_step", [xsym, usym, psym, wsym], [xnext, yy], ["x", "u", "p", "w"], ["x_next", "y"])
-    probe = ca.Function("dec_probe", [xsym, usym, psym, wsym], [core_probe(xsym[:n_core], Th, Ta, usym, psym)],
+    probe = ca.Function("dec_probe", [xsym, usym, psym, wsym], [core_probe(xsym[:n_core], T, usym, psym)],
                         ["x", "u", "p", "w"], ["signals"])
-    ip_h, ip_a = param_names.index("td_h"), param_names.index("td_a")
+    td = {"h": psym[param_names.index("td_h")], "a": psym[param_names.index("td_a")]}
     weights = ca.Function("delay_weights", [psym],
-                          [ca.vertcat(delay_weights(psym[ip_h], spec.dt, D), delay_weights(psym[ip_a], spec.dt, D))],
+                          [ca.vertcat(*[delay_weights(td[ln] - shift * spec.dt, spec.dt, D) for ln, shift in reads])],
                           ["p"], ["w"])
     return Model(spec=spec, param_names=param_names, state_layout=layout, D=D, step=step, probe=probe,
-                 weights=weights, signal_names=sig_names, core=core, n_core=n_core, _slices=slices)
+                 weights=weights, signal_names=sig_names, core=core, n_core=n_core, reads=reads, _slices=slices)
+
+
+def _plant_pass(ctx, hook, q, qd, T_act_h, T_act_a):
+    """Delayed active torques through the actuator effects, passive joint torques (not
+    delayed) and the plant's accelerations at the state (q, qd); the signals go to ``ctx.sig``."""
+    s, p, u = ctx.sig, ctx.p, ctx.u
+    s["LS"], s["TS"], s["LS_dot"], s["TS_dot"] = q[0], q[1], qd[0], qd[1]
+    s["T_act_h"], s["T_act_a"] = T_act_h, T_act_a
+    hook("actuator")
+    lf, lfd = s["LS"] - u["FS"], s["LS_dot"] - u["FS_dot"]
+    tl, tld = s["TS"] - s["LS"], s["TS_dot"] - s["LS_dot"]
+    s["T_pas_a"] = -p["kpas_a"] * lf - p["bpas_a"] * lfd
+    s["T_pas_h"] = -p["kpas_h"] * tl - p["bpas_h"] * tld
+    hook("passive")
+    s["T_a"] = s["T_act_a"] + s["T_pas_a"]
+    s["T_h"] = s["T_act_h"] + s["T_pas_h"]
+    qdd = tmt_accelerations(q, qd, s["T_a"], s["T_h"], u["F_h"], u["F_s"], u["a_b"], p)
+    s["LS_ddot"], s["TS_ddot"] = qdd[0], qdd[1]
+    return qdd

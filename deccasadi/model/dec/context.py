@@ -9,6 +9,12 @@ from ..blocks import dead_zone_sharp, dead_zone_smooth, smoothing_width
 from ..parameters import REGISTRY
 
 
+#: every dead zone of the model, and the signal that is its input (the fusion thresholds act
+#: on the visual-scene estimates; the others on their gain times the estimate)
+DZ_INPUT = {"t_f1": "vs_est", "t_f2": "vs_dot_est", **{n: f"dzin_{n}" for n in
+                                                       ("t_ih", "t_gh", "t_eh", "t_ls", "t_ga", "t_ea", "t_fs")}}
+
+
 @dataclass
 class StepContext:
     """Symbols and signals of one step: parameters ``p``, states ``x``, inputs ``u``,
@@ -21,11 +27,17 @@ class StepContext:
     smooth: bool
     kappa: float
     vision: bool = True
+    scheme: str = "midpoint"
+    gains: dict | None = None  # describing-function gains replacing the dead zones (``model.linear``)
     sig: dict = field(default_factory=dict)
     nxt: dict = field(default_factory=dict)
 
     def dz(self, threshold_name: str, value):
         """The dead zone of threshold ``threshold_name`` applied to ``value``."""
+        if self.gains is not None:
+            return self.gains[threshold_name] * value
+        if threshold_name in DZ_INPUT and DZ_INPUT[threshold_name].startswith("dzin_"):
+            self.sig[DZ_INPUT[threshold_name]] = value  # for statistical linearisation (model/linear.py)
         T = self.p[threshold_name]
         if not self.smooth:
             return dead_zone_sharp(value, T)

@@ -21,16 +21,23 @@ def convert_and_control(ctx) -> None:
     # --- hip conversion box ------------------------------------------------------------
     in_ih = ctx.dz("t_ih", p["g_ih"] * s["T_ih"])
     in_eh = ctx.dz("t_eh", p["g_eh"] * s["T_eh"])
-    s["y_ih"] = x["bw_ih"][0]
+    # the filters' outputs: with the midpoint scheme half a step ahead of the state (y + dt/2·ẏ),
+    # which removes the half-step lag of holding the filter input over the step
+    lead = 0.5 * dt if ctx.scheme == "midpoint" else 0.0
+    s["y_ih"] = x["bw_ih"][0] + lead * x["bw_ih"][1]
     s["y_gh"] = ctx.dz("t_gh", p["g_gh"] * s["T_gh"]) + p["g_ph"] * x["lp_ph"]
-    s["y_eh"] = x["bw_eh"][0]
+    s["y_eh"] = x["bw_eh"][0] + lead * x["bw_eh"][1]
     s["ls_hat_dot"] = ctx.dz("t_ls", p["g_ls"] * s["ls_dot_est"])
     # --- ankle conversion box ----------------------------------------------------------
     in_ea = ctx.dz("t_ea", p["g_ea"] * s["T_ea"])
     s["y_ga"] = ctx.dz("t_ga", p["g_ga"] * s["T_ga"]) + p["g_pa"] * x["lp_pa"]
-    s["y_ea"] = x["bw_ea"][0]
+    s["y_ea"] = x["bw_ea"][0] + lead * x["bw_ea"][1]
     s["fs_hat_dot"] = ctx.dz("t_fs", p["g_fs"] * s["fs_dot_est"])
-    s["ls_hat"], s["fs_hat"] = x["ls_hat"], x["fs_hat"]
+    # the velocity integrators' outputs: with the midpoint scheme the state is the integral up to
+    # t_k minus half a step of the current rate, so state + dt/2·rate is the trapezoid integral
+    half = 0.5 * dt if ctx.scheme == "midpoint" else 0.0
+    s["ls_hat"] = x["ls_hat"] + half * s["ls_hat_dot"]
+    s["fs_hat"] = x["fs_hat"] + half * s["fs_hat_dot"]
 
     # --- hip module (Eq. 21) -------------------------------------------------------------
     mgh_t = p["m_t"] * p["g"] * p["h_t"]
@@ -51,7 +58,7 @@ def convert_and_control(ctx) -> None:
     nxt["ls_hat"] = x["ls_hat"] + dt * s["ls_hat_dot"]
     nxt["fs_hat"] = x["fs_hat"] + dt * s["fs_hat_dot"]
     for name, inp, fc in (("bw_ih", in_ih, "fc_ih"), ("bw_eh", in_eh, "fc_eh"), ("bw_ea", in_ea, "fc_ea")):
-        y, v = butterworth2_step(x[name][0], x[name][1], inp, p[fc], dt)
+        y, v = butterworth2_step(x[name][0], x[name][1], inp, p[fc], dt, ctx.scheme == "midpoint")
         nxt[name] = (y, v)
     nxt["lp_ph"] = lowpass1_step(x["lp_ph"], s["T_gh"], p["fc_ph"], dt)
     nxt["lp_pa"] = lowpass1_step(x["lp_pa"], s["T_ga"], p["fc_pa"], dt)

@@ -1,0 +1,145 @@
+"""Small bounded nonlinear least squares with IPOPT: min ‖r(θ)‖² subject to lo ≤ θ ≤ hi.
+
+For problems whose residual and exact Jacobian come from numeric code (the Freiburg FRFs
+through the quasi-linear loop, a single-shooting residual): IPOPT gets f = ‖r‖², ∇f = 2Jᵀr
+and the Gauss–Newton Hessian 2JᵀJ + λI (Levenberg–Marquardt damping λ = λ₀ + λ_rel·f, as
+in the multiple-shooting NLP) through CasADi callbacks. Convergence is judged as
+everywhere in the package (``solver.py``): the Gauss–Newton model's predicted relative
+decrease within the bounds, not IPOPT's exit.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .solver import STATIONARY_TOL, NumericFunction, predicted_decrease
+
+__all__ = ["LeastSquaresResult", "ipopt_least_squares"]
+
+
+@dataclass
+class LeastSquaresResult:
+    theta: np.ndarray
+    cost: float  # ‖r‖²
+    converged: bool
+    status: str
+    iterations: int
+    evaluations: int
+    wall_s: float
+    predicted_decrease: float
+    history: list = field(default_factory=list)  # (t_s, theta, f) per iteration
+
+
+class _Cache:
+    """r and J at the last point (IPOPT asks for f, ∇f and the Hessian at the same point)."""
+
+    def __init__(self, fun):
+        self.fun, self.key, self.n = fun, None, 0
+
+    def __call__(self, th):
+        k = th.tobytes()
+        if k != self.key:
+            self.r, self.J = self.fun(th)
+            self.r, self.J = np.asarray(self.r, float), np.asarray(self.J, float)
+            self.key = k
+            self.n += 1
+        return self.r, self.J
+
+
+def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping: float = 1e-10,
+                        damping_rel: float = 1e-3, tol: float = STATIONARY_TOL, verbose: bool = False,
+                        stall_iter: int = 5) -> LeastSquaresResult:
+    """Solve min ‖r(θ)‖² within [lower, upper]; ``fun(θ) -> (r, J)`` (numpy).
+
+    Stops at a stationary point (predicted relative decrease < ``tol``, checked whenever the
+    objective fell by less than 1e-4 relative over ``stall_iter`` iterations) or by IPOPT's
+    own tests or iteration limit."""
+    theta0 = np.clip(np.asarray(theta0, float), lower, upper)
+    n = len(theta0)
+    cache = _Cache(fun)
+    dense = ca.Sparsity.dense
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    iu, ju = np.triu_indices(n)
+    hs = ca.Sparsity.upper(n)
+
+    def f_(x):
+        r, _ = cache(x)
+        return [float(r @ r)]
+
+    def grad(x, p):
+        r, J = cache(x)
+        return [float(r @ r), 2.0 * J.T @ r]
+
+    def hess(x, p, lf, lg):
+        r, J = cache(x)
+        H = 2.0 * J.T @ J + (damping + damping_rel * float(r @ r)) * np.eye(n)
+        return [ca.DM(hs, (float(lf[0]) * H)[iu, ju][np.lexsort((iu, ju))].tolist())]
+
+    fns = {
+        "f": NumericFunction("ls_f", [("x", dense(n))], [("f", dense(1))], f_),
+        "grad_f": NumericFunction("ls_grad_f", [("x", dense(n)), ("p", dense(0))],
+                                  [("f", dense(1)), ("grad_f_x", dense(n))], grad),
+        "hess": NumericFunction("ls_hess", [("x", dense(n)), ("p", dense(0)), ("lam_f", dense(1)),
+                                            ("lam_g", dense(0))], [("hess_gamma_x_x", hs)], hess),
+    }
+    history, t0 = [], time.perf_counter()
+    stop = {"stationary": None}
+
+    class Recorder(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.construct("ls_iter", {})
+
+        def get_n_in(self):
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i):
+            return "ret"
+
+        def get_sparsity_in(self, i):
+            nm = ca.nlpsol_out(i)
+            if nm == "f":
+                return ca.Sparsity.scalar()
+            if nm in ("x", "lam_x"):
+                return dense(n)
+            return ca.Sparsity(0, 0)
+
+        def eval(self, arg):
+            x = np.asarray(arg[0]).ravel()
+            f = float(arg[1])
+            history.append((time.perf_counter() - t0, x.copy(), f))
+            if len(history) > stall_iter and history[-1 - stall_iter][2] - f < 1e-4 * f:
+                r, J = cache(x)
+                dec = predicted_decrease(r, J, lower, upper, x)
+                if dec < tol:
+                    stop["stationary"] = dec
+                    return [1]
+            return [0]
+
+    rec = Recorder()
+    X = ca.MX.sym("x", n)
+    opts = {"print_time": False, "ipopt.sb": "yes", "ipopt.print_level": 5 if verbose else 0,
+            "ipopt.max_iter": int(max_iter), "ipopt.tol": 1e-12, "ipopt.acceptable_tol": 1e-9,
+            "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-8,
+            "ipopt.bound_frac": 1e-8, "ipopt.linear_solver": "mumps", "grad_f": fns["grad_f"],
+            "hess_lag": fns["hess"], "no_nlp_grad": True, "iteration_callback": rec,
+            "show_eval_warnings": False}
+    solver = ca.nlpsol("ls", "ipopt", {"x": X, "f": fns["f"](X)}, opts)
+    sol = solver(x0=theta0, lbx=lower, ubx=upper)
+    st = solver.stats()
+    th = np.clip(np.asarray(sol["x"]).ravel(), lower, upper)
+    r, J = cache(th)
+    dec = stop["stationary"] if stop["stationary"] is not None else predicted_decrease(r, J, lower, upper, th)
+    status = "Stationary" if stop["stationary"] is not None else str(st.get("return_status"))
+    cost = float(r @ r)
+    return LeastSquaresResult(th, cost, bool(dec < tol or cost == 0.0), status, int(st.get("iter_count", -1)),
+                              cache.n, time.perf_counter() - t0, float(dec), history)
