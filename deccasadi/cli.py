@@ -151,6 +151,30 @@ def cmd_discover(args):
     return 0
 
 
+def cmd_fit_frf(args):
+    from .runs import run_fit_frf
+
+    args.resume = _run_dir(args)
+    eyes = ("closed", "open") if args.eyes == "both" else (args.eyes,)
+    subjects = [x.strip() for x in args.subjects.split(",") if x.strip()] if args.subjects else None
+    fitted = tuple(x.strip() for x in args.fitted.split(",")) if args.fitted else None
+    if fitted:
+        from .model.parameters import _check_name
+
+        for n in fitted:
+            _check_name(n, "--fitted")
+    res = run_fit_frf(args.frfs, args.out, eyes=eyes, discover=args.discover, subjects=subjects, workers=args.workers,
+                      resume=args.resume, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
+                      fitted=fitted)
+    S = res["summary"]
+    print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf "
+          f"{S['all']['frf_vaf_before'].get('median', float('nan')):.3f} -> {S['all']['frf_vaf_after'].get('median', float('nan')):.3f} "
+          f"(ceiling {S['all']['ceiling'].get('median', float('nan')):.3f}, "
+          f"leave-one-out group mean {S['all']['loo_group_mean'].get('median', float('nan')):.3f})")
+    print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
+    return 0 if S["n_ok"] else 1
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="deccasadi", description="Multisegmental DEC model of human balance in CasADi")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -212,6 +236,20 @@ def build_parser():
     di.add_argument("--quiet", action="store_true")
     di.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
     di.set_defaults(fn=cmd_discover)
+
+    fr = sub.add_parser("fit-frf", help="fit tilt FRFs (the schema of freiburg_np_frf.csv), with baselines and the loop")
+    fr.add_argument("frfs", help="FRF CSV: subject, eyes, segment, tilt_pp_deg, freq_hz, frf_re, frf_im")
+    fr.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
+    fr.add_argument("--subjects", help="comma-separated subset (the group fits and baselines use everybody)")
+    fr.add_argument("--discover", action="store_true", help="try the effects on held-out amplitudes")
+    fr.add_argument("--fitted", help="comma-separated parameters to fit per person (default: decided by the data)")
+    fr.add_argument("--workers", type=int)
+    fr.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR")
+    fr.add_argument("--executor", choices=("local", "dask"), default="local")
+    fr.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
+    fr.add_argument("--quiet", action="store_true")
+    fr.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
+    fr.set_defaults(fn=cmd_fit_frf)
 
     b = sub.add_parser("bench", help="benchmarks (build and simulation time; --fit; --discover)")
     b.add_argument("--fit", action="store_true")

@@ -20,7 +20,8 @@ __all__ = ["jsonable", "read_json", "read_text", "write_json_atomic", "append_li
 
 def jsonable(x):
     """``x`` with numpy arrays and scalars turned into lists and numbers, tuples into lists,
-    keys into strings, and non-finite floats into None (JSON has no NaN)."""
+    keys into strings, complex numbers into [re, im], and non-finite floats into None (JSON
+    has no NaN)."""
     if isinstance(x, dict):
         return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -30,6 +31,8 @@ def jsonable(x):
     if isinstance(x, (np.floating, float)):
         v = float(x)
         return v if np.isfinite(v) else None
+    if isinstance(x, (complex, np.complexfloating)):
+        return [jsonable(float(x.real)), jsonable(float(x.imag))]  # [re, im]
     if isinstance(x, np.bool_):
         return bool(x)
     if isinstance(x, np.integer):

@@ -93,27 +93,32 @@ def residual_spectrum(spectra: dict, title="Residual spectrum by perturbation", 
     return _finish(fig, axes, title, legend_size=7)
 
 
-def bode(curves: list, title="Tilt FRF", keys=(("hip", 0.5), ("hip", 1.0), ("shoulder", 0.5), ("shoulder", 1.0))):
+def bode(curves: list, title="Tilt FRF", keys=None):
     """Gain and phase of FRFs against frequency.
 
-    ``curves``: list of (label, {(segment, amplitude): complex H (11,)}, style).
+    ``curves``: list of (label, {(segment, amplitude): complex H (11,)}, style); bins that are
+    NaN (not measured) are left out. One colour per amplitude.
     """
     from .data.frf import F_BINS
 
     plt = _plt()
+    keys = keys or sorted({k for _, H, _ in curves for k in H}, key=lambda k: (k[0], k[1]))
     segs = sorted({k[0] for k in keys}, key=lambda s: ("hip", "shoulder").index(s))
+    amps = sorted({k[1] for k in keys})
+    palette = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange")
+    colors = {a: palette[i % len(palette)] for i, a in enumerate(amps)}
     fig, axes = plt.subplots(2, len(segs), figsize=(5.2 * len(segs), 6.0), sharex=True, squeeze=False)
-    colors = {0.5: "tab:blue", 1.0: "tab:red"}
     for j, seg in enumerate(segs):
         for label, H, style in curves:
-            for amp in (0.5, 1.0):
+            for amp in amps:
                 if (seg, amp) not in H:
                     continue
-                h = np.asarray(H[(seg, amp)])
-                ph = np.degrees(np.unwrap(np.angle(h)))
+                h = np.asarray(H[(seg, amp)], complex)
+                ok = np.isfinite(h)
+                ph = np.degrees(np.unwrap(np.angle(h[ok])))
                 kw = dict(color=colors[amp], **style)
-                axes[0, j].loglog(F_BINS, np.abs(h), label=f"{label}, {amp}°", **kw)
-                axes[1, j].semilogx(F_BINS, ph, **kw)
+                axes[0, j].loglog(F_BINS[ok], np.abs(h[ok]), label=f"{label}, {amp:g}°", **kw)
+                axes[1, j].semilogx(F_BINS[ok], ph, **kw)
         name = "leg in space (hip marker)" if seg == "hip" else "trunk in space (shoulder - hip)"
         axes[0, j].set_title(name, fontsize=10)
         axes[0, j].set_ylabel("gain (deg/deg)")
@@ -123,6 +128,38 @@ def bode(curves: list, title="Tilt FRF", keys=(("hip", 0.5), ("hip", 1.0), ("sho
             ax.grid(alpha=0.3, which="both")
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def frf_vaf_against_ceiling(people: list, title="Per-person frf_vaf against what the data can tell"):
+    """Each person-eye fit: frf_vaf (in sample, and on the held-out amplitude) against the
+    noise ceiling, with the leave-one-out group-mean predictor; y = x and the overfitting line
+    y = x + 0.03."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.2, 5.6))
+    marks = {"closed": "o", "open": "s"}
+    for eyes, mk in marks.items():
+        sub = [p for p in people if p.get("success") and p["eyes"] == eyes]
+        if not sub:
+            continue
+        c = np.array([p["ceiling"] for p in sub])
+        ax.scatter(c, [p["frf_vaf_after"] for p in sub], marker=mk, s=22, color="tab:blue",
+                   label=f"fit, eyes {eyes}")
+        ax.scatter(c, [p.get("heldout_frf_vaf") for p in sub], marker=mk, s=14, facecolors="none",
+                   edgecolors="tab:red", label=f"held-out amplitude, eyes {eyes}")
+        ax.scatter(c, [p["loo_group_mean"] for p in sub], marker="x", s=14, color="0.5",
+                   label=f"leave-one-out group mean, eyes {eyes}")
+    lo = 0.3
+    ax.plot([lo, 1], [lo, 1], "k-", lw=0.8, label="ceiling")
+    ax.plot([lo, 1], [lo + 0.03, 1.03], "k:", lw=0.8, label="ceiling + 0.03 (overfitting)")
+    ax.set_xlim(lo, 1.0)
+    ax.set_ylim(lo, 1.03)
+    ax.set_xlabel("noise ceiling (amplitude-replicate estimate)")
+    ax.set_ylabel("frf_vaf")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
 

@@ -109,3 +109,91 @@ def _before_after_figure(res):
                     styles=("--", ":"))
 
 
+
+
+def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None, workers=None, resume=False,
+                progress=True, executor="local", scheduler=None, fitted=None, max_iter=40, options=None) -> dict:
+    """``deccasadi fit-frf``: fit the DEC model to the tilt FRFs in ``path`` (the schema of
+    ``freiburg_np_frf.csv``, ``data/frf_files.py``) and write ``out/result.json`` (people,
+    group fits, summary), ``people.jsonl`` (one line per person as it finishes; ``--resume``
+    continues), figures and ``report.md``."""
+    import numpy as np
+
+    from .data.io import ensure_writable_dir
+    from .experiments.freiburg import load_freiburg
+    from .experiments.frf_fit import frf_study
+    from .plots import bode, frf_vaf_against_ceiling, save
+    from .report import table, write_report, write_result
+
+    d = ensure_writable_dir(out)
+    data = load_freiburg(path=path)
+    if subjects:
+        unknown = [s for s in subjects if not any(k[0] == s for k in data)]
+        if unknown:
+            from .errors import InputError
+
+            raise InputError(f"{path}: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
+    res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume, progress=progress,
+                    executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter, subjects=subjects)
+    S = res["summary"]
+    figs = [save(frf_vaf_against_ceiling(res["people"]), d / "frf_vaf_vs_ceiling.png")]
+    for e, g in res["group"].items():
+        if "H_people_before" not in g:
+            continue
+        curves = [("measured", g["measured"], {"ls": "-", "marker": "o", "ms": 3}),
+                  ("before (mean of the fits)", g["H_people_before"], {"ls": "--"}),
+                  ("after", g["H_people_after"], {"ls": ":"})]
+        figs.append(save(bode(curves, title=f"Group-mean tilt FRF, eyes {e}: measured and model "
+                                           f"(frf_vaf {S.get(f'group_frf_vaf_before_{e}', float('nan')):.3f} before, "
+                                           f"{S.get(f'group_frf_vaf_after_{e}', float('nan')):.3f} after)"),
+                         d / f"bode_group_{e}.png"))
+    for r in [p for p in res["people"] if p.get("success")][:2]:
+        m = data[(r["subject"], r["eyes"])]
+        from .experiments.frf_fit import as_complex
+
+        curves = [("measured", m, {"ls": "-", "marker": "o", "ms": 3}),
+                  ("fit", {k: as_complex(r["H"][f"{k[0]}_{k[1]}"]) for k in m}, {"ls": "--"})]
+        figs.append(save(bode(curves, title=f"{r['subject']}, eyes {r['eyes']}: frf_vaf {r['frf_vaf']:.3f} "
+                                           f"(ceiling {r['ceiling']:.3f})"), d / f"bode_{r['subject']}_{r['eyes']}.png"))
+    people = [{k: v for k, v in r.items() if k not in ("traceback",)} for r in res["people"]]
+    write_result(d, {"people": people, "summary": S, "identifiability": res["identifiability"],
+                     "group": {e: {k: v for k, v in g.items()} for e, g in res["group"].items()}},
+                 options={"path": str(path), "eyes": list(eyes), "discover": discover, **(options or {})})
+
+    def row(tag):
+        x = S.get(tag) or {}
+
+        def med(k):
+            v = x.get(k) or {}
+            return f"{v['median']:.3f} ({v['iqr'][0]:.2f}–{v['iqr'][1]:.2f})" if v.get("n") else "-"
+
+        return [tag, x.get("frf_vaf_before", {}).get("n", 0), med("ceiling"), med("loo_group_mean"),
+                med("frf_vaf_before"), med("frf_vaf_after"), med("heldout_frf_vaf"),
+                f"{100 * x['beats_loo']:.0f} %" if x.get("beats_loo") is not None else "-",
+                ", ".join(f"{k} {v}" for k, v in (x.get("selected") or {}).items())]
+
+    tab = table([row(t) for t in ("all", *[e for e in eyes if e in S])],
+                ["", "n", "ceiling", "leave-one-out group mean", "frf_vaf before", "after", "held-out amplitude",
+                 "beats group mean", "selected"])
+    pt = S.get("population_tests") or {}
+    ptab = table([[k, v["n"], v["median_heldout_gain"], v["n_passing"], v["n_selected"], v["wilcoxon_p"]]
+                  for k, v in pt.items()], ["effect", "people", "median held-out gain", "passing", "selected",
+                                              "Wilcoxon p (gain > 0)"]) if pt else "not run"
+    unex = "\n\n".join(f"eyes {e}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in (S.get(f"unexplained_{e}") or {}).items()
+                                               if v is not None) for e in eyes)
+    write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
+        ("Population", f"{S['n_ok']} of {S['n']} person-eye fits succeeded in {S['wall_s']:.0f} s. Fitted per person "
+         f"(decided by the identifiability at the group fit): {S['fitted']}. Medians (IQR):\n\n" + tab,
+         [f.name for f in figs[:1]]),
+        ("Group-mean FRFs", "frf_vaf of the mean of the people's model FRFs against the measured group mean: " +
+         ", ".join(f"eyes {e} {S.get(f'group_frf_vaf_before_{e}', float('nan')):.3f} before, "
+                   f"{S.get(f'group_frf_vaf_after_{e}', float('nan')):.3f} after" for e in eyes) +
+         ". Gain ratio of the smaller to the larger amplitude below 0.4 Hz (measured / model): " +
+         "; ".join(f"eyes {e}: " + ", ".join(f"{seg} {v['measured']:.2f} / {v['model']:.2f}"
+                                             for seg, v in (S.get(f"gain_ratio_below_0.4Hz_{e}") or {}).items())
+                   for e in eyes), [f.name for f in figs[1:]]),
+        ("The loop", ptab, []),
+        ("What stays unexplained", "Residual power relative to the measured FRF power, per segment and band:\n\n"
+         + unex, []),
+    ])
+    return res

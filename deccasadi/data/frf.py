@@ -40,15 +40,23 @@ BINS = ((1,), (3,), (5, 7), (7, 9), (9, 11, 13), (11, 13, 15, 17), (15, 17, 19, 
 F_BINS = np.array([np.mean(b) * 0.05 for b in BINS])
 
 
+_DFT = {}
+
+
+def _dft_matrix(N, fs, n_lines, f0):
+    key = (N, fs, n_lines, f0)
+    if key not in _DFT:  # a few fixed window lengths: built once per process
+        k = np.arange(N)
+        n = np.arange(1, n_lines + 1)
+        _DFT[key] = (2.0 / N) * np.exp(-2j * np.pi * np.outer(n, k) * f0 / fs)
+    return _DFT[key]
+
+
 def dft_lines(x, fs=FS_LAB, n_lines=50, f0=0.05) -> np.ndarray:
     """DFT of a window at lines n·f0, n = 1…n_lines, scaled so a unit sinusoid has unit amplitude
     (``dft.m``): X_n = (2/N) Σ x_k e^{−i 2π n f0 k/fs}."""
     x = np.asarray(x, float)
-    N = len(x)
-    k = np.arange(N)
-    n = np.arange(1, n_lines + 1)
-    E = np.exp(-2j * np.pi * np.outer(n, k) * f0 / fs)
-    return (2.0 / N) * E @ x
+    return _dft_matrix(len(x), fs, n_lines, f0) @ x
 
 
 def window_starts(n_samples: int) -> list:

@@ -230,7 +230,8 @@ class FreiburgProblem:
     """Fit one person and eye condition (both amplitudes at once, or the given ones)."""
 
     def __init__(self, measured: dict, eyes: str, body=None, base=None, fitted=FRF_FITTED, effects=(),
-                 amplitudes=AMPS, weighting="relative", translation_shift=0.0, objectives=None):
+                 amplitudes=AMPS, weighting="relative", translation_shift=0.0, objectives=None,
+                 translations=TRANSLATIONS):
         from ..model.body import Body
         from ..model.parameters import ParameterSet
 
@@ -242,7 +243,8 @@ class FreiburgProblem:
         self.fitted = tuple(fitted)
         self.spec = ModelSpec(vision=(eyes == "open"), effects=tuple(effects))
         self.amplitudes = tuple(amplitudes)
-        self.exp = FreiburgExperiment(amplitudes=tuple(sorted(set(self.amplitudes))), translation_shift=translation_shift)
+        self.exp = FreiburgExperiment(amplitudes=tuple(sorted(set(self.amplitudes))), translations=tuple(translations),
+                                      translation_shift=translation_shift)
         self.weighting = weighting
         # FRF objectives by (leg length, weighting, amplitudes, translation shift): a dict
         # shared by the problems of one person's data (effects do not change the objective)

@@ -34,16 +34,18 @@ class LeastSquaresResult:
 
 
 class _Cache:
-    """r and J at the last point (IPOPT asks for f, ∇f and the Hessian at the same point)."""
+    """r (and J) at the last point: IPOPT asks for f, ∇f and the Hessian at the same point, and
+    for f alone at line-search trial points. ``fun(θ, jac)`` computes J only when asked."""
 
     def __init__(self, fun):
-        self.fun, self.key, self.n = fun, None, 0
+        self.fun, self.key, self.n, self.J = fun, None, 0, None
 
-    def __call__(self, th):
+    def __call__(self, th, jac=True):
         k = th.tobytes()
-        if k != self.key:
-            self.r, self.J = self.fun(th)
-            self.r, self.J = np.asarray(self.r, float), np.asarray(self.J, float)
+        if k != self.key or (jac and self.J is None):
+            r, J = self.fun(th, jac)
+            self.r = np.asarray(r, float)
+            self.J = None if J is None else np.asarray(J, float)
             self.key = k
             self.n += 1
         return self.r, self.J
@@ -52,7 +54,8 @@ class _Cache:
 def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping: float = 1e-10,
                         damping_rel: float = 1e-3, tol: float = STATIONARY_TOL, verbose: bool = False,
                         stall_iter: int = 5) -> LeastSquaresResult:
-    """Solve min ‖r(θ)‖² within [lower, upper]; ``fun(θ) -> (r, J)`` (numpy).
+    """Solve min ‖r(θ)‖² within [lower, upper]; ``fun(θ, jac=True) -> (r, J or None)`` (numpy;
+    J is asked for only where IPOPT needs derivatives).
 
     Stops at a stationary point (predicted relative decrease < ``tol``, checked whenever the
     objective fell by less than 1e-4 relative over ``stall_iter`` iterations) or by IPOPT's
@@ -66,7 +69,7 @@ def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping:
     hs = ca.Sparsity.upper(n)
 
     def f_(x):
-        r, _ = cache(x)
+        r, _ = cache(x, jac=False)
         return [float(r @ r)]
 
     def grad(x, p):

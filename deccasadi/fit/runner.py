@@ -54,9 +54,13 @@ def _child(conn, fn, shared, index, payload, args):
 
 
 def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, progress=False, executor="local",
-              scheduler=None, label="tasks", journal="starts.jsonl") -> list:
+              scheduler=None, label="tasks", journal="starts.jsonl", persistent=False) -> list:
     """Run ``fn(shared, index, payload, *args)`` for each ``(index, payload)`` in ``tasks``.
 
+    ``persistent``: the local workers live for the whole run and take task after task (for
+    many short tasks that share costly set-up, e.g. the Freiburg people: a worker keeps what
+    it built); a worker that dies fails its current task and is replaced. Otherwise every
+    task gets a fresh process.
     Returns the list of records (dicts with at least ``index`` and ``success``).
     """
     jpath = None
@@ -97,6 +101,8 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
             if workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1":
                 for i, p in todo:
                     finish(fn(shared, i, p, *args))
+            elif persistent:
+                _run_pool(fn, shared, todo, args, max(1, int(workers)), finish)
             else:
                 _run_local(fn, shared, todo, args, max(1, int(workers)), finish)
         else:
@@ -140,6 +146,75 @@ def _run_local(fn, shared, todo, args, workers, finish):
                 conn.close()
                 del active[conn]
                 finish(rec)
+
+
+def _pool_worker(conn, fn, shared, args):
+    """A persistent worker: (index, payload) in, record out, until None."""
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        index, payload = job
+        try:
+            rec = fn(shared, index, payload, *args)
+        except BaseException as e:  # pragma: no cover - fn records its own failures
+            rec = {"index": index, "success": False, "reason": f"{type(e).__name__}: {e}"}
+        conn.send(rec)
+
+
+def _run_pool(fn, shared, todo, args, workers, finish):
+    ctx = mp.get_context("spawn")
+    queue = list(todo)
+    idle, busy = [], {}  # busy: connection -> (process, index, started)
+
+    def spawn():
+        a, b = ctx.Pipe(duplex=True)
+        proc = ctx.Process(target=_pool_worker, args=(b, fn, shared, args), daemon=True)
+        proc.start()
+        b.close()
+        return a, proc
+
+    try:
+        while queue or busy:
+            while queue and len(busy) < workers:
+                conn, proc = idle.pop() if idle else spawn()
+                i, p = queue.pop(0)
+                conn.send((i, p))
+                busy[conn] = (proc, i, time.perf_counter())
+            ready = wait(list(busy) + [b[0].sentinel for b in busy.values()], timeout=1.0)
+            for conn in list(busy):
+                proc, i, t0 = busy[conn]
+                if conn not in ready and proc.sentinel not in ready:
+                    continue
+                rec = None
+                try:
+                    if conn.poll():
+                        rec = conn.recv()
+                    elif proc.is_alive():
+                        continue
+                except (EOFError, OSError):  # the worker's end closed: it died
+                    rec = None
+                del busy[conn]
+                if rec is None:  # the worker died with this task: record it, replace the worker
+                    proc.join(timeout=5)
+                    rec = {"index": i, "success": False, "wall_s": time.perf_counter() - t0,
+                           "reason": f"worker process died (exit code {proc.exitcode})"}
+                    conn.close()
+                else:
+                    idle.append((conn, proc))
+                finish(rec)
+    finally:
+        for conn, proc in idle + [(c, b[0]) for c, b in busy.items()]:
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+            proc.join(timeout=2)
+            if proc.is_alive():
+                proc.kill()
 
 
 def _run_dask(fn, shared, todo, args, scheduler, finish):

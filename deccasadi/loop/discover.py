@@ -174,10 +174,11 @@ def _attribution_match(r, corr, conds, attribute, stimulus_lines):
 
 
 def score_step_start(base_start: dict, effect, step: dict) -> dict:
-    """``base_start`` with the effect's parameters at the score test's linear prediction
-    from their null values, no larger than the documented moderate magnitude (a linear
-    step can overshoot into a fall) and inside the bounds; a nuisance parameter of the
-    score test (not in ``step``) at its default."""
+    """``base_start`` with the effect's parameters at the score test's linear prediction from
+    their null values, clipped into the bounds (no closer than 0.1 % of the range to a bound);
+    a nuisance parameter of the score test (not in ``step``) at its registry default. Nothing
+    here depends on the effect's documented moderate magnitude: how far along the step the
+    refit starts is decided by the forward error (``_backtrack``)."""
     from ..model.parameters import REGISTRY
 
     start = dict(base_start)
@@ -185,8 +186,7 @@ def score_step_start(base_start: dict, effect, step: dict) -> dict:
         p = REGISTRY[pn]
         span = p.upper - p.lower
         if pn in step:
-            size = abs(effect.moderate.get(pn, p.default) - p.default) or 0.1 * span
-            v = p.default + float(np.clip(step[pn], -size, size))
+            v = p.default + float(step[pn])
             start[pn] = float(np.clip(v, p.lower + 1e-3 * span, p.upper - 1e-3 * span))
         else:
             start[pn] = float(p.default)

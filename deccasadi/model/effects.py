@@ -52,8 +52,8 @@ class Effect:
         return {p.name: p.default for p in self.params}
 
 
-def _par(effect, name, symbol, unit, null, lower, upper, meaning):
-    p = Parameter(name, symbol, unit, "effect", null, lower, upper, meaning, "effect", effect=effect)
+def _par(effect, name, symbol, unit, null, lower, upper, meaning, kind="effect"):
+    p = Parameter(name, symbol, unit, "effect", null, lower, upper, meaning, kind, effect=effect)
     register_effect_parameter(p)
     return p
 
@@ -157,7 +157,8 @@ _E = [
         "torque_feedback",
         "positive feedback of the active ankle torque through a slow low-pass (Peterka's torque feedback)",
         (_par("torque_feedback", "g_tf", "G_{tf}", "1", 0.0, 0.0, 1.0, "gain of the positive ankle-torque feedback"),
-         _par("torque_feedback", "tau_tf", r"\tau_{tf}", "s", 5.0, 0.5, 30.0, "time constant of the torque-feedback low-pass")),
+         _par("torque_feedback", "tau_tf", r"\tau_{tf}", "s", 5.0, 0.5, 30.0, "time constant of the torque-feedback low-pass",
+              "time_constant")),
         moderate={"g_tf": 0.35, "tau_tf": 2.0},
         score=("g_tf",),
         states=(("lp", 1),),

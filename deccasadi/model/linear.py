@@ -31,7 +31,7 @@ from .dec import INPUTS, ModelSpec, build_model
 from .dec.context import DZ_INPUT
 from .parameters import REGISTRY
 
-__all__ = ["LinearizedLoop", "THRESHOLDS", "prts_gain", "statistical_gains"]
+__all__ = ["LinearizedLoop", "THRESHOLDS", "PRE_GAIN", "prts_gain", "recorded_gain", "statistical_gains"]
 
 #: the dead zones of the model, in the order of the gain vector
 THRESHOLDS = tuple(DZ_INPUT)
@@ -46,6 +46,41 @@ def prts_gain(g, T, v, spec: ModelSpec, name: str = "t_fs"):
         return dead_zone_smooth(x, T, smoothing_width(T, floor, spec.kappa)) / x
     lib = ca if isinstance(x, (ca.SX, ca.MX)) else np
     return lib.fmax(x - T, 0) / x if lib is ca else np.maximum(x - T, 0.0) / x
+
+
+#: the gain that multiplies each dead zone's input (None: the fusion thresholds act on the
+#: visual-scene estimate directly)
+PRE_GAIN = {"t_f1": None, "t_f2": None, "t_ih": "g_ih", "t_gh": "g_gh", "t_eh": "g_eh", "t_ls": "g_ls",
+            "t_ga": "g_ga", "t_ea": "g_ea", "t_fs": "g_fs"}
+
+
+def recorded_gain(s, g, T, spec: ModelSpec, name: str):
+    """Describing gain of dead zone ``name`` for the input x = g·s over recorded samples s:
+    κ = Σ x·dz(x)/Σ x², and its derivatives (dκ/dg, dκ/dT). Exact for the signal shape s
+    (for a PRTS velocity s = ±v it is :func:`prts_gain`); ``s`` may be (trials, samples),
+    giving one κ per trial."""
+    s = np.atleast_2d(np.asarray(s, float))
+    x = g * s
+    xx = np.sum(x * x, axis=1)
+    if spec.smooth:
+        fl, kap = REGISTRY[name].smooth_floor, spec.kappa
+        w = kap * T + fl
+        a = np.sqrt((x - T) ** 2 + w ** 2)
+        b = np.sqrt((x + T) ** 2 + w ** 2)
+        d = x + 0.5 * (a - b)
+        dd_dx = 1 + 0.5 * ((x - T) / a - (x + T) / b)
+        dd_dT = 0.5 * ((-(x - T) + w * kap) / a - ((x + T) + w * kap) / b)
+    else:
+        d = np.maximum(x - T, 0) + np.minimum(x + T, 0)
+        dd_dx = (np.abs(x) > T).astype(float)
+        dd_dT = -np.sign(x) * (np.abs(x) > T)
+    xd = np.sum(x * d, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(xx > 0, xd / xx, 1.0)
+        dxd_dg = np.sum(s * d + x * dd_dx * s, axis=1)
+        dk_dg = np.where(xx > 0, (dxd_dg * xx - xd * 2 * np.sum(x * s, axis=1)) / xx ** 2, 0.0)
+        dk_dT = np.where(xx > 0, np.sum(x * dd_dT, axis=1) / xx, 0.0)
+    return k, dk_dg, dk_dT
 
 
 def statistical_gains(sim_result, params, spec: ModelSpec, window=None) -> dict:
@@ -99,13 +134,108 @@ class LinearizedLoop:
             outs += [ca.densify(ca.jacobian(ca.vec(J0), psel)), ca.densify(ca.jacobian(w, psel)),
                      ca.densify(ca.jacobian(ca.vec(J0), g))]
         self._lin = ca.Function("lin", [p, g], outs)
+        from ..sim.compile import BufferedFunction
+
+        self._lin_buf = BufferedFunction(self._lin, {})  # numpy in and out without DM conversion
         self.n, self.nT = n, nT
         self._idx = idx
+        self._mkey = None
 
-    def matrices(self, p, gains):
-        """(J0, w[, dJ0, dw]) at the parameter vector ``p`` and gains (mapping or vector)."""
+    def matrices(self, p, gains, derivatives=True):
+        """(J0, w[, dJ0, dw, dJ0/dgains]) at the parameter vector ``p`` and gains (mapping or vector)."""
         g = np.array([gains[k] for k in THRESHOLDS], float) if isinstance(gains, dict) else np.asarray(gains, float)
-        return [np.asarray(v) for v in self._lin(p, g)]
+        key = (np.asarray(p, float).tobytes(), g.tobytes())
+        if key != self._mkey:
+            self._mval = [np.array(v) for v in self._lin_buf({0: np.asarray(p, float), 1: g})]
+            self._mkey = key
+        return self._mval
+
+    def _assemble(self, J0, w):
+        """The full step matrix from the core's Jacobian blocks and the delay weights (bilinear)."""
+        m, n, nT, D = self.model, self.n, self.nT, self.model.D
+        Ax, AT = J0[:n, :n], J0[:n, n:n + nT]
+        Gx, GT = J0[n + 2:, :n], J0[n + 2:, n:n + nT]
+        N = n + 2 * D
+        Wm = np.zeros((nT, N))  # T = Wm x
+        for i, (ln, _) in enumerate(m.reads):
+            c0 = n + (0 if ln == "h" else D)
+            Wm[i, c0:c0 + D] = w[i * D:(i + 1) * D]
+        A = np.zeros((N, N))
+        A[:n, :n] = Ax
+        A[:n] += AT @ Wm
+        G = np.zeros((2, N))
+        G[:, :n] = Gx
+        G += GT @ Wm
+        for k, c0 in ((0, n), (1, n + D)):
+            A[c0] = G[k]
+        return A
+
+    def step_matrix(self, p, gains, J0=None, w=None) -> np.ndarray:
+        """The full linearised step x⁺ = A x (core states and both delay lines)."""
+        if J0 is None:
+            J0, w = self.matrices(p, gains)[:2]
+        A = self._assemble(J0, np.asarray(w).ravel())
+        D, n = self.model.D, self.n
+        for c0 in (n, n + D):  # the delay lines shift
+            A[c0 + 1:c0 + D, c0:c0 + D - 1] = np.eye(D - 1)
+        return A
+
+    def stability(self, p, gains, rho_max: float = 0.9995, derivatives=False, dgains=None):
+        """(excess, d excess/dp, ρ): the loop's instability as a number that is zero when stable.
+
+        ``excess`` = Σ max(0, |λ| − ``rho_max``) over the eigenvalues λ of the linearised step,
+        leaving out pure integrators of an input (x⁺ = x + input: the foot-space estimate) and
+        eigenvalues at exactly 1 (a continuum of equilibria: a constant offset of the
+        integrated leg-space estimate compensated by the posture); ``rho_max`` = 0.9995 at
+        10 ms is a decay rate of 0.05 s⁻¹, slower than any mode the data can show and faster
+        than the 0.01 Hz low-passes' own modes (0.9994). Its derivative w.r.t. the ``wrt``
+        parameters is the first-order eigenvalue perturbation Re(λ̄/|λ| · uᴴ dA v / uᴴ v).
+        ρ is the largest such |λ|."""
+        res = self.matrices(p, gains, derivatives)
+        J0, w = res[0], res[1].ravel()
+        A = self.step_matrix(p, gains, J0, w)
+        N = A.shape[0]
+        eye = np.eye(N)
+        keep = ~np.all(np.abs(A - eye) < 1e-14, axis=1)
+        Ak = A[np.ix_(keep, keep)]
+        lam = np.linalg.eigvals(Ak)
+        live = np.abs(lam - 1.0) > 1e-7
+        mag = np.abs(lam)
+        rho = float(np.max(np.where(live, mag, 0.0)))
+        active = np.flatnonzero(live & (mag > rho_max))
+        excess = float(np.sum(mag[active] - rho_max))
+        if not derivatives:
+            return excess, None, rho
+        npar = len(self._idx)
+        dex = np.zeros(npar)
+        if len(active) == 0:
+            return excess, dex, rho
+        lam, V = np.linalg.eig(Ak)  # the same eigenvalues, now with their vectors
+        mag = np.abs(lam)
+        active = np.flatnonzero((np.abs(lam - 1.0) > 1e-7) & (mag > rho_max))
+        lamT, Ul = np.linalg.eig(Ak.T)
+        dJ = res[2].reshape(J0.shape[0], J0.shape[1], npar, order="F")
+        if dgains is not None:
+            dJg = res[4].reshape(J0.shape[0], J0.shape[1], len(THRESHOLDS), order="F")
+            dJ = dJ + np.einsum("abg,gq->abq", dJg, np.asarray(dgains, float))
+        dw = res[3]
+        A0 = self._assemble(J0, np.zeros_like(w))
+        # the assembly is linear in J0 plus a bilinear J0·w term:
+        # dA = assemble(dJ0, w) + assemble(J0, dw) − assemble(J0, 0)
+        dAs = [(self._assemble(dJ[:, :, q], w) + self._assemble(J0, dw[:, q]) - A0)[np.ix_(keep, keep)]
+               for q in range(npar)]
+        for i in active:
+            j = int(np.argmin(np.abs(lamT - lam[i])))
+            u, v = Ul[:, j], V[:, i]
+            phase = np.conj(lam[i]) / abs(lam[i]) / (u @ v)
+            for q in range(npar):
+                dex[q] += float(np.real(phase * (u @ dAs[q] @ v)))
+        return excess, dex, rho
+
+    def spectral_radius(self, p, gains) -> float:
+        """Largest |eigenvalue| of the linearised step (pure input integrators and the continuum
+        of equilibria left out): below 1 iff the quasi-linear loop is stable."""
+        return self.stability(p, gains)[2]
 
     def frf(self, p, gains, freqs, U, out=None, derivatives=False, dgains=None):
         """Frequency response of the outputs ``out`` (rows of a (k, 2) matrix on [LS, TS];
@@ -138,37 +268,48 @@ class LinearizedLoop:
             dAx, dAT, dAu = dJ[:n, :n], dJ[:n, n:n + nT], dJ[:n, n + nT:]
             dCx, dCT, dCu = dJ[n:n + 2, :n], dJ[n:n + 2, n:n + nT], dJ[n:n + 2, n + nT:]
             dGx, dGT, dGu = dJ[n + 2:, :n], dJ[n + 2:, n:n + nT], dJ[n + 2:, n + nT:]
+        # all frequencies at once: leading axis f
         I_n, I_T = np.eye(n), np.eye(nT)
-        for k, z in enumerate(zs):
-            zj = z ** (-jpow)
-            Wsel = np.zeros((nT, 2), complex)
-            for i in range(nT):
-                Wsel[i, lines[i]] = w[i * D:(i + 1) * D] @ zj
-            Uz = np.asarray(U(z) if callable(U) else U, complex).reshape(nu)
-            P = I_T - Wsel @ GT
-            M = np.linalg.solve(P, Wsel)
-            K = z * I_n - Ax - AT @ M @ Gx
-            R = Au @ Uz + AT @ (M @ (Gu @ Uz))
-            xc = np.linalg.solve(K, R)
-            GxU = Gx @ xc + Gu @ Uz
-            T = M @ GxU
-            y = Cx @ xc + CT @ T + Cu @ Uz
-            H[k] = Mo @ y
-            if derivatives:  # forward derivatives of every step above, all parameters at once
-                dW = np.zeros((nT, 2, npar), complex)
-                for i in range(nT):
-                    dW[i, lines[i], :] = zj @ dwp[i * D:(i + 1) * D, :]
-                dP = -(np.einsum("ijq,jk->ikq", dW, GT) + np.einsum("ij,jkq->ikq", Wsel, dGT))
-                dM = np.linalg.solve(P, (dW - np.einsum("ijq,jk->ikq", dP, M)).reshape(nT, -1)).reshape(nT, 2, npar)
-                MGx, MGuU = M @ Gx, M @ (Gu @ Uz)
-                dK = -(dAx + np.einsum("ijq,jk->ikq", dAT, MGx) + np.einsum("ij,jkq,kl->ilq", AT, dM, Gx)
-                       + np.einsum("ij,jkq->ikq", AT @ M, dGx))
-                dR = (np.einsum("ijq,j->iq", dAu, Uz) + np.einsum("ijq,j->iq", dAT, MGuU)
-                      + AT @ np.einsum("ijq,j->iq", dM, Gu @ Uz) + (AT @ M) @ np.einsum("ijq,j->iq", dGu, Uz))
-                dxc = np.linalg.solve(K, dR - np.einsum("ijq,j->iq", dK, xc))
-                dT = (np.einsum("ijq,j->iq", dM, GxU)
-                      + M @ (np.einsum("ijq,j->iq", dGx, xc) + Gx @ dxc + np.einsum("ijq,j->iq", dGu, Uz)))
-                dy = (np.einsum("ijq,j->iq", dCx, xc) + Cx @ dxc + np.einsum("ijq,j->iq", dCT, T) + CT @ dT
-                      + np.einsum("ijq,j->iq", dCu, Uz))
-                dH[k] = Mo @ dy
-        return (H, dH) if derivatives else H
+        nf = len(zs)
+        Zj = zs[:, None] ** (-jpow[None, :])  # (f, D)
+        Wsel = np.zeros((nf, nT, 2), complex)
+        for i in range(nT):
+            Wsel[:, i, lines[i]] = Zj @ w[i * D:(i + 1) * D]
+        Uz = np.array([np.asarray(U(z) if callable(U) else U, complex).reshape(nu) for z in zs])  # (f, nu)
+        P = I_T[None] - Wsel @ GT  # (f, nT, nT)
+        M = np.linalg.solve(P, Wsel)  # (f, nT, 2)
+        K = zs[:, None, None] * I_n[None] - Ax[None] - AT[None] @ M @ Gx[None]
+        GuU = Uz @ Gu.T  # (f, 2)
+        R = Uz @ Au.T + np.einsum("ij,fjk,fk->fi", AT, M, GuU)
+        xc = np.linalg.solve(K, R[..., None])[..., 0]  # (f, n)
+        GxU = xc @ Gx.T + GuU  # (f, 2)
+        T = np.einsum("fij,fj->fi", M, GxU)
+        y = xc @ Cx.T + T @ CT.T + Uz @ Cu.T
+        H = y @ Mo.T
+        if not derivatives:
+            return H
+        # forward derivatives of every step above, all parameters and frequencies at once
+        dW = np.zeros((nf, nT, 2, npar), complex)
+        for i in range(nT):
+            dW[:, i, lines[i], :] = Zj @ dwp[i * D:(i + 1) * D, :]
+        dP = -(np.einsum("fijq,jk->fikq", dW, GT) + np.einsum("fij,jkq->fikq", Wsel, dGT))
+        rhs = dW - np.einsum("fijq,fjk->fikq", dP, M)
+        dM = np.linalg.solve(P, rhs.reshape(nf, nT, -1)).reshape(nf, nT, 2, npar)
+        MGx = M @ Gx[None]  # (f, nT, n)
+        MGuU = np.einsum("fij,fj->fi", M, GuU)  # (f, nT)
+        AM = AT[None] @ M  # (f, n, 2)
+        ATdMGx = np.moveaxis(AT[None, None] @ np.moveaxis(dM, 3, 1) @ Gx[None, None], 1, 3)  # (f, n, n, q)
+        dK = -(dAx[None] + np.einsum("ijq,fjk->fikq", dAT, MGx, optimize=True) + ATdMGx
+               + np.einsum("fij,jkq->fikq", AM, dGx, optimize=True))
+        dGuU = np.einsum("ijq,fj->fiq", dGu, Uz)
+        dMGuU = np.einsum("fjkq,fk->fjq", dM, GuU)
+        dR = (np.einsum("ijq,fj->fiq", dAu, Uz) + np.einsum("ijq,fj->fiq", dAT, MGuU)
+              + AT[None] @ dMGuU + AM @ dGuU)
+        dxc = np.linalg.solve(K, dR - np.einsum("fijq,fj->fiq", dK, xc))
+        dGxU = np.einsum("ijq,fj->fiq", dGx, xc) + np.einsum("ij,fjq->fiq", Gx, dxc) + dGuU
+        dT = np.einsum("fijq,fj->fiq", dM, GxU) + np.einsum("fij,fjq->fiq", M, dGxU)
+        dy = (np.einsum("ijq,fj->fiq", dCx, xc) + np.einsum("ij,fjq->fiq", Cx, dxc)
+              + np.einsum("ijq,fj->fiq", dCT, T) + np.einsum("ij,fjq->fiq", CT, dT)
+              + np.einsum("ijq,fj->fiq", dCu, Uz))
+        dH = np.einsum("ki,fiq->fkq", Mo, dy)
+        return H, dH

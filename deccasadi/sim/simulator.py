@@ -8,6 +8,7 @@ raises :class:`~deccasadi.errors.FallError` naming the time and the condition.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -87,18 +88,26 @@ class Simulator:
         self._trial_fns: dict = {}
 
     # --- Functions ---------------------------------------------------------------------
-    def trial_function(self, N: int, signals: bool = False) -> ca.Function:
+    def trial_function(self, N: int, signals=False) -> ca.Function:
         """(x0, U, p, w) -> (Y, x_N): N steps from x0 (Y stacks the internal signals too
-        with ``signals``). Trials run cycle by cycle through the one-cycle Function."""
+        with ``signals``: True for every one in ``model.signal_names`` order, or a tuple of
+        names in that order). Trials run cycle by cycle through the one-cycle Function."""
+        if signals and signals is not True:
+            signals = tuple(signals)
+            bad = [n for n in signals if n not in self.model.signal_names]
+            if bad:
+                raise InputError(f"unknown signal {bad[0]!r}; known: {', '.join(self.model.signal_names)}")
         key = (N, signals)
         if key not in self._trial_fns:
             m = self.model
             if signals:
-                # one step that also returns every internal signal
+                # one step that also returns the internal signals
                 xs, us = ca.SX.sym("x", m.nx), ca.SX.sym("u", len(INPUTS))
                 ps, ws = ca.SX.sym("p", m.np), ca.SX.sym("w", m.nw)
                 xn, y = m.step(xs, us, ps, ws)
                 sig = m.probe(xs, us, ps, ws)
+                if signals is not True:
+                    sig = ca.vertcat(*[sig[m.signal_names.index(n)] for n in signals])
                 step = ca.Function("step_sig", [xs, us, ps, ws], [xn, ca.vertcat(y, sig)])
             else:
                 step = m.step
@@ -108,9 +117,12 @@ class Simulator:
             p = ca.MX.sym("p", m.np)
             w = ca.MX.sym("w", m.nw)
             X, Y = acc(x0, U, p, w)
-            f = ca.Function(f"dec_trial_{N}_{int(signals)}", [x0, U, p, w], [Y, X[:, -1]], ["x0", "U", "p", "w"],
+            tag = "all" if signals is True else (f"{len(signals)}sig" if signals else "out")
+            f = ca.Function(f"dec_trial_{N}_{tag}", [x0, U, p, w], [Y, X[:, -1]], ["x0", "U", "p", "w"],
                             ["Y", "xN"])
-            self._trial_fns[key] = compiled(f) if self.compile else f
+            # the cache key: everything the Function is built from (serialising it costs 0.2 s)
+            desc = repr(("trial", N, signals, dataclasses.astuple(self.spec)))
+            self._trial_fns[key] = compiled(f, key=desc) if self.compile else f
         return self._trial_fns[key]
 
     def _buffered(self, N: int, signals: bool = False):

@@ -1,0 +1,807 @@
+"""Fitting the DEC model to tilt FRFs: the quasi-linear search model, baselines, held-out
+amplitudes and the loop.
+
+Search model (docs/model.md, "Freiburg: the quasi-linear search model")
+----------------------------------------------------------------------
+:class:`FRFModel` computes the lab's bin FRFs of the DEC under the Freiburg experiment from
+the describing-function linearisation of the same step Function the simulator runs
+(``model/linear.py``): the PRTS tilt velocity has one magnitude v, so the foot-space tilt
+dead zone is an exact gain κ_fs = dz(g_fs v)/(g_fs v) (which carries the DEC's amplitude
+dependence), and the other dead zones' gains come from a time-domain simulation of the six
+trials by statistical linearisation, refreshed between fits. A bin's FRF is the average of
+the line FRFs weighted by the stimulus power at those lines (the lab's H1 on a periodic
+steady state), and a pooled FRF the mean over its trials (the lab's complex pooling). An
+evaluation with exact derivatives takes milliseconds, so each person gets several starts.
+Every reported number — in-sample, held-out and after — comes from the time-domain
+simulation of the experiment with the lab's estimator (``FreiburgProblem.model_frf``).
+
+Objective = reported metric: the residual is H_model − H_meas (real and imaginary parts)
+at every measured bin, unweighted, so ‖r‖² = Σ|ΔH|² and frf_vaf = 1 − ‖r‖²/Σ|H|².
+
+Baselines (:func:`noise_ceiling`, :func:`loo_group_mean`) are documented with their
+assumptions in docs/model.md, "Freiburg: baselines".
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..data.frf import BINS, F_BINS, HIP_MARKER, SHOULDER_MARKER, dft_lines
+from ..errors import FallError, InputError
+from ..fit.least_squares import ipopt_least_squares
+from ..fit.parametrization import Parametrization
+from ..model.dec import INPUTS, ModelSpec
+from ..model.effects import EFFECTS
+from ..model.linear import PRE_GAIN, THRESHOLDS, LinearizedLoop, recorded_gain
+from ..model.stimuli import freiburg_tilt
+from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgExperiment, FreiburgProblem, frf_vaf
+
+__all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "FRF_EFFECTS",
+           "held_out_amplitudes"]
+
+#: the parameters a tilt FRF determines, fitted per person (docs/model.md, "Freiburg: the fitted
+#: set"); the others keep their Table I / Table IIa "Start" values
+FRF_SEARCH_FITTED = ("g_ih", "g_gh", "g_ls", "t_ls", "g_ga", "g_pa", "g_ea", "g_fs", "t_fs", "td_h", "td_a",
+                     "kp_a", "kd_a", "kp_h", "kd_h")
+#: effects a tilt FRF can show (no rod forces, no scene motion; a lean and a cubic stiffness
+#: leave the upright linearisation unchanged)
+FRF_EFFECTS = ("activation_lag", "torque_feedback", "integral_control", "tilt_scale")
+LINES = np.arange(1, 50, 2)  # the odd harmonics of 0.05 Hz the bins use
+TILT_SPEED = 0.444  # deg/s per deg peak-to-peak: the PRTS velocity magnitude (25 samples per state)
+
+
+def _line_weights(amp: float) -> np.ndarray:
+    """(11, 25): each bin's FRF as the |X|²-weighted mean of its lines (the lab's H1 on a
+    periodic steady state), for the PRTS at ``amp`` deg peak-to-peak."""
+    X = dft_lines(freiburg_tilt(amp)[0])
+    W = np.zeros((len(BINS), len(LINES)))
+    for b, lines in enumerate(BINS):
+        idx = np.array(lines)
+        w = np.abs(X[idx - 1]) ** 2
+        W[b, (idx - 1) // 2] = w / w.sum()
+    return W
+
+
+def _marker_matrix(l_l: float) -> np.ndarray:
+    """The lab's marker angles (hip, shoulder−hip) linearised at upright, as rows on [LS, TS]."""
+
+    def at(h):
+        return np.array([1.0, 0.0]) if h <= l_l else np.array([l_l, h - l_l]) / h
+
+    hip = at(HIP_MARKER)
+    sh = (at(SHOULDER_MARKER) * SHOULDER_MARKER - hip * HIP_MARKER) / (SHOULDER_MARKER - HIP_MARKER)
+    return np.vstack([hip, sh])
+
+
+class FRFModel:
+    """The Freiburg experiment's pooled bin FRFs from the quasi-linear loop, with exact
+    derivatives with respect to the fitted parameters (scaled θ̃ of ``par``).
+
+    Parameters
+    ----------
+    eyes : "open" or "closed"
+    fitted : names of the fitted parameters (base and effect parameters)
+    base : ParameterSet with every other value
+    effects : effects switched on
+    amplitudes, translations : the trials pooled into each amplitude's FRF (the lab's)
+    """
+
+    def __init__(self, eyes, fitted, base, effects=(), amplitudes=(0.5, 1.0), translations=TRANSLATIONS,
+                 log="auto"):
+        if eyes not in ("open", "closed"):
+            raise InputError(f"eyes must be 'open' or 'closed', got {eyes!r}")
+        self.eyes, self.effects = eyes, tuple(effects)
+        self.spec = ModelSpec(vision=(eyes == "open"), effects=self.effects)
+        self.base = base.replace(**{k: v for e in self.effects for k, v in EFFECTS[e].null().items()
+                                    if k not in base.overrides})
+        self.lin = LinearizedLoop(self.spec, wrt=fitted)
+        self.model = self.lin.model
+        self.par = Parametrization(self.model, self.base, fitted, log)
+        self.fitted = self.par.names
+        self.amplitudes = tuple(sorted(set(float(a) for a in amplitudes)))
+        self.translations = tuple(translations)
+        self.W = {a: _line_weights(a) for a in self.amplitudes}
+        self.Mo = _marker_matrix(self.base["l_l"])
+        #: the input signal of every dead zone divided by its preceding gain, per trial, over the
+        #: lab's windows (recorded by :meth:`update_signals`; the describing gains follow from it)
+        self.signals = None
+        self.signals_theta = None
+        self._const_gains = {}
+        dt = self.spec.dt
+
+        def U(z):
+            u = np.zeros(len(INPUTS), complex)
+            u[INPUTS.index("FS")] = 1.0
+            u[INPUTS.index("FS_dot")] = (z - 1.0) / dt  # the experiment's forward-difference rate
+            return u
+
+        self._U = U
+        self._td = None
+
+    @property
+    def time_domain(self) -> FreiburgProblem:
+        """The same experiment simulated in time (built once)."""
+        if self._td is None:
+            self._td = FreiburgProblem({}, self.eyes, base=self.base, fitted=self.fitted, effects=self.effects,
+                                       amplitudes=self.amplitudes, translations=self.translations)
+        return self._td
+
+    # --- values -------------------------------------------------------------------------
+    def params(self, theta) -> dict:
+        return dict(zip(self.fitted, map(float, self.par.values(theta))))
+
+    def full(self, theta) -> np.ndarray:
+        p = self.par.p_base.copy()
+        p[self.par.pidx] = self.par.values(theta)
+        return p
+
+    def gains(self, p, amp, tr, derivatives=False):
+        """Describing gains of every dead zone for trial (amp, tr) at the parameter vector p,
+        from the recorded input signals, and (with ``derivatives``) their derivatives w.r.t. the
+        fitted parameters (physical units), (len(THRESHOLDS), n). A dead zone whose gain and
+        threshold are both fixed has a constant gain (computed once per recording)."""
+        if self.signals is None:
+            raise InputError("FRFModel: no recorded signals yet (call update_signals)")
+        names = self.model.param_names
+        sig = self.signals[(amp, tr)]
+        const = self._const_gains.setdefault((amp, tr), {})
+        g, dg = {}, np.zeros((len(THRESHOLDS), len(self.fitted))) if derivatives else None
+        for j, thr in enumerate(THRESHOLDS):
+            pre = PRE_GAIN[thr]
+            varies = pre in self.fitted or thr in self.fitted
+            if not varies and thr in const:
+                g[thr] = const[thr]
+                continue
+            gv = p[names.index(pre)] if pre else 1.0
+            k, kg, kT = recorded_gain(sig[thr], gv, p[names.index(thr)], self.spec, thr)
+            g[thr] = float(k[0])
+            if not varies:
+                const[thr] = g[thr]
+            elif derivatives:
+                if pre in self.fitted:
+                    dg[j, self.fitted.index(pre)] = kg[0]
+                if thr in self.fitted:
+                    dg[j, self.fitted.index(thr)] = kT[0]
+        return g, dg
+
+    def pooled_gains(self, p, amp, derivatives=False):
+        """The describing gains of amplitude ``amp``'s trials, averaged over its translation
+        trials (the lab pools their FRFs; at the pooled gains the model's FRF equals the mean of
+        the trials' FRFs to first order in the gains' spread)."""
+        gs, dgs = [], []
+        for tr in self.translations:
+            g, dg = self.gains(p, amp, tr, derivatives)
+            gs.append(g)
+            dgs.append(dg)
+        g = {k: float(np.mean([x[k] for x in gs])) for k in THRESHOLDS}
+        return g, (np.mean(dgs, axis=0) if derivatives else None)
+
+    def H(self, theta, derivatives=False, amplitudes=None):
+        """{(segment, amp): complex (11,)} and, with ``derivatives``, {(segment, amp): (11, n)}
+        with respect to θ̃."""
+        p = self.full(theta)
+        dvals = self.par.dvalues(theta)
+        out, dout = {}, {}
+        freqs = LINES * 0.05
+        for amp in (amplitudes or self.amplitudes):
+            g, dg = self.pooled_gains(p, amp, derivatives)
+            res = self.lin.frf(p, g, freqs, self._U, self.Mo, derivatives=derivatives, dgains=dg)
+            Hl, dHl = res if derivatives else (res, None)
+            for si, seg in enumerate(SEGMENTS):
+                out[(seg, amp)] = self.W[amp] @ Hl[:, si]
+                if derivatives:
+                    dout[(seg, amp)] = (self.W[amp] @ dHl[:, si, :]) * dvals[None, :]
+        return (out, dout) if derivatives else out
+
+    def stability(self, theta, derivatives=False):
+        """(excess, d excess/dθ̃): the quasi-linear loop's instability at each amplitude's
+        describing gains and with every dead zone fully open (the large-signal limit: a loop
+        that is stable only because a pathway is nearly closed at these amplitudes would run
+        away once it opens); zero when all are stable (``LinearizedLoop.stability``)."""
+        p = self.full(theta)
+        ex, dex = 0.0, np.zeros(self.par.n)
+        cases = [self.pooled_gains(p, amp, derivatives) for amp in self.amplitudes]
+        cases.append(({k: 1.0 for k in THRESHOLDS}, np.zeros((len(THRESHOLDS), self.par.n)) if derivatives else None))
+        for g, dg in cases:
+            e, de, _ = self.lin.stability(p, g, derivatives=derivatives, dgains=dg)
+            ex += e
+            if derivatives:
+                dex += de
+        return (ex, dex * self.par.dvalues(theta)) if derivatives else (ex, None)
+
+    def simulate(self, theta):
+        """The experiment simulated in time at ``theta``: (the lab's FRFs {(segment, amp): H},
+        the input of every dead zone divided by its preceding gain per trial over the lab's
+        windows, decimated by 2). Raises FallError if a trial falls."""
+        from ..data.frf import lab_frf, marker_angles
+        from ..model.dec.context import DZ_INPUT
+
+        prob = self.time_domain
+        ps = prob.params(self.params(theta))
+        sim = prob.simulator
+        m = sim.model
+        p = m.param_vector(ps)
+        w = np.asarray(m.weights(p)).ravel()
+        win = slice(2196, 6196, 2)  # the lab's windows 2 and 3 (frf.window_starts of the 62-s trial)
+        names = tuple(n for n in m.signal_names if n in DZ_INPUT.values())  # in the model's order
+        rows = [2 + names.index(sname) for sname in DZ_INPUT.values()]
+        H, sig = {}, {}
+        for nm, amp, tr, U in prob.exp.trials:
+            if tr not in self.translations:
+                continue
+            f = sim._buffered(U.shape[1], names)
+            Y = f({0: m.x0(), 1: U, 2: p, 3: w})[0]
+            if not np.all(np.isfinite(Y[:2])) or np.max(np.abs(Y[:2])) > 0.3:
+                raise FallError(f"fall in Freiburg trial {nm}", condition=nm)
+            rec = {}
+            for (thr, _), r in zip(DZ_INPUT.items(), rows):
+                pre = PRE_GAIN[thr]
+                gv = ps[pre] if pre else 1.0
+                rec[thr] = Y[r, win] / gv if gv != 0 else np.zeros(len(range(2196, 6196, 2)))
+            sig[(amp, tr)] = rec
+            ls, ts = marker_angles(Y[0], Y[1], ps["l_l"])
+            x = prob.exp.stimulus_deg(amp)
+            for seg, z in (("hip", ls), ("shoulder", ts)):
+                H.setdefault((seg, amp), []).append(lab_frf(x, np.degrees(z))["H"])
+        return {k: np.mean(v, axis=0) for k, v in H.items()}, sig
+
+    def update_signals(self, theta) -> dict:
+        """Record the dead zones' input signals at ``theta`` (:meth:`simulate`); returns the
+        time-domain FRFs of that simulation."""
+        H, self.signals = self.simulate(theta)
+        self.signals_theta = np.array(theta, float)
+        self._const_gains = {}
+        return H
+
+
+#: a loop that is unstable by this much (Σ |λ| − 0.9995 over the eigenvalues beyond it)
+#: costs as much as the whole measured FRF's sum of squares
+STABILITY_SCALE = 1e-3
+
+
+def _residual(model: FRFModel, measured: dict, keys, stable: bool = True):
+    """fun(θ̃, jac) -> (r, J or None) on the measured (finite) bins of ``keys``: r = [Re ΔH; Im ΔH]
+    and, with ``stable``, one more row that is zero while the quasi-linear loop is stable and
+    grows with its instability (an FRF of an unstable loop describes no steady state)."""
+    masks = {k: np.isfinite(measured[k]) for k in keys}
+    amps = tuple(sorted({a for _, a in keys}))
+    c = np.sqrt(sum(float(np.sum(np.abs(measured[k][masks[k]]) ** 2)) for k in keys)) / STABILITY_SCALE
+
+    def fun(theta, jac=True):
+        res = model.H(theta, derivatives=jac, amplitudes=amps)
+        H, dH = res if jac else (res, None)
+        d = np.concatenate([(H[k] - measured[k])[masks[k]] for k in keys])
+        r = np.concatenate([d.real, d.imag])
+        Jr = None
+        if jac:
+            J = np.concatenate([dH[k][masks[k]] for k in keys])
+            Jr = np.vstack([J.real, J.imag])
+        if stable:
+            ex, dex = model.stability(theta, derivatives=jac)
+            r = np.r_[r, c * ex]
+            if jac:
+                Jr = np.vstack([Jr, c * dex])
+        return r, Jr
+
+    return fun
+
+
+def _cost(fun, theta):
+    r, _ = fun(theta, jac=False)
+    return float(r @ r)
+
+
+def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_random: int = 1,
+            spread: float = 0.5, max_iter: int = 40, rounds: int = 3, tol: float = 0.005) -> dict:
+    """Fit ``model`` to the measured FRFs of ``keys`` (default all of ``measured``); every
+    candidate is judged by its time-domain simulation.
+
+    Starts: the given θ̃ ``starts`` (e.g. the group fit) and ``n_random`` more, each θ̃ moved by
+    N(0, ``spread``²) around the first (log space), clipped to the bounds; each is fitted on the
+    quasi-linear model and the best one is simulated in time. Then up to ``rounds`` times: the
+    dead zones' recorded signals are refreshed from that simulation and the fit continues from
+    there, until the quasi-linear and the time-domain frf_vaf agree within ``tol``. The result
+    is the round with the best *time-domain* frf_vaf (a round whose simulation falls is
+    skipped). Returns θ̃, params, the time-domain FRFs and frf_vaf, the search model's, and
+    the convergence of the final fit."""
+    from ..fit.least_squares import ipopt_least_squares
+
+    keys = [k for k in (keys or measured) if k in measured]
+    rng = rng or np.random.default_rng(0)
+    lo, hi = model.par.theta_lower, model.par.theta_upper
+    starts = [model.par.clip(np.asarray(s, float)) for s in starts] or [np.zeros(model.par.n)]
+    pts = list(starts) + [np.clip(starts[0] + rng.normal(0, spread, model.par.n), lo, hi) for _ in range(n_random)]
+    fresh = model.signals is None or not np.array_equal(model.signals_theta, starts[0])
+    H0 = model.update_signals(starts[0]) if fresh else None
+    fun = _residual(model, measured, keys)
+    best, recs = None, []
+    for s in pts:
+        try:
+            res = ipopt_least_squares(fun, s, lo, hi, max_iter=max_iter)
+        except Exception as e:  # noqa: BLE001 - a start that fails is recorded, the others go on
+            recs.append({"success": False, "reason": f"{type(e).__name__}: {e}"[:200]})
+            continue
+        recs.append({"cost": res.cost, "converged": res.converged, "status": res.status, "iterations": res.iterations})
+        if best is None or res.cost < best.cost:
+            best = res
+    if best is None:
+        raise InputError("FRF fit: every start failed (" + "; ".join(r.get("reason", "") for r in recs)[:300] + ")")
+    chosen, trail = None, []
+    if H0 is not None:  # the first start itself is a candidate (its simulation is already known)
+        chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1}
+    fit = best
+    for rnd in range(rounds):
+        try:
+            H = model.update_signals(fit.theta)
+        except FallError as e:
+            trail.append({"round": rnd, "fall": str(e)})
+            break
+        v_time = frf_vaf(H, measured, keys)
+        v_surr = 1.0 - float(np.sum(fun(fit.theta, jac=False)[0][:-1] ** 2)) / sum(
+            float(np.nansum(np.abs(measured[k]) ** 2)) for k in keys)
+        trail.append({"round": rnd, "frf_vaf": v_time, "frf_vaf_search": v_surr, "status": fit.status})
+        if chosen is None or v_time > chosen["frf_vaf"]:
+            chosen = {"theta": fit.theta, "H": H, "frf_vaf": v_time, "fit": fit, "round": rnd}
+        if abs(v_time - v_surr) < tol or rnd == rounds - 1:
+            break
+        fit = ipopt_least_squares(fun, fit.theta, lo, hi, max_iter=max_iter)
+    if chosen is None:
+        raise FallError("FRF fit: every candidate falls in the time-domain simulation")
+    f = chosen["fit"]
+    return {"theta": chosen["theta"], "params": model.params(chosen["theta"]), "H": chosen["H"],
+            "frf_vaf": chosen["frf_vaf"], "cost": f.cost if f else None, "converged": bool(f and f.converged),
+            "status": f.status if f else "start", "iterations": f.iterations if f else 0,
+            "predicted_decrease": f.predicted_decrease if f else None, "starts": recs, "rounds": trail}
+
+
+def time_domain_frf(model: FRFModel, params: dict, amplitudes=None, translations=None) -> dict:
+    """The reported FRFs: the experiment simulated in time, the lab's estimator."""
+    return model.time_domain.model_frf(params, amplitudes)
+
+
+def held_out_amplitudes(model_factory, measured: dict, start_theta=None, **kw) -> dict:
+    """Fit on each amplitude alone and predict the others (time-domain): {amp fitted: frf_vaf
+    in sample and on the other amplitudes}, and the mean held-out frf_vaf."""
+    amps = sorted({a for _, a in measured})
+    out = {}
+    for a in amps:
+        keys = [k for k in measured if k[1] == a]
+        other = [k for k in measured if k[1] != a]
+        if not other:
+            continue
+        mdl = model_factory()
+        res = fit_frf(mdl, measured, keys, starts=[start_theta] if start_theta is not None else (), **kw)
+        H = res["H"]
+        out[a] = {"fit": frf_vaf(H, measured, keys), "heldout": frf_vaf(H, measured, other), "params": res["params"]}
+    if out:
+        out["mean_heldout"] = float(np.mean([v["heldout"] for v in out.values()]))
+    return out
+
+
+# --- baselines ------------------------------------------------------------------------------
+def loo_group_mean(data: dict, subject: str, eyes: str) -> float:
+    """frf_vaf of the complex mean FRF of the *other* people (same eye condition) as the
+    prediction of this person's FRFs: the predictor with no per-person parameter."""
+    me = data[(subject, eyes)]
+    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
+    if not others:
+        return float("nan")
+    pred = {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in me}
+    return frf_vaf(pred, me)
+
+
+def noise_ceiling(data: dict, subject: str, eyes: str, remnant: str = "constant") -> float:
+    """The frf_vaf a perfect model could reach on this person's data, estimated from the
+    amplitude replicate (docs/model.md, "Freiburg: baselines").
+
+    Per segment, the person's FRF at the smaller amplitude A is predicted from the one at the
+    larger amplitude B times the group's ratio R(f) = G_A(f)/G_B(f) (the other people, same
+    eyes) and one complex scale c fitted by least squares; what c·R·H_B cannot explain is
+    noise of both estimates (and any person-specific amplitude effect, so the ceiling is
+    conservative). With E|e|² = σ_A² + |cR|²σ_B² per bin, σ_B = σ_A·A/B ("constant": remnant
+    sway independent of the tilt amplitude, so the FRF noise scales as 1/amplitude) or
+    σ_B = σ_A ("equal"), and the degrees of freedom n/(n − 1) of one complex scale out of n
+    bins, the expected residual of a perfect model over both amplitudes and segments is
+    Σ (σ_A² + σ_B²); the ceiling is 1 minus that over Σ|H|²."""
+    me = data[(subject, eyes)]
+    amps = sorted({a for _, a in me})
+    if len(amps) < 2:
+        return float("nan")
+    A, B = amps[0], amps[-1]
+    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
+    noise, total = 0.0, 0.0
+    rho = (B / A) if remnant == "constant" else 1.0
+    for seg in SEGMENTS:
+        if (seg, A) not in me or (seg, B) not in me:
+            continue
+        ha, hb = me[(seg, A)], me[(seg, B)]
+        ok = np.isfinite(ha) & np.isfinite(hb)
+        if others:
+            R = np.nanmean([o[(seg, A)] for o in others], axis=0) / np.nanmean([o[(seg, B)] for o in others], axis=0)
+        else:
+            R = np.ones(len(ha))
+        x = (R * hb)[ok]
+        y = ha[ok]
+        n = len(y)
+        if n < 2:
+            continue
+        c = np.vdot(x, y) / np.vdot(x, x)
+        e = y - c * x
+        E = float(np.sum(np.abs(e) ** 2)) * n / (n - 1)
+        q = float(np.mean(np.abs(c * x / np.where(np.abs(hb[ok]) > 0, hb[ok], 1)) ** 2)) / rho ** 2
+        s_a = E / (1 + q)  # Σ σ_A² over the bins
+        noise += s_a * (1 + 1 / rho ** 2)
+        total += float(np.sum(np.abs(ha[ok]) ** 2) + np.sum(np.abs(hb[ok]) ** 2))
+    return 1.0 - noise / total if total > 0 else float("nan")
+
+
+# --- one person: fit, held-out amplitudes, the loop ---------------------------------------------
+def as_complex(x) -> np.ndarray:
+    """A complex array from itself or from its JSON form ([re, im] pairs, None for NaN)."""
+    a = np.asarray(x) if not isinstance(x, list) else None
+    if a is not None and np.iscomplexobj(a):
+        return a
+    return np.array([complex(np.nan, np.nan) if (v is None or v[0] is None) else complex(v[0], v[1]) for v in x])
+
+def _sse(H, measured, keys) -> float:
+    """Σ|ΔH|² over the measured bins of ``keys`` (the metric everything here is judged by)."""
+    tot = 0.0
+    for k in keys:
+        ok = np.isfinite(measured[k])
+        tot += float(np.sum(np.abs(H[k][ok] - measured[k][ok]) ** 2))
+    return tot
+
+
+def _score_effect(model_e: FRFModel, measured, keys, theta_base, n_base):
+    """Score test of the effect in ``model_e`` (its parameters at their null) at the base fit
+    ``theta_base``: (score dict, θ̃ start along the step chosen by the search model's error)."""
+    from ..loop.discover import STEP_FRACTIONS, lm_score
+
+    e = EFFECTS[model_e.effects[0]]
+    th0 = np.r_[theta_base, model_e.par.theta({**model_e.params(np.zeros(model_e.par.n)), **e.null()})[n_base:]]
+    model_e.update_signals(th0)
+    fun = _residual(model_e, measured, keys, stable=False)
+    r, J = fun(th0)
+    # the score parameters' columns in physical units (their null is 0 or 1: linear θ̃)
+    cols = [model_e.fitted.index(pn) for pn in e.score]
+    Jb = J[:, :n_base]
+    Je = J[:, cols] / model_e.par.dvalues(th0)[cols][None, :]
+    sc = lm_score(r, np.hstack([Jb, Je]), n_base, e)
+    # start: the step (clipped into the bounds), then the fraction with the smallest search error
+    fun_s = _residual(model_e, measured, keys)
+    best, best_c = th0, _cost(fun_s, th0)
+    for a in STEP_FRACTIONS:
+        th = th0.copy()
+        vals = model_e.params(th)
+        for pn in e.score:
+            vals[pn] = e.null()[pn] + a * sc["step"][pn]
+        th = model_e.par.theta({**vals})
+        th[:n_base] = theta_base
+        try:
+            c = _cost(fun_s, th)
+        except Exception:  # noqa: BLE001 - a start whose loop cannot be evaluated is skipped
+            continue
+        if np.isfinite(c) and c < best_c:
+            best, best_c = th, c
+    return {k: sc[k] for k in ("score", "p_value", "step")}, best
+
+
+def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_SEARCH_FITTED, effects=FRF_EFFECTS,
+               discover: bool = True, seed: int = 0, n_random: int = 1, max_iter: int = 40,
+               heldout_gain: float = 0.05, cache=None) -> dict:
+    """Fit one person and eye condition, predict each amplitude from the other, and try the
+    effects (docs/model.md, "Freiburg: closing the loop").
+
+    Returns a record: in-sample frf_vaf (time-domain), per-amplitude held-out frf_vaf, the
+    fitted parameters, the residual per bin, and per candidate effect its score test, its
+    held-out error against the base's (both directions) and whether it is selected (held-out
+    error lower by more than ``heldout_gain`` in both directions and the in-sample error
+    lower). Everything is judged by Σ|ΔH|², the quantity frf_vaf reports."""
+    rng = np.random.default_rng(seed)
+    keys = [k for k in measured]
+    amps = sorted({a for _, a in keys})
+    gbase = base.replace(**group_params)
+
+    models = {} if cache is None else cache
+
+    def model(effs=()):
+        """One search model per effect set, reused by every fit of this person (and, through
+        ``cache``, by the worker's next people of the same group fit)."""
+        key = (eyes, tuple(fitted), effs, tuple(amps), tuple(sorted(group_params.items())))
+        if key not in models:
+            models[key] = FRFModel(eyes, fitted + tuple(pn for e in effs for pn in EFFECTS[e].param_names), gbase,
+                                   effs, amplitudes=amps)
+        return models[key]
+
+    m0 = model()
+    th_g = np.zeros(m0.par.n)  # the group fit: gbase holds its values, θ̃ = 0 is the start
+    rec = {"eyes": eyes}
+    full = fit_frf(m0, measured, keys, starts=[th_g], rng=rng, n_random=n_random, max_iter=max_iter)
+    rec.update(frf_vaf=full["frf_vaf"], params=full["params"], status=full["status"], converged=full["converged"],
+               rounds=full["rounds"], H={f"{k[0]}_{k[1]}": full["H"][k] for k in full["H"]},
+               residual={f"{k[0]}_{k[1]}": (measured[k] - full["H"][k]) for k in keys})
+    # held-out amplitudes: fit one, predict the other(s)
+    ho, ho_theta = {}, {}
+    for a in amps:
+        fk = [k for k in keys if k[1] == a]
+        ok = [k for k in keys if k[1] != a]
+        if not ok:
+            continue
+        mh = model()
+        res = fit_frf(mh, measured, fk, starts=[full["theta"]], rng=rng, n_random=0, max_iter=max_iter)
+        H = mh.time_domain.model_frf(res["params"])
+        ho[a] = {"fit_frf_vaf": frf_vaf(H, measured, fk), "heldout_frf_vaf": frf_vaf(H, measured, ok),
+                 "heldout_sse": _sse(H, measured, ok)}
+        ho_theta[a] = res["theta"]
+    rec["heldout"] = ho
+    rec["heldout_frf_vaf"] = float(np.mean([v["heldout_frf_vaf"] for v in ho.values()])) if ho else None
+    rec["selected"], rec["candidates"] = None, []
+    rec["frf_vaf_after"], rec["params_after"], rec["H_after"] = rec["frf_vaf"], rec["params"], None
+    if not discover or not ho:
+        return rec
+    n0 = m0.par.n
+    cands = []
+    for name in effects:
+        c = {"effect": name}
+        try:
+            me = model((name,))
+            score, th_start = _score_effect(me, measured, keys, full["theta"], n0)
+            c.update(score)
+            ho_e = {}
+            for a in ho:
+                fk = [k for k in keys if k[1] == a]
+                ok = [k for k in keys if k[1] != a]
+                mh = model((name,))
+                st = th_start.copy()
+                st[:n0] = ho_theta[a]
+                res = fit_frf(mh, measured, fk, starts=[st], rng=rng, n_random=0, max_iter=max_iter)
+                H = mh.time_domain.model_frf(res["params"])
+                ho_e[a] = {"heldout_sse": _sse(H, measured, ok), "heldout_frf_vaf": frf_vaf(H, measured, ok),
+                           "effect_params": {pn: res["params"][pn] for pn in EFFECTS[name].param_names}}
+            c["heldout"] = ho_e
+            gains = {a: (ho[a]["heldout_sse"] - ho_e[a]["heldout_sse"]) / ho[a]["heldout_sse"] for a in ho_e}
+            c["heldout_gain"] = gains
+            c["heldout_gain_mean"] = float(np.mean(list(gains.values())))
+            c["passes"] = bool(all(g > heldout_gain for g in gains.values()))
+        except (FallError, InputError) as ex:
+            c.update(passes=False, reason=str(ex)[:200])
+        cands.append(c)
+    rec["candidates"] = cands
+    passing = [c for c in cands if c.get("passes")]
+    if passing:
+        # the effect with the fewest parameters among those within the spread of the best
+        best = max(passing, key=lambda c: c["heldout_gain_mean"])
+        me = model((best["effect"],))
+        st = np.r_[full["theta"], me.par.theta({**me.params(np.zeros(me.par.n)),
+                                                **{pn: np.mean([v["effect_params"][pn] for v in best["heldout"].values()])
+                                                   for pn in EFFECTS[best["effect"]].param_names}})[n0:]]
+        res = fit_frf(me, measured, keys, starts=[st], rng=rng, n_random=0, max_iter=max_iter)
+        if res["frf_vaf"] > rec["frf_vaf"]:
+            rec.update(selected=best["effect"], frf_vaf_after=res["frf_vaf"], params_after=res["params"],
+                       H_after={f"{k[0]}_{k[1]}": res["H"][k] for k in res["H"]})
+    return rec
+
+
+def population_tests(records: list, effects=FRF_EFFECTS) -> dict:
+    """Per effect, across people: the paired Wilcoxon signed-rank test of the held-out error with
+    against without the effect (each direction's relative gain averaged per person), its
+    median gain, and for how many people the effect passes and is selected."""
+    from scipy.stats import wilcoxon
+
+    out = {}
+    for name in effects:
+        gains, n_pass, n_sel = [], 0, 0
+        for r in records:
+            for c in r.get("candidates") or []:
+                if c["effect"] == name and "heldout_gain_mean" in c:
+                    gains.append(c["heldout_gain_mean"])
+                    n_pass += bool(c.get("passes"))
+            n_sel += r.get("selected") == name
+        g = np.array(gains)
+        p = float(wilcoxon(g, alternative="greater").pvalue) if len(g) >= 6 and np.any(g != 0) else float("nan")
+        out[name] = {"n": len(g), "median_heldout_gain": float(np.median(g)) if len(g) else None,
+                     "n_passing": n_pass, "n_selected": n_sel, "wilcoxon_p": p}
+    return out
+
+
+# --- the fitted set, decided by the data -----------------------------------------------------
+#: every parameter a tilt FRF might determine: Table AI's and Table I's (the body is fixed)
+FRF_CANDIDATES = ("g_ih", "t_ih", "g_gh", "t_gh", "g_ph", "g_eh", "t_eh", "g_ls", "t_ls", "g_ga", "t_ga", "g_pa",
+                  "g_ea", "t_ea", "g_fs", "t_fs", "td_h", "td_a", "kp_a", "kd_a", "kp_h", "kd_h", "kpas_a",
+                  "bpas_a", "kpas_h", "bpas_h", "fc_ih", "fc_eh", "fc_ea", "fc_ph", "fc_pa")
+#: a parameter is fitted per person when one person's data determine it to this relative SE
+FRF_IDENTIFIABLE_SE = 0.5
+
+
+def choose_fitted(eyes, base, group_params, noise_var: float, candidates=FRF_CANDIDATES,
+                  max_rel_se: float = FRF_IDENTIFIABLE_SE) -> dict:
+    """Which parameters one person's tilt FRFs determine, at the group fit.
+
+    The exact sensitivity of the bin FRFs (both amplitudes and segments) to every candidate,
+    in relative units (∂H/∂log p), and the Fisher information with the per-residual noise
+    variance ``noise_var`` of one person's data (from the amplitude-replicate estimate).
+    Backward elimination: while some parameter's relative standard error (jointly with the
+    others still in the set) exceeds ``max_rel_se``, the worst one is fixed (at its group
+    value) and the rest re-assessed. Returns {"fitted": the remaining names, "rel_se": each
+    candidate's relative SE when it was fixed or at the end, "order": the elimination order}."""
+    mdl = FRFModel(eyes, candidates, base.replace(**group_params))
+    th = np.zeros(mdl.par.n)  # the group fit (its values are in the base)
+    mdl.update_signals(th)
+    H, dH = mdl.H(th, derivatives=True)
+    J = np.concatenate([dH[k] for k in H])
+    J = np.vstack([J.real, J.imag])
+    vals = mdl.par.values(th)
+    Jrel = J / mdl.par.dvalues(th)[None, :] * vals[None, :]
+    names = list(mdl.fitted)
+    live = [i for i in range(len(names)) if np.linalg.norm(Jrel[:, i]) > 1e-9 * np.linalg.norm(Jrel)]
+    rel, order = {n: float("inf") for n in names}, [names[i] for i in range(len(names)) if i not in live]
+    while live:
+        Jl = Jrel[:, live]
+        C = np.linalg.pinv(Jl.T @ Jl / noise_var, rcond=1e-15)
+        se = np.sqrt(np.maximum(np.diag(C), 0))
+        worst = int(np.argmax(se))
+        if se[worst] < max_rel_se:
+            for i, v in zip(live, se):
+                rel[names[i]] = float(v)
+            break
+        rel[names[live[worst]]] = float(se[worst])
+        order.append(names[live[worst]])
+        live.pop(worst)
+    return {"fitted": tuple(names[i] for i in sorted(live)), "rel_se": rel, "eliminated": order,
+            "noise_var": float(noise_var)}
+
+
+def noise_variance(data: dict, eyes: str, remnant: str = "constant") -> float:
+    """Median over people of the per-residual noise variance of one person's FRFs (the
+    amplitude-replicate estimate of :func:`noise_ceiling`, per real residual)."""
+    out = []
+    for (s, e), me in data.items():
+        if e != eyes:
+            continue
+        c = noise_ceiling(data, s, e, remnant)
+        tot = sum(float(np.nansum(np.abs(v) ** 2)) for v in me.values())
+        n = sum(2 * int(np.sum(np.isfinite(v))) for v in me.values())
+        if np.isfinite(c) and n:
+            out.append((1 - c) * tot / n)
+    return float(np.median(out)) if out else float("nan")
+
+
+# --- the population ---------------------------------------------------------------------------
+def person_task(shared, index, payload) -> dict:
+    """One person and eye condition (runs in a worker; ``shared["cache"]`` keeps the worker's
+    search models between its tasks): :func:`person_fit`, never raises."""
+    import time
+    import traceback
+
+    subject, eyes, measured = payload
+    t0 = time.perf_counter()
+    rec = {"index": index, "subject": subject, "eyes": eyes}
+    try:
+        r = person_fit(measured, eyes, shared["base"], shared["group"][eyes], fitted=shared["fitted"][eyes],
+                       effects=shared.get("effects", FRF_EFFECTS), discover=shared.get("discover", True),
+                       seed=index, max_iter=shared.get("max_iter", 40), cache=shared.setdefault("cache", {}))
+        rec.update(r)
+        rec["success"] = True
+    except Exception as e:  # noqa: BLE001 - recorded; the population run goes on
+        rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300], traceback=traceback.format_exc()[-1500:])
+    rec["wall_s"] = time.perf_counter() - t0
+    return rec
+
+
+def group_mean(data: dict, eyes: str) -> dict:
+    """The complex mean FRF of every person with eye condition ``eyes`` (bins missing for some
+    people are averaged over those who have them)."""
+    sub = [v for (s, e), v in data.items() if e == eyes]
+    keys = sorted({k for v in sub for k in v})
+    return {k: np.nanmean([v[k] for v in sub if k in v], axis=0) for k in keys}
+
+
+def _summary_stats(x) -> dict:
+    x = np.array([v for v in x if v is not None and np.isfinite(v)], float)
+    if not len(x):
+        return {"n": 0}
+    return {"n": int(len(x)), "median": float(np.median(x)), "iqr": [float(np.percentile(x, 25)),
+                                                                    float(np.percentile(x, 75))]}
+
+
+def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
+              workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
+              max_iter: int = 40, group_starts: int = 4, seed: int = 0, subjects=None) -> dict:
+    """The whole FRF analysis of a data set (``load_freiburg`` form): group fits, the fitted set
+    decided by the data, per-person fits with held-out amplitudes and the loop, baselines and
+    population tests. ``subjects`` limits the per-person fits (the group fits and the
+    baselines use everybody). Returns plain data (``people``, ``group``, ``summary``);
+    figures and the report are written by the application layer (``runs.run_fit_frf``)."""
+    import os
+    import time
+
+    from ..fit.runner import run_tasks
+    from ..model.parameters import ParameterSet
+
+    t0 = time.perf_counter()
+    base = base or ParameterSet.from_preset("start")
+    eyes = [e for e in eyes if any(k[1] == e for k in data)]
+    if not eyes:
+        raise InputError("FRF study: no person has the requested eye condition")
+    group, fitted_by_eyes, ident = {}, {}, {}
+    for e in eyes:
+        G = group_mean(data, e)
+        gm = FRFModel(e, FRF_SEARCH_FITTED, base, amplitudes=sorted({a for _, a in G}))
+        g = fit_frf(gm, G, n_random=group_starts - 1, max_iter=4 * max_iter, rng=np.random.default_rng(seed))
+        group[e] = {"params": g["params"], "frf_vaf": g["frf_vaf"], "H": g["H"], "measured": G,
+                    "status": g["status"], "converged": g["converged"]}
+        nv = noise_variance(data, e)
+        if fitted is not None:
+            fitted_by_eyes[e] = tuple(fitted)
+        else:
+            ch = choose_fitted(e, base, g["params"], nv)
+            ident[e] = ch
+            fitted_by_eyes[e] = ch["fitted"]
+    keys = sorted(k for k in data if k[1] in eyes and (subjects is None or k[0] in subjects))
+    tasks = [(i, (s, e, data[(s, e)])) for i, (s, e) in enumerate(keys)]
+    workers = workers or max(1, min(len(tasks), os.cpu_count() or 1))
+    shared = {"base": base, "group": {e: group[e]["params"] for e in eyes}, "fitted": fitted_by_eyes,
+              "effects": tuple(effects), "discover": discover, "max_iter": max_iter}
+    recs = run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
+                     executor=executor, scheduler=scheduler, label="people", journal="people.jsonl", persistent=True)
+    recs = sorted(recs, key=lambda r: r["index"])
+    for r in recs:  # baselines (need everybody's data)
+        s, e = r["subject"], r["eyes"]
+        r["ceiling"] = noise_ceiling(data, s, e)
+        r["ceiling_equal_noise"] = noise_ceiling(data, s, e, remnant="equal")
+        r["loo_group_mean"] = loo_group_mean(data, s, e)
+        if r.get("success"):
+            r["fraction_of_ceiling"] = r["frf_vaf"] / r["ceiling"] if r["ceiling"] > 0 else None
+            r["overfit"] = bool(r["frf_vaf"] > r["ceiling"] + 0.03)
+            r["beats_loo"] = bool(r["frf_vaf"] > r["loo_group_mean"])
+    ok = [r for r in recs if r.get("success")]
+    summary = {"n": len(recs), "n_ok": len(ok), "wall_s": time.perf_counter() - t0, "fitted": fitted_by_eyes,
+               "group_frf_vaf_fit": {e: group[e]["frf_vaf"] for e in eyes}}
+    for tag, sub in [("all", ok)] + [(e, [r for r in ok if r["eyes"] == e]) for e in eyes]:
+        summary[tag] = {"ceiling": _summary_stats(r["ceiling"] for r in sub),
+                        "loo_group_mean": _summary_stats(r["loo_group_mean"] for r in sub),
+                        "frf_vaf_before": _summary_stats(r["frf_vaf"] for r in sub),
+                        "frf_vaf_after": _summary_stats(r["frf_vaf_after"] for r in sub),
+                        "heldout_frf_vaf": _summary_stats(r.get("heldout_frf_vaf") for r in sub),
+                        "fraction_of_ceiling": _summary_stats(r.get("fraction_of_ceiling") for r in sub),
+                        "beats_loo": float(np.mean([r["beats_loo"] for r in sub])) if sub else None,
+                        "n_overfit": int(sum(r["overfit"] for r in sub)),
+                        "selected": {k: sum((r.get("selected") or "none") == k for r in sub)
+                                     for k in sorted({r.get("selected") or "none" for r in sub})}}
+    # the mean of the people's model FRFs against the group mean, and the amplitude dependence
+    for e in eyes:
+        sub = [r for r in ok if r["eyes"] == e]
+        if not sub:
+            continue
+        G = group[e]["measured"]
+        Hb = {k: np.mean([as_complex(r["H"][f"{k[0]}_{k[1]}"]) for r in sub], axis=0) for k in G}
+        Ha = {k: np.mean([as_complex((r.get("H_after") or r["H"])[f"{k[0]}_{k[1]}"]) for r in sub], axis=0) for k in G}
+        summary[f"group_frf_vaf_before_{e}"] = frf_vaf(Hb, G)
+        summary[f"group_frf_vaf_after_{e}"] = frf_vaf(Ha, G)
+        group[e]["H_people_before"], group[e]["H_people_after"] = Hb, Ha
+        amps = sorted({a for _, a in G})
+        if len(amps) >= 2:
+            low = F_BINS < 0.4
+            A, B = amps[0], amps[-1]
+            summary[f"gain_ratio_below_0.4Hz_{e}"] = {
+                seg: {"measured": float(np.mean(np.abs(G[(seg, A)][low]) / np.abs(G[(seg, B)][low]))),
+                      "model": float(np.mean(np.abs(Hb[(seg, A)][low]) / np.abs(Hb[(seg, B)][low])))}
+                for seg in SEGMENTS if (seg, A) in G and (seg, B) in G}
+        # what stays unexplained: relative residual power per band and segment
+        bands = {"below 0.3 Hz": F_BINS < 0.3, "0.3-1 Hz": (F_BINS >= 0.3) & (F_BINS < 1.0), "above 1 Hz": F_BINS >= 1.0}
+        un = {}
+        for seg in SEGMENTS:
+            for bname, bm in bands.items():
+                num = den = 0.0
+                for r in sub:
+                    for k, res in r["residual"].items():
+                        if k.startswith(seg):
+                            res = as_complex(res)
+                            meas = data[(r["subject"], e)][(seg, float(k.rsplit("_", 1)[1]))]
+                            ok_ = np.isfinite(meas) & bm
+                            num += float(np.sum(np.abs(res[ok_]) ** 2))
+                            den += float(np.sum(np.abs(meas[ok_]) ** 2))
+                un[f"{seg} {bname}"] = num / den if den else None
+        summary[f"unexplained_{e}"] = un
+    if discover:
+        summary["population_tests"] = population_tests(ok, effects)
+    return {"people": recs, "group": group, "identifiability": ident, "summary": summary}
