@@ -23,7 +23,7 @@ _API = {
     "EFFECTS": "model.effects", "LIBRARY": "model.effects",
     "Simulator": "sim.simulator", "simulate_trial": "sim.synthetic",
     "FitCondition": "data.condition", "read_trial": "data.io", "read_trials": "data.io", "write_trial": "data.io",
-    "IdentificationProblem": "fit.identify", "IdentificationResult": "fit.identify", "fit": "fit.identify",
+    "IdentificationProblem": "fit.identify", "IdentificationResult": "fit.identify",
     "MultipleShooting": "fit.transcription", "analyze": "fit.identifiability",
     "discover": "loop.discover", "residual_analysis": "loop.residuals",
     "FreiburgProblem": "experiments.freiburg", "load_freiburg": "experiments.freiburg",

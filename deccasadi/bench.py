@@ -3,10 +3,13 @@
 default     build_s (model build + compiling the trial Function from scratch; build_cached_s
             with the compiled library already cached), simulate_ms (median time to simulate
             3 conditions × 8 cycles at the default 10 ms grid)
---fit       one IPOPT multiple-shooting start against the thesis' procedure on the
-            same noise-free 3-condition self-fit, from the same start (subject1,
-            every fitted parameter drawn in ±30 % of the truth, seed 0)
+--fit       the default method (IPOPT, multiple shooting) against its peers on the same
+            noise-free 3-condition self-fit from the same start (subject1, every fitted
+            parameter drawn in ±30 % of the truth, seed 0): single-shooting least squares
+            with exact and finite-difference Jacobians, the thesis' procedure at i = k = 100
+            and 1000; median of ``--repeats`` runs; the default once more with a cold cache
 --discover  discovery on a 3-condition problem with an undeclared effect
+--freiburg  the Freiburg FRF pipeline per person-eye, and its projection to all 98
 """
 from __future__ import annotations
 
@@ -86,38 +89,109 @@ def _time_to_target(prob, history, target=0.999):
     return None
 
 
-def bench_fit(quick: bool = False) -> dict:
+#: the peers of the default method in ``bench --fit``: (name, method, options)
+PEERS = (("lsq_exact", "lsq_exact", {}), ("lsq_fd", "lsq_fd", {}),
+         ("thesis_small", "thesis", {"thesis": {"i": 100, "j": 1, "k": 100, "l": 5, "max_nfev": 200}}),
+         ("thesis", "thesis", {"thesis": {"i": 1000, "j": 1, "k": 1000, "l": 5, "max_nfev": 200}}))
+
+
+def machine() -> dict:
+    """Cores, CPU model and platform of this machine."""
+    import os
+    import platform
+
+    model = platform.processor() or ""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cores": os.cpu_count(), "cpu": model, "platform": platform.platform(), "python": platform.python_version()}
+
+
+def _run_method(ps, prob, truth, start, method, options, clock=time.perf_counter):
+    """One run of a method from ``start``: wall time, time to target, accuracy."""
     from .fit.identify import run_start
+
+    t0 = clock()
+    rec = run_start(ps, 0, start, method, {"threads": 2, "seed": 0, **options})
+    wall = clock() - t0
+    err = {n: rec["params"][n] / truth[n] - 1 for n in prob.fitted} if rec.get("params") else {}
+    return {"wall_s": wall, "time_to_target_s": _time_to_target(prob, rec.get("history", [])),
+            "vaf": _min_vaf(rec), "within_1pct": sum(abs(e) < 0.01 for e in err.values()),
+            "within_5pct": sum(abs(e) < 0.05 for e in err.values()), "max_param_error": _max_abs(err),
+            "status": rec.get("status"), "converged": rec.get("converged", rec.get("success")),
+            "simulations": rec.get("n_simulations"), "iterations": rec.get("iterations")}
+
+
+def summarize_methods(runs: dict, default: str = "ipopt") -> dict:
+    """Medians over the repeats of each method, and the speed ratios (time to target of a peer
+    over the default's): ``time_to_target_<m>_s``, ``speedup_vs_<m>``, ``best_peer`` (the faster
+    of the single-shooting peers), ``speedup_vs_best_peer``. A method that never reached the
+    target counts with its wall time and its ratio is a lower bound (``..._is_lower_bound``)."""
+    out = {}
+    for m, rs in runs.items():
+        tt = [r["time_to_target_s"] for r in rs if r["time_to_target_s"] is not None]
+        reached = len(tt) == len(rs)
+        t = float(np.median(tt)) if reached else float(np.median([r["wall_s"] for r in rs]))
+        out[f"time_to_target_{m}_s"] = round(t, 3)
+        out[f"reached_target_{m}"] = reached
+        out[f"wall_{m}_s"] = round(float(np.median([r["wall_s"] for r in rs])), 2)
+        out[f"vaf_{m}"] = rs[len(rs) // 2]["vaf"]
+        for k in ("within_1pct", "within_5pct"):
+            out[f"params_{k}_{m}"] = int(np.median([r[k] for r in rs]))
+        out[f"max_param_error_{m}"] = float(np.median([r["max_param_error"] for r in rs if r["max_param_error"] is not None] or [np.nan]))
+        out[f"runs_{m}"] = len(rs)
+    base = out.get(f"time_to_target_{default}_s")
+    for m in runs:
+        if m == default or not base:
+            continue
+        out[f"speedup_vs_{m}"] = round(out[f"time_to_target_{m}_s"] / base, 2)
+        out[f"speedup_vs_{m}_is_lower_bound"] = not out[f"reached_target_{m}"]
+    peers = [m for m in ("lsq_exact", "lsq_fd") if m in runs]
+    if peers and base:
+        best = min(peers, key=lambda m: out[f"time_to_target_{m}_s"])
+        out["best_peer"] = best
+        out["speedup_vs_best_peer"] = out[f"speedup_vs_{best}"]
+    return out
+
+
+def bench_fit(quick: bool = False, repeats: int = 3, cold: bool = True) -> dict:
+    """The default method and its peers on one noise-free 3-condition self-fit (subject 1,
+    every fitted parameter drawn in ±30 % of the truth, seed 0), each ``repeats`` times (the
+    thesis' i = k = 1000 procedure once: it takes minutes); with ``cold`` the default once more
+    with an empty compile cache (its time includes the C compilation)."""
+    import os
+    import tempfile
 
     prob, truth = _self_fit_problem()
     start = prob.starts(1, seed=0, center={n: truth[n] for n in prob.fitted})[0]
     ps = prob.to_spec()
-    out = {}
-    # (a) one IPOPT start, in this process
-    t0 = time.perf_counter()
-    rec = run_start(ps, 0, start, "ipopt", {"threads": 2})
-    wall = time.perf_counter() - t0
-    tt_ipopt = _time_to_target(prob, rec.get("history", []))
-    err = {n: rec["params"][n] / truth[n] - 1 for n in prob.fitted} if rec.get("params") else {}
-    out.update(fit_ipopt_s=round(wall, 2), vaf_ipopt=_min_vaf(rec), time_to_target_ipopt_s=tt_ipopt,
-               max_param_error_ipopt=_max_abs(err), ipopt_status=rec.get("status"),
-               ipopt_iterations=rec.get("iterations"))
-    # (b) the thesis' procedure from the same start, same simulator
-    settings = {"i": 100, "j": 1, "k": 100, "l": 2, "max_nfev": 50} if quick else {}
-    t0 = time.perf_counter()
-    rec_t = run_start(ps, 0, start, "thesis", {"seed": 0, "thesis": settings})
-    wall_t = time.perf_counter() - t0
-    tt_thesis = _time_to_target(prob, rec_t.get("history", []))
-    err_t = {n: rec_t["params"][n] / truth[n] - 1 for n in prob.fitted} if rec_t.get("params") else {}
-    out.update(fit_thesis_s=round(wall_t, 2), vaf_thesis=_min_vaf(rec_t), time_to_target_thesis_s=tt_thesis,
-               thesis_reached_target=tt_thesis is not None, max_param_error_thesis=_max_abs(err_t),
-               thesis_simulations=rec_t.get("n_simulations"), thesis_settings=settings or "i=1000 j=1 k=1000 l=5 nfev=200")
-    base = tt_thesis if tt_thesis is not None else wall_t
-    out["speedup"] = round(base / tt_ipopt, 2) if tt_ipopt else None
-    out["speedup_is_lower_bound"] = tt_thesis is None
-    out["params_within_1pct_ipopt"] = sum(abs(e) < 0.01 for e in err.values())
-    out["params_within_5pct_ipopt"] = sum(abs(e) < 0.05 for e in err.values())
-    out["params_within_5pct_thesis"] = sum(abs(e) < 0.05 for e in err_t.values())
+    runs = {"ipopt": []}
+    peers = PEERS if not quick else tuple(p for p in PEERS if p[0] != "thesis")
+    for _ in range(repeats):
+        runs["ipopt"].append(_run_method(ps, prob, truth, start, "ipopt", {}))
+    for name, method, opts in peers:
+        n = 1 if name == "thesis" else repeats
+        runs[name] = [_run_method(ps, prob, truth, start, method, opts) for _ in range(n)]
+    out = summarize_methods(runs)
+    out["fit_runs"] = runs
+    if cold:
+        old = os.environ.get("DECCASADI_CACHE")
+        with tempfile.TemporaryDirectory() as tmp:
+            os.environ["DECCASADI_CACHE"] = tmp
+            try:
+                r = _run_method(ps, prob, truth, start, "ipopt", {})
+            finally:
+                if old is None:
+                    os.environ.pop("DECCASADI_CACHE")
+                else:
+                    os.environ["DECCASADI_CACHE"] = old
+        out["time_to_target_ipopt_cold_s"] = round(r["time_to_target_s"] or r["wall_s"], 3)
+        out["fit_ipopt_cold_s"] = round(r["wall_s"], 2)
+        out["compile_s"] = round(r["wall_s"] - out["wall_ipopt_s"], 2)
     return out
 
 
@@ -130,12 +204,40 @@ def _max_abs(err):
     return round(max(abs(e) for e in err.values()), 6) if err else None
 
 
-def run_bench(fit: bool = False, discover: bool = False, quick: bool = False) -> dict:
-    out = bench_simulate(7 if quick else 21)
+def bench_freiburg(people: int = 6) -> dict:
+    """Time per person-eye of the Freiburg FRF pipeline (fit, held-out amplitudes, the loop),
+    measured on ``people`` person-eye fits after the group fits, and the projection to all 98
+    on two workers (said so: ``freiburg_all_s_projected``)."""
+    import os
+    import tempfile
+
+    from .experiments.freiburg import load_freiburg
+    from .experiments.frf_fit import frf_study
+
+    data = load_freiburg()
+    subj = sorted({s for s, _ in data})[:max(1, people // 2)]
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = frf_study(data, eyes=("closed", "open"), subjects=subj, run_dir=tmp, workers=2)
+        wall = time.perf_counter() - t0
+    per = [r["wall_s"] for r in res["people"] if r.get("success")]
+    n_all = len(data)
+    group_s = wall - sum(per) / 2
+    return {"freiburg_person_s": round(float(np.median(per)), 2), "freiburg_people_measured": len(per),
+            "freiburg_group_fits_s": round(group_s, 1),
+            "freiburg_all_s_projected": round(group_s + float(np.mean(per)) * n_all / min(2, os.cpu_count() or 1), 0),
+            "freiburg_projection": f"group fits + mean per person-eye × {n_all} / 2 workers"}
+
+
+def run_bench(fit: bool = False, discover: bool = False, quick: bool = False, repeats: int = 3,
+              freiburg: bool = False) -> dict:
+    out = {"machine": machine(), **bench_simulate(7 if quick else 21)}
     if fit:
-        out.update(bench_fit(quick))
+        out.update(bench_fit(quick, 1 if quick else repeats, cold=not quick))
     if discover:
         out.update(bench_discover(quick))
+    if freiburg:
+        out.update(bench_freiburg(2 if quick else 6))
     return out
 
 

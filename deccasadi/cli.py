@@ -133,8 +133,13 @@ def cmd_demo(args):
 def cmd_bench(args):
     from .bench import run_bench
 
-    out = run_bench(fit=args.fit, discover=args.discover, quick=args.quick)
-    print(json.dumps(out, indent=2))
+    out = run_bench(fit=args.fit, discover=args.discover, quick=args.quick, repeats=args.repeats,
+                    freiburg=args.freiburg)
+    from .jsonio import jsonable
+
+    out = jsonable(out)
+    show = {k: v for k, v in out.items() if k != "fit_runs"}
+    print(json.dumps(show, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
@@ -210,7 +215,8 @@ def build_parser():
     f.add_argument("trials", nargs="+")
     f.add_argument("--starts", type=int, default=1)
     f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--method", choices=("ipopt", "thesis"), default="ipopt")
+    f.add_argument("--method", choices=("ipopt", "lsq_exact", "lsq_fd", "thesis"), default="ipopt",
+                   help="multiple-shooting NLP (default), single-shooting least squares, or the thesis' procedure")
     f.add_argument("--workers", type=int)
     f.add_argument("--body")
     f.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
@@ -254,6 +260,8 @@ def build_parser():
     b = sub.add_parser("bench", help="benchmarks (build and simulation time; --fit; --discover)")
     b.add_argument("--fit", action="store_true")
     b.add_argument("--discover", action="store_true")
+    b.add_argument("--freiburg", action="store_true", help="the Freiburg FRF pipeline's time per person")
+    b.add_argument("--repeats", type=int, default=3, help="runs of each fitting method (the median is reported)")
     b.add_argument("--quick", action="store_true", help="smaller settings (for a smoke run)")
     b.add_argument("--json")
     b.set_defaults(fn=cmd_bench)
@@ -273,6 +281,13 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("deccasadi: interrupted (finished starts are in the run directory; use --resume)", file=sys.stderr)
         return 130
+    except OSError as e:  # a write the output helpers did not wrap (they raise InputError themselves)
+        if args.debug:
+            raise
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"deccasadi: error: {where}{e.strerror or e} (everything written before is kept; --resume continues)",
+              file=sys.stderr)
+        return 2
     except Exception as e:
         if args.debug:
             raise

@@ -19,8 +19,19 @@ def _plt():
 
 
 def save(fig, path):
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    _plt().close(fig)
+    """Write a figure as PNG and close it; an OSError (a full disk, a read-only folder) becomes
+    one line naming the file (``jsonio.DiskFullError``, exit status 2 in the CLI)."""
+    from pathlib import Path
+
+    from .jsonio import output_error
+
+    path = Path(path)
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as e:
+        raise output_error(path, e) from None
+    finally:
+        _plt().close(fig)
     return path
 
 
@@ -264,5 +275,113 @@ def error_before_after(cases: dict, title="Error before and after adding the sel
     ax.legend(fontsize=8, bbox_to_anchor=(1.01, 1.0), loc="upper left")
     ax.grid(alpha=0.3, axis="y")
     ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def recovery_truths(results: list, names, title="Recovery from the start preset: estimate / truth per truth"):
+    """Estimate/truth (log scale) of every parameter for every truth; filled markers: called
+    identifiable by the report at that fit; the band is ±1 %."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(11, 4.8))
+    x = np.arange(len(names))
+    for k, r in enumerate(results):
+        if not r.get("params"):
+            continue
+        ratio = np.array([r["params"][n] / r["truth"][n] for n in names])
+        ident = set(r.get("identifiable") or [])
+        off = (k - (len(results) - 1) / 2) * 0.07
+        face = ["C%d" % (k % 10) if n in ident else "none" for n in names]
+        ax.scatter(x + off, ratio, s=18, facecolors=face, edgecolors="C%d" % (k % 10),
+                   label=f"truth {k}" + ("" if r.get("converged") else " (not converged)"))
+    ax.axhspan(0.99, 1.01, color="0.85", zorder=0)
+    ax.set_yscale("log")
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=60, fontsize=8)
+    ax.set_ylabel("estimate / truth")
+    ax.grid(alpha=0.3, which="both", axis="y")
+    ax.legend(fontsize=7, ncol=4)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def coverage_bars(cov: dict, names, title="Coverage of the 95 % intervals (replicates where identifiable)"):
+    """Coverage per parameter and preset, with the 90–98 % target band."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(11, 4.2))
+    presets = list(cov)
+    x = np.arange(len(names))
+    w = 0.8 / max(1, len(presets))
+    for i, p in enumerate(presets):
+        v = [cov[p][n]["coverage"] if cov[p][n]["coverage"] is not None else np.nan for n in names]
+        ax.bar(x + (i - (len(presets) - 1) / 2) * w, v, width=w, label=p)
+    ax.axhspan(0.90, 0.98, color="0.85", zorder=0, label="target 90–98 %")
+    ax.axhline(0.95, color="k", lw=0.8)
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=60, fontsize=8)
+    ax.set_ylim(0, 1.02)
+    ax.set_ylabel("coverage")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def augmentation_shape(aug: dict, title=None):
+    """The fitted augmentation: its input-output map (static) or its frequency response (dynamic)."""
+    plt = _plt()
+    c = aug["curve"]
+    if c["kind"] == "static":
+        fig, ax = plt.subplots(figsize=(5.6, 4.4))
+        x, y = np.asarray(c["x"]), np.asarray(c["y"])
+        ax.plot(x, x, "k:", lw=0.8, label="identity (the base model)")
+        ax.plot(x, y, "tab:red", label="fitted")
+        ax.set_xlabel(f"{aug['signal']} in")
+        ax.set_ylabel(f"{aug['signal']} out")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    else:
+        fig, axes = plt.subplots(2, 1, figsize=(5.6, 5.2), sharex=True)
+        axes[0].semilogx(c["f"], c["gain"], "tab:red")
+        axes[0].axhline(1, color="k", lw=0.8, ls=":")
+        axes[0].set_ylabel("gain")
+        axes[1].semilogx(c["f"], c["phase_deg"], "tab:red")
+        axes[1].set_ylabel("phase (deg)")
+        axes[1].set_xlabel("frequency (Hz)")
+        for ax in axes:
+            ax.grid(alpha=0.3, which="both")
+    fig.suptitle(title or f"Beyond the library: {aug['where']}\n{aug['shape']}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def confusion_matrix(cases: list, title="Discovery zoo: truth against what was reported"):
+    """Rows: the effect in the data (or clean); columns: what discovery reported (a library
+    effect, an augmentation's entry point, or nothing)."""
+    plt = _plt()
+    truths = sorted({c["truth_effect"] or "clean" for c in cases})
+    def said(c):
+        if c["selected"]:
+            return c["selected"]
+        a = c.get("augmentation")
+        return f"aug: {a['entry_point']}" if a else "nothing"
+    cols = sorted({said(c) for c in cases})
+    M = np.zeros((len(truths), len(cols)))
+    for c in cases:
+        M[truths.index(c["truth_effect"] or "clean"), cols.index(said(c))] += 1
+    fig, ax = plt.subplots(figsize=(1.0 + 0.7 * len(cols), 1.2 + 0.45 * len(truths)))
+    ax.imshow(M, cmap="Blues")
+    for i in range(len(truths)):
+        for j in range(len(cols)):
+            if M[i, j]:
+                ax.text(j, i, int(M[i, j]), ha="center", va="center", fontsize=8)
+    ax.set_xticks(range(len(cols)))
+    ax.set_xticklabels(cols, rotation=60, ha="right", fontsize=7)
+    ax.set_yticks(range(len(truths)))
+    ax.set_yticklabels(truths, fontsize=7)
+    ax.set_xlabel("reported")
+    ax.set_ylabel("in the data")
+    ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return fig

@@ -42,7 +42,15 @@ def write_report(run_dir, title: str, sections: list) -> Path:
         for f in figs or []:
             lines += [f"![{Path(f).stem}]({Path(f).name})", ""]
     p = d / "report.md"
-    p.write_text("\n".join(lines))
+    tmp = d / "report.md.tmp"
+    try:
+        tmp.write_text("\n".join(lines))
+        tmp.replace(p)
+    except OSError as e:
+        from .jsonio import output_error
+
+        tmp.unlink(missing_ok=True)
+        raise output_error(p, e) from None
     return p
 
 

@@ -65,32 +65,68 @@ def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, work
     res = discover(trials, starts=starts, seed=seed, run_dir=d, resume=resume, progress=progress, workers=workers,
                    executor=executor, scheduler=scheduler, **kw)
     figs = write_discovery_figures(res, d)
-    write_result(d, res, options={"starts": starts, "n_refit": 3}, seed=seed)
-    rows = [[r["effect"], f"{r['score']:.3g}", f"{r['p_value']:.2g}", f"{r['match']:.2f}"] for r in res["ranking"]]
-    crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), c.get("explained_fraction"), c.get("passes")]
-            for c in res["candidates"]]
-    write_report(d, "Discovery", [
-        ("Verdict", res["verdict"], []),
-        ("Error before and after", f"E_tot before {res['baseline']['objective']:.4g}, after {res['after']['objective']:.4g}",
-         [f.name for f in figs[1:]]),
-        ("Residual", "Power of the base fit's residual by perturbation pathway: " +
-         ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
-        ("Ranking (score test)", table(rows, ["effect", "score", "p", "match"]), []),
-        ("Refitted candidates", table(crow, ["effect", "ΔBIC", "held-out gain", "explained", "passes"]), []),
-    ])
+    write_result(d, res, options={"starts": starts, **{k: v for k, v in kw.items() if k != "base"}}, seed=seed)
+    write_report(d, "Discovery", discovery_report_sections(res, figs))
     return res
 
 
+def discovery_report_sections(res: dict, figs) -> list:
+    """The report of a :func:`discover` result (after ``write_discovery_figures``)."""
+    from .report import table
+
+    rows = [[r["effect"], "library" if r["library"] else ("augmentation" if r["augmentation"] else "-"),
+             f"{r['score']:.3g}", f"{r['p_value']:.2g}"] for r in res["ranking"][:12]]
+    crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), c.get("heldout_condition_gain"),
+             c.get("explained_fraction"), c.get("passes")] for c in res["candidates"]]
+    band = lambda R: ", ".join(f"{k} {100 * v:.0f} %" for k, v in R["pooled"]["by_band"].items())  # noqa: E731
+    b0, b1 = res["baseline"], res["after"]
+    err = (f"E_tot (all cycles) before {b0['objective']:.4g}, after {b1['objective']:.4g}; on the held-out cycles "
+           f"before {b0['objective_heldout']:.4g}"
+           + (f"; on the held-out condition ({res['criterion']['heldout_condition']}) before "
+              f"{b0['objective_heldout_condition']:.4g}" if b0.get("objective_heldout_condition") is not None else "")
+           + f". Residual power by band before: {band(res['residual'])}; after: {band(res['residual_after'])}.")
+    amb = ""
+    if res.get("indistinguishable"):
+        amb = ("Indistinguishable on these data (held-out errors within twice their sampling spread): "
+               + ", ".join(a["effect"] for a in res["indistinguishable"]) + f"; {res['best_candidate']} is preferred "
+               "(fewest parameters). " + " ".join(f"{q['words']}; to separate them: {q['separate_by']}."
+                                                  for q in res.get("equivalences") or []))
+    sections = [("Verdict", res["verdict"] + ("\n\n" + amb if amb else ""), []),
+                ("Error before and after", err, [f.name for f in figs[1:2]])]
+    a = res.get("augmentation")
+    if a:
+        sections.append(("Beyond the library", (
+            f"Entry point: {a['where']} ({a['entry_point']}). Shape: {a['shape']}. Band: "
+            f"{100 * (a['band']['below_0.5Hz'] or 0):.0f} % of its correction below 0.5 Hz. Held-out cycles' error "
+            f"{a['heldout_error_before']:.4g} → {a['heldout_error_after']:.4g}"
+            + (f"; held-out condition's {a['heldout_condition_error_before']:.4g} → {a['heldout_condition_error_after']:.4g}"
+               if a.get("heldout_condition_error_after") is not None else "")
+            + (f". Resembles the library effect {a['resembles']} (cosine of the predicted corrections "
+               f"{a['similarity'][a['resembles']]:.2f})." if a.get("resembles") else ". Resembles no library effect.")),
+            [f.name for f in figs[2:3]]))
+    sections += [
+        ("Residual", "Power of the base fit's residual by perturbation pathway: " +
+         ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
+        ("Ranking (score test, best 12)", table(rows, ["candidate", "kind", "score", "p"]), []),
+        ("Refitted candidates", table(crow, ["candidate", "ΔBIC", "held-out cycles gain", "held-out condition gain",
+                                              "explained", "passes"]), []),
+    ]
+    return sections
+
+
 def write_discovery_figures(res: dict, d) -> list:
-    """Write the residual spectrum and the before/after fit of a :func:`discover` result into ``d`` and
-    drop the result's non-JSON members (``_spectra``, ``_conds``, ``_fits``); returns the figure paths."""
+    """Write the residual spectrum, the before/after fit and (when there is one) the shape of
+    the augmentation of a :func:`discover` result into ``d``, and drop the result's non-JSON
+    members (``_spectra``, ``_conds``, ``_fits``); returns the figure paths."""
     from pathlib import Path
 
-    from .plots import residual_spectrum, save
+    from .plots import augmentation_shape, residual_spectrum, save
 
     d = Path(d)
     figs = [save(residual_spectrum(res["_spectra"], "Residual of the base fit, by perturbation"), d / "residual_spectrum.png"),
             save(_before_after_figure(res), d / "fit_before_after.png")]
+    if res.get("augmentation"):
+        figs.append(save(augmentation_shape(res["augmentation"]), d / "augmentation_shape.png"))
     for k in ("_spectra", "_conds", "_fits"):
         res.pop(k, None)
     return figs
@@ -101,7 +137,7 @@ def _before_after_figure(res):
 
     before, after = res["_fits"]
     fits, labels = [before], ["before"]
-    eff = res["selected"] or res["best_candidate"]
+    eff = res["selected"] or res["best_candidate"] or (res.get("augmentation") or {}).get("effect")
     if after is not None:
         fits.append(after)
         labels.append(f"after (+{eff})")

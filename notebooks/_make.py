@@ -107,9 +107,10 @@ singular_values(ident.singular_values);""",
 sway_fit(prob.conditions, {s.condition: s.average() for s in ev['simulations']});""",
     ],
     "03_closing_the_loop.ipynb": [
-        "md:# Closing the loop\nData with an undeclared effect (a lag in the rod forces); the pipeline fits the "
-        "base model, attributes the residual to the perturbations' pathways, scores every library effect "
-        "without refitting, refits the best and chooses on held-out cycles.",
+        "md:# Closing the loop\nData with an undeclared effect (a lag in the rod forces, at a magnitude the package "
+        "does not document); the pipeline fits the base model, attributes the residual to the perturbations' "
+        "pathways, scores every library effect and every generic augmentation without refitting, refits the best "
+        "and judges them on held-out cycles and on a held-out condition.",
         SETUP,
         """from deccasadi.model.body import Body
 from deccasadi.sim.synthetic import simulate_trial
@@ -122,31 +123,43 @@ body = Body.winter(); truth = ParameterSet.from_preset("subject2", body)
 period, conds = (4.0, ("low", "high")) if QUICK else (16.0, ("low", "med", "high"))
 trials = []
 for i, c in enumerate(conds):
-    t, d, m = simulate_trial(truth, body, c, 8, 2e-4, i, ("force_lag",), EFFECTS["force_lag"].moderate, period=period)
+    t, d, m = simulate_trial(truth, body, c, 8, 2e-4, i, ("force_lag",), {"tau_f": 0.11}, period=period)
     trials.append(Trial(f"<{c}>", t, d, m))
-kw = dict(fitted=("g_fs", "g_ls", "g_ga", "td_a"), n_refit=2,
+kw = dict(fitted=("g_fs", "g_ls", "g_ga", "td_a"), n_refit=1, augment=False,
           base=truth.replace(**{k: ParameterSet.from_preset("start")[k] for k in ("g_fs", "g_ls", "g_ga", "td_a")})) if QUICK else {}
 res = discover(trials, **kw)
 print(res["verdict"])""",
         "residual_spectrum(res['_spectra']);",
-        """for r in res['ranking']: print(f"{r['effect']:22s} score {r['score']:10.2f}  match {r['match']:.2f}")
+        """for r in res['ranking'][:10]: print(f"{r['effect']:34s} score {r['score']:10.2f}  p {r['p_value']:.2g}")
 print('before', res['baseline']['objective'], 'after', res['after']['objective'])""",
     ],
     "04_measured_data.ipynb": [
-        "md:# Measured data: the Freiburg tilt FRFs\nOne person, eyes closed: the model fitted to both amplitudes "
-        "and both segments at once, compared in a Bode plot (data: `../shared/data/freiburg`, see its README).",
+        "md:# Measured data: the Freiburg tilt FRFs\nOne person, eyes closed: the group-mean fit, then this person's "
+        "fit on both amplitudes and segments (the quasi-linear search model, judged by the time-domain simulation "
+        "with the lab's estimator), each amplitude predicted from the other, against the noise ceiling and the "
+        "leave-one-out group mean (data: `../shared/data/freiburg`, see its README).",
         SETUP,
-        """from deccasadi.experiments.freiburg import load_freiburg, FreiburgProblem
+        """from deccasadi.experiments.freiburg import load_freiburg
+from deccasadi.experiments.frf_fit import (FRFModel, FRF_SEARCH_FITTED, fit_frf, group_mean, person_fit,
+                                           noise_ceiling, loo_group_mean)
+from deccasadi.model.parameters import ParameterSet
 from deccasadi.plots import bode
 data = load_freiburg()
 subject = sorted({s for s, _ in data})[0]
 meas = data[(subject, "closed")]
-prob = FreiburgProblem(meas, "closed")
-ms = prob.transcription()
-sol = ms.solve(ipopt_options={"max_iter": 10 if QUICK else 60})
-ev = prob.evaluate(sol.params)
-print(subject, "frf_vaf", round(ev["frf_vaf"], 3), sol.status)""",
-        """bode([("measured", meas, {"ls": "-", "marker": "o", "ms": 3}), ("model", ev["H"], {"ls": "--"})],
+G = group_mean(data, "closed")
+g = fit_frf(FRFModel("closed", FRF_SEARCH_FITTED, ParameterSet.from_preset("start").replace(g_fs=1.5, t_fs=0.004)),
+            G, n_random=0, max_iter=20 if QUICK else 160)
+print("group mean: frf_vaf", round(g["frf_vaf"], 3))
+rec = person_fit(meas, "closed", ParameterSet.from_preset("start"), {"g_fs": 1.5, "t_fs": 0.004, **g["params"]},
+                 fitted=("g_ls", "g_fs", "td_h", "td_a", "kp_a", "kd_a", "kp_h", "kd_h"), discover=False,
+                 max_iter=15 if QUICK else 40)
+print(subject, "frf_vaf", round(rec["frf_vaf"], 3), "held-out amplitude", round(rec["heldout_frf_vaf"], 3),
+      "ceiling", round(noise_ceiling(data, subject, "closed"), 3), "group mean of the others",
+      round(loo_group_mean(data, subject, "closed"), 3))""",
+        """import numpy as np
+H = {(k.rsplit("_", 1)[0], float(k.rsplit("_", 1)[1])): np.asarray(v) for k, v in rec["H"].items()}
+bode([("measured", meas, {"ls": "-", "marker": "o", "ms": 3}), ("model", H, {"ls": "--"})],
      title=f"{subject}, eyes closed");""",
     ],
 }

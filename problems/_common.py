@@ -19,8 +19,12 @@ FULL = {"period": 16.0, "cycles": 8}
 
 
 def synthetic_conditions(truth, noise=0.0, seed=0, period=16.0, cycles=8, conditions=("low", "med", "high"),
-                         sim=None):
-    """Fit conditions simulated with ``truth`` plus white measurement noise (rad) on every sample."""
+                         sim=None, corr_time=0.0):
+    """Fit conditions simulated with ``truth`` plus measurement noise (rad) on every sample:
+    white, or with ``corr_time`` (s) > 0 exponentially correlated (``sim.synthetic``). The
+    conditions carry their individual cycles (for the noise estimate of the intervals)."""
+    from deccasadi.sim.synthetic import measurement_noise
+
     sim = sim or Simulator()
     rng = np.random.default_rng(seed)
     out = []
@@ -28,9 +32,11 @@ def synthetic_conditions(truth, noise=0.0, seed=0, period=16.0, cycles=8, condit
         st = condition(c, dt=sim.spec.dt, period=period)
         r = sim.run(truth, st, cycles)
         if noise:
-            r.LS = r.LS + rng.normal(0, noise, r.LS.shape)
-            r.TS = r.TS + rng.normal(0, noise, r.TS.shape)
-        out.append((FitCondition(c, st, r.average()), r))
+            r.LS = r.LS + measurement_noise(rng, r.LS.shape, noise, corr_time, sim.spec.dt)
+            r.TS = r.TS + measurement_noise(rng, r.TS.shape, noise, corr_time, sim.spec.dt)
+        n = st.n
+        per = {k: getattr(r, k)[:cycles * n].reshape(cycles, n)[1:] for k in ("LS", "TS")}
+        out.append((FitCondition(c, st, r.average(), cycles={"indices": list(range(1, cycles)), **per}), r))
     return out
 
 

@@ -30,6 +30,7 @@ def main(argv=None):
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from deccasadi.data.io import ensure_writable_dir
+    from deccasadi.plots import save
     from deccasadi.report import table, write_report, write_result
 
     out = ensure_writable_dir(a.out)
@@ -53,11 +54,33 @@ def main(argv=None):
             res.append(r)
             rows.append([cycles, ms.Q, hess, form, r["build_s"], r["solve_s"], r["iterations"], f"{sol.objective:.2e}"])
             print(r)
+    fig = save(_figure(res), out / "hessian_study.png")
     write_result(out, {"runs": res}, options=vars(a))
     write_report(out, "Exact Hessian against Gauss-Newton", [
         ("Build and solve time", table(rows, ["cycles", "intervals", "Hessian", "formulation", "build s", "solve s", "iterations",
-                                              "objective"]), [])])
+                                              "objective"]), [fig.name])])
     return 0
+
+
+def _figure(res):
+    """Build and solve time against the horizon, per Hessian."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.6, 4.0))
+    for hess, mk in (("gauss-newton", "o"), ("exact", "s")):
+        rs = [r for r in res if r["hessian"] == hess]
+        ax.semilogy([r["cycles"] for r in rs], [r["solve_s"] for r in rs], marker=mk, label=f"{hess}: solve")
+        ax.semilogy([r["cycles"] for r in rs], [r["build_s"] for r in rs], marker=mk, ls=":", label=f"{hess}: build")
+    ax.set_xlabel("cycles in the horizon")
+    ax.set_ylabel("time (s)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title("Exact Hessian against Gauss-Newton", fontsize=10)
+    fig.tight_layout()
+    return fig
 
 
 if __name__ == "__main__":

@@ -74,3 +74,21 @@ def small_problem(fitted, truth, noise=0.0, seed=0, base=None, spec=None, **kw):
 @pytest.fixture(scope="session")
 def make_small_problem():
     return small_problem
+
+
+def freiburg_data():
+    """The Freiburg data folder. Missing: skip locally, but fail in CI (``CI=true``), where the
+    data are present and the tests that read them must run."""
+    from deccasadi.experiments.freiburg import default_data_dir
+
+    d = default_data_dir()
+    if not (d / "freiburg_np_frf.csv").exists():
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"CI: the Freiburg data are missing at {d} (the tests that read them must run in CI)")
+        pytest.skip(f"Freiburg data folder not present ({d})")
+    return d
+
+
+@pytest.fixture
+def freiburg_dir():
+    return freiburg_data()

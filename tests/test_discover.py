@@ -4,7 +4,6 @@ import pytest
 
 from deccasadi.model.body import Body
 from deccasadi.sim.synthetic import simulate_trial
-from deccasadi.loop.discover import discover
 from deccasadi.model.effects import EFFECTS
 from deccasadi.data.io import Trial
 from deccasadi.model.parameters import ParameterSet
@@ -39,66 +38,73 @@ def test_whiteness_and_cross_correlation():
     assert cross_correlation(np.roll(u, 5) + 0.1 * w, u)["lag_steps"] == 5
 
 
-def _trials(effect=None, values=None, seed=0):
+def _trials(effect=None, values=None, seed=0, period=4.0):
     body = Body.winter()
     truth = ParameterSet.from_preset("subject2", body)
     out = []
     for i, c in enumerate(("low", "high")):
         eff = (effect,) if effect else ()
-        t, d, m = simulate_trial(truth, body, c, 8, 2e-4, seed + i, eff, values or {}, period=4.0)
+        t, d, m = simulate_trial(truth, body, c, 8, 2e-4, seed + i, eff, values or {}, period=period)
         out.append(Trial(f"<{c}>", t, d, m))
     # the fitted base parameters start from the thesis' start values, the rest are known
     base = truth.replace(**{k: ParameterSet.from_preset("start")[k] for k in FIT})
     return out, base
 
 
-@pytest.mark.parametrize("effect", ["force_lag"])
-def test_discovery_names_an_undeclared_effect(effect, tmp_path):
-    trials, base = _trials(effect, EFFECTS[effect].moderate, seed=3)
-    res = discover(trials, fitted=FIT, base=base, n_refit=2, run_dir=tmp_path, workers=2)
-    assert res["selected"] == effect, res["verdict"]
-    assert res["after"]["objective"] < 0.2 * res["baseline"]["objective"]
-    assert res["ranking"][0]["effect"] in (effect, res["candidates"][0]["effect"])
-    chosen = [c for c in res["candidates"] if c["effect"] == effect][0]
-    (lo, hi), = chosen["intervals"].values()
-    true_value = list(EFFECTS[effect].moderate.values())[0]
-    assert abs(list(chosen["params"].values())[0] / true_value - 1) < 0.1
-    assert lo < hi
+def test_the_refit_start_does_not_depend_on_the_documented_magnitude(monkeypatch):
+    """Nothing of a generated case's truth may leak into the refit: the score-step start is the
+    same whatever the effect's documented moderate magnitude is."""
+    import dataclasses
+
+    from deccasadi.loop import discover as D
+
+    e = EFFECTS["torque_feedback"]
+    step = {"g_tf": 0.42}
+    a = D.score_step_start({"g_fs": 2.0}, e, step)
+    e2 = dataclasses.replace(e, moderate={"g_tf": 0.01, "tau_tf": 17.0})
+    b = D.score_step_start({"g_fs": 2.0}, e2, step)
+    assert a == b
+    assert a["g_tf"] == pytest.approx(0.42) and a["tau_tf"] == e.null()["tau_tf"]  # nuisance at its default
+    # a step beyond a bound is clipped into the bounds, not to any magnitude
+    c = D.score_step_start({}, e, {"g_tf": 7.0})
+    assert 0.99 < c["g_tf"] < 1.0
 
 
-def test_clean_data_selects_nothing(tmp_path):
-    trials, base = _trials(seed=5)
-    res = discover(trials, fitted=FIT, base=base, n_refit=2, run_dir=tmp_path, workers=2)
-    assert res["selected"] is None
-    assert res["residual"]["pooled"]["by_input"]["none"] > 0.5  # what is left is noise between the lines
-
-
-def test_an_effect_outside_the_library_is_not_claimed(tmp_path):
-    trials, base = _trials("torque_saturation", EFFECTS["torque_saturation"].moderate, seed=7)
-    res = discover(trials, fitted=FIT, base=base, n_refit=2, run_dir=tmp_path, workers=2)
-    assert res["selected"] is None, res["verdict"]
-    assert res["best_candidate"] is None or res["confidence"] < 0.75
-
-
-def test_run_discover_writes_the_run_directory(tmp_path):
-    """The CLI path: trial files in, result.json with the documented keys and figures out."""
+def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path):
+    """force_lag at 2.1× its documented magnitude, through the CLI entry (run directory, keys,
+    figures): named, its time constant within 10 %, confidences in [0, 1]."""
     import json
 
-    from deccasadi.runs import run_discover
     from deccasadi.data.io import write_trial
+    from deccasadi.runs import run_discover
 
-    trials, base = _trials("force_lag", EFFECTS["force_lag"].moderate, seed=11)
+    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
     paths = [write_trial(tmp_path / f"{tr.condition}.csv", tr.t, tr.data, tr.meta) for tr in trials]
-    run_discover(paths, tmp_path / "run", fitted=FIT, base=base, n_refit=1, effects=("force_lag", "tilt_scale"),
-                 progress=False)
+    run_discover(paths, tmp_path / "run", fitted=FIT, base=base, n_refit=1, augment=False, progress=False)
     res = json.loads((tmp_path / "run" / "result.json").read_text())
-    for k in ("baseline", "residual", "ranking", "selected", "after", "params"):
+    for k in ("baseline", "residual", "ranking", "selected", "after", "params", "augmentation", "indistinguishable"):
         assert k in res
-    assert {"objective", "vaf"} <= set(res["baseline"]) and {"objective", "vaf"} <= set(res["after"])
-    assert {"by_input", "by_band"} <= set(res["residual"]["pooled"])
-    assert all({"effect", "score"} <= set(r) for r in res["ranking"])
+    assert res["selected"] == "force_lag", res["verdict"]
+    chosen = [c for c in res["candidates"] if c["effect"] == "force_lag"][0]
+    assert abs(chosen["params"]["tau_f"] / tau - 1) < 0.1
+    assert chosen["heldout_condition_gain"] > 0.5 and chosen["heldout_gain"] > 0.5
+    for c in res["candidates"]:
+        assert 0.0 <= c["explained_fraction"] <= 1.0
+    assert 0.0 <= res["confidence"] <= 1.0
+    assert res["after"]["objective"] < 0.2 * res["baseline"]["objective"]
+    lo, hi = chosen["intervals"]["tau_f"]
+    assert lo < tau < hi and hi < 2 * tau
     assert (tmp_path / "run" / "residual_spectrum.png").exists() and (tmp_path / "run" / "fit_before_after.png").exists()
-    assert res["selected"] == "force_lag"
+    assert "held-out condition" in (tmp_path / "run" / "report.md").read_text()
+
+
+def test_known_equivalences_are_recorded():
+    from deccasadi.loop.discover import EQUIVALENCES
+
+    pairs = [set(q["effects"]) for q in EQUIVALENCES]
+    assert {"torque_feedback", "integral_control"} in pairs
+    assert all(q["separate_by"] for q in EQUIVALENCES)
 
 
 def test_refit_start_backtracks_along_the_score_step():

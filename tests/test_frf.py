@@ -1,12 +1,10 @@
 """The lab's FRF pipeline, and the Freiburg experiment in the model."""
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from deccasadi.data.frf import BINS, F_BINS, dft_lines, lab_frf, marker_angles
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "freiburg"
 
 
 def _periodic_response(x, H):
@@ -45,9 +43,9 @@ def test_pipeline_returns_a_known_transfer_function_at_the_bins():
     np.testing.assert_allclose(F_BINS, [0.05, 0.15, 0.30, 0.40, 0.55, 0.70, 0.90, 1.10, 1.35, 1.75, 2.20], atol=1e-12)
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
-def test_lab_estimator_reproduces_comtest_reference_output():
+def test_lab_estimator_reproduces_comtest_reference_output(freiburg_dir):
     """COMTEST's PI reference (pi_prts_frf.yaml) from its sample trial and assumed stimulus."""
+    DATA = freiburg_dir
     import csv
 
     rows = list(csv.DictReader(open(DATA / "freiburg_sample_trial.csv")))
@@ -72,8 +70,7 @@ def test_marker_angles_from_segment_geometry():
     assert hip2 == pytest.approx(LS)
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
-def test_nlp_frf_equals_the_forward_lab_estimator():
+def test_nlp_frf_equals_the_forward_lab_estimator(freiburg_dir):
     """The lifted FRF objective (DFT inside the NLP) equals the lab estimator on the simulation."""
     from deccasadi.experiments.freiburg import FreiburgProblem, load_freiburg
     from deccasadi.model.parameters import ParameterSet
@@ -92,8 +89,7 @@ def test_nlp_frf_equals_the_forward_lab_estimator():
         np.testing.assert_allclose(H_nlp[k], H_fwd[k], rtol=1e-6, atol=1e-8)
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
-def test_condensed_frf_derivatives_match_finite_differences():
+def test_condensed_frf_derivatives_match_finite_differences(freiburg_dir):
     """The condensed formulation with the marker-angle transform (the FRF objective stays
     lifted by default): ∂g and ∇f against central differences."""
     import casadi as ca

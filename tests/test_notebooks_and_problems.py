@@ -40,28 +40,68 @@ def _run(script, *args, tmp):
 
 def test_six_subjects_script(tmp_path):
     res = _run("six_subjects.py", tmp=tmp_path)
-    for s in res["subjects"].values():
-        assert min(min(v.values()) for v in s["vaf"].values()) > 0.9
+    for s in res["subjects"].values():  # noisy data, the fit from the start set: near the noise floor
+        assert min(min(v.values()) for v in s["vaf"].values()) > 0.95
 
 
 def test_self_fit_script(tmp_path):
     res = _run("self_fit.py", tmp=tmp_path)
-    assert res["identifiability"]["identifiable"]
+    ident = res["identifiability"]["identifiable"]
+    assert ident
+    for n in ident:  # noise-free: every parameter called identifiable is recovered within 1 %
+        assert abs(res["relative_error"][n]) < 0.01, n
 
 
 def test_sensitivity_script(tmp_path):
     res = _run("sensitivity.py", tmp=tmp_path)
     assert set(res["delta_vaf"]) >= {"m_t", "h_t", "j_ba"}
+    # a 10 % change of a mass or a length changes the fit (it is not flat), by a few percent at most
+    d = [abs(v) for p in res["delta_vaf"].values() for tag in p.values() for v in tag.values()]
+    assert 0 < max(d) < 20
 
 
-def test_close_the_loop_script(tmp_path):
-    res = _run("close_the_loop.py", "--effects", "force_lag", tmp=tmp_path)
-    assert res["cases"]["force_lag"]["selected"] == "force_lag"
+def test_recovery_script(tmp_path):
+    res = _run("recovery.py", tmp=tmp_path)
+    assert len(res["truths"]) == 2
+    for t in res["truths"]:
+        if t["converged"]:  # a converged noise-free fit: identifiable parameters within 1 %
+            assert t["vaf_min"] > 0.999 and t["identifiable_within_1pct"], t
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
-def test_freiburg_script(tmp_path):
-    res = _run("freiburg_frf.py", "--subjects", sorted(os.listdir(DATA))[0][:0] or "BS", "--eyes", "closed",
-               "--no-discover", tmp=tmp_path)
-    assert res["people"][0]["subject"] == "BS" and res["people"][0]["frf_vaf_before"] > 0.3
-    assert set(res["summary"]) >= {"median_frf_vaf_before", "median_frf_vaf_after", "selected_counts"}
+def test_coverage_script(tmp_path):
+    res = _run("coverage.py", tmp=tmp_path)
+    reps = res["replicates"]
+    assert len(reps) == 3 and all(r["noise_source"] == "cycles" for r in reps if r.get("success"))
+    # three replicates cannot measure coverage; each interval is a real interval around its estimate
+    for r in reps:
+        for k, c in r["cover"].items():
+            assert c["rel_se"] > 0
+
+
+def test_discovery_zoo_script(tmp_path):
+    """The zoo's quick subset: a library effect at a random magnitude, an effect outside the
+    library, and clean data — each must be answered right (named with its parameter within
+    10 %; no library claim and the augmentation at the right entry point with the held-out
+    error halved; nothing claimed)."""
+    res = _run("discovery_zoo.py", tmp=tmp_path)
+    cases = res["cases"]
+    assert len(cases) == 3 and all(c.get("success") for c in cases)
+    for c in cases:
+        assert c["judged"]["right"], (c["truth_effect"], c["verdict"])
+
+
+def test_hessian_study_script(tmp_path):
+    res = _run("hessian_study.py", tmp=tmp_path)
+    assert res["runs"]
+
+
+def test_freiburg_script(tmp_path, freiburg_dir):
+    res = _run("freiburg_frf.py", "--data", str(freiburg_dir), tmp=tmp_path)
+    people = res["people"]
+    assert len(people) == 3 and all(p["success"] for p in people)
+    for p in people:  # each fit explains more than the people's mean predicts, and stays below the ceiling + 0.03
+        assert p["frf_vaf"] > p["loo_group_mean"] and not p["overfit"], p["subject"]
+        assert p["heldout_frf_vaf"] > 0.5
+    S = res["summary"]
+    assert S["group_frf_vaf_before_closed"] > 0.9
+    assert set(S["all"]) >= {"ceiling", "loo_group_mean", "frf_vaf_before", "frf_vaf_after", "heldout_frf_vaf"}

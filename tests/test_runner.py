@@ -1,4 +1,6 @@
-"""Failures inside a run are recorded; an interrupted run resumes to the same result."""
+"""Failures inside a run are recorded; an interrupted run resumes to the same result; faults
+(a worker killed from outside, a full disk, a journal cut mid-write) are survived."""
+import errno
 import json
 import os
 import signal
@@ -7,7 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from deccasadi.fit.runner import read_journal, run_tasks
+import pytest
+
+from deccasadi.fit.runner import read_journal, repair_journal, run_tasks
 
 
 def _work(shared, i, p):
@@ -15,25 +19,113 @@ def _work(shared, i, p):
         os.kill(os.getpid(), signal.SIGKILL)
     if p == "raise":
         raise RuntimeError("boom")
-    return {"index": i, "success": True, "objective": float(i) * shared}
+    if p == "slow":  # announce the worker's pid, then work long enough to be killed from outside
+        Path(shared).parent.joinpath(f"pid{i}").write_text(str(os.getpid()))
+        time.sleep(60)
+    return {"index": i, "success": True, "objective": float(i)}
 
 
 def test_dying_and_failing_workers_are_recorded_and_the_run_goes_on(tmp_path):
     tasks = [(0, "ok"), (1, "kill"), (2, "ok"), (3, "raise"), (4, "ok")]
-    recs = sorted(run_tasks(_work, 2.0, tasks, workers=2, run_dir=tmp_path), key=lambda r: r["index"])
-    assert [r["success"] for r in recs] == [True, False, True, False, True]
+    for persistent in (False, True):
+        d = tmp_path / str(persistent)
+        recs = sorted(run_tasks(_work, "x", tasks, workers=2, run_dir=d, persistent=persistent),
+                      key=lambda r: r["index"])
+        assert [r["success"] for r in recs] == [True, False, True, False, True]
+        assert "died" in recs[1]["reason"] and "-9" in recs[1]["reason"]
+        assert "boom" in recs[3]["reason"]
+        assert sorted(r["index"] for r in read_journal(d / "starts.jsonl")) == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("persistent", [False, True])
+def test_a_worker_killed_from_outside_fails_its_task_and_the_run_finishes(tmp_path, persistent):
+    """SIGKILL sent by another process to the child (not the parent) while it works on a task."""
+    import threading
+
+    marker = tmp_path / "x"
+
+    def killer():
+        pidfile = tmp_path / "pid1"
+        for _ in range(600):
+            if pidfile.exists() and pidfile.read_text():
+                os.kill(int(pidfile.read_text()), signal.SIGKILL)
+                return
+            time.sleep(0.05)
+
+    th = threading.Thread(target=killer)
+    th.start()
+    recs = sorted(run_tasks(_work, str(marker), [(0, "ok"), (1, "slow"), (2, "ok")], workers=2,
+                            persistent=persistent), key=lambda r: r["index"])
+    th.join()
+    assert [r["success"] for r in recs] == [True, False, True]
     assert "died" in recs[1]["reason"] and "-9" in recs[1]["reason"]
-    assert "boom" in recs[3]["reason"]
-    assert len(read_journal(tmp_path / "starts.jsonl")) == 5
 
 
 def test_resume_skips_finished_tasks(tmp_path):
-    run_tasks(_work, 1.0, [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path)
-    t0 = time.time()
-    recs = run_tasks(_work, 1.0, [(0, "ok"), (1, "ok"), (2, "ok")], workers=1, run_dir=tmp_path, resume=True)
+    run_tasks(_work, "x", [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path)
+    before = (tmp_path / "starts.jsonl").read_text()
+    recs = run_tasks(_work, "x", [(0, "ok"), (1, "ok"), (2, "ok")], workers=1, run_dir=tmp_path, resume=True)
     assert sorted(r["index"] for r in recs) == [0, 1, 2]
-    assert len(read_journal(tmp_path / "starts.jsonl")) == 3  # only task 2 was run and appended
-    assert time.time() - t0 < 60
+    after = (tmp_path / "starts.jsonl").read_text()
+    assert after.startswith(before) and len(after.splitlines()) == 3  # only task 2 was run and appended
+
+
+def test_a_journal_cut_mid_write_is_repaired_and_its_task_redone(tmp_path):
+    run_tasks(_work, "x", [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path)
+    j = tmp_path / "starts.jsonl"
+    full = j.read_text()
+    j.write_text(full[:-7])  # the second record lost its end (no newline, unparsable)
+    with pytest.warns(RuntimeWarning, match="incomplete"):
+        recs = run_tasks(_work, "x", [(0, "ok"), (1, "ok"), (2, "ok")], workers=1, run_dir=tmp_path, resume=True)
+    assert sorted(r["index"] for r in recs) == [0, 1, 2]
+    lines = j.read_text().splitlines()
+    assert [json.loads(ln)["index"] for ln in lines] == [0, 1, 2]  # every line whole, task 1 redone once
+    assert repair_journal(j) == 0
+
+
+def test_a_full_disk_while_journaling_is_one_line_and_the_journal_stays_readable(tmp_path, monkeypatch):
+    """ENOSPC on the third journal write: one-line error naming the file; the journal holds the
+    first two records, whole; --resume continues from there."""
+    from deccasadi import jsonio
+    from deccasadi.errors import InputError
+
+    real = os.fsync
+    calls = {"n": 0}
+
+    def full_disk(fd):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd)
+
+    monkeypatch.setattr(jsonio.os, "fsync", full_disk)
+    with pytest.raises(InputError, match="starts.jsonl: cannot write \\(no space left on the device\\)"):
+        run_tasks(_work, "x", [(0, "ok"), (1, "ok"), (2, "ok"), (3, "ok")], workers=1, run_dir=tmp_path)
+    monkeypatch.setattr(jsonio.os, "fsync", real)
+    assert [r["index"] for r in read_journal(tmp_path / "starts.jsonl")] == [0, 1]
+    assert (tmp_path / "starts.jsonl").read_text().endswith("\n")
+    recs = run_tasks(_work, "x", [(0, "ok"), (1, "ok"), (2, "ok"), (3, "ok")], workers=1, run_dir=tmp_path, resume=True)
+    assert sorted(r["index"] for r in recs) == [0, 1, 2, 3]
+
+
+def test_a_full_disk_in_the_cli_is_one_line_with_exit_status_2(tmp_path, monkeypatch, capsys):
+    """A figure that cannot be written (ENOSPC) during ``deccasadi simulate`` + ``fit``: the CLI
+    prints one line naming the file and exits with status 2; what was written before stays."""
+    from deccasadi.cli import main
+
+    trial = tmp_path / "t.csv"
+    assert main(["simulate", "--condition", "low", "--cycles", "3", "--out", str(trial)]) == 0
+    import matplotlib.figure
+
+    def no_space(self, path, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", no_space)
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    rc = main(["fit", str(trial), "--workers", "1", "--quiet", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "fit.png: cannot write (no space left on the device)" in err[0]
+    assert read_journal(tmp_path / "run" / "starts.jsonl")  # the fit's journal survived
 
 
 SCRIPT = r"""
@@ -76,6 +168,4 @@ def test_sigkill_part_way_then_resume_gives_the_uninterrupted_result(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     got = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT")][0]
     assert got == want
-    recs = read_journal(journal)
-    assert sorted(r["index"] for r in recs) == [0, 1, 2, 3]
-    assert json.dumps(sorted(r["index"] for r in recs)) == "[0, 1, 2, 3]"
+    assert sorted(r["index"] for r in read_journal(journal)) == [0, 1, 2, 3]

@@ -1,5 +1,4 @@
 """Perturbation generators: multisines (period, lines, amplitude) and the Freiburg PRTS."""
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,7 +8,6 @@ from hypothesis import strategies as st
 from deccasadi.model.stimuli import (BALROOM_HARMONICS, Multisine, condition, freiburg_tilt, freiburg_translation,
                                prts_signal, prts_states)
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "freiburg"
 
 
 def _lines(x, tol=1e-9):
@@ -75,8 +73,8 @@ def test_prts_signal_period_and_amplitude(sps, pp):
     assert pos.max() - pos.min() == pytest.approx(pp)
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="Freiburg data folder not present")
-def test_freiburg_prts_reproduces_the_lab_stimulus():
+def test_freiburg_prts_reproduces_the_lab_stimulus(freiburg_dir):
+    DATA = freiburg_dir
     import csv
 
     rows = list(csv.DictReader(open(DATA / "freiburg_stimulus_tilt_prts.csv")))

@@ -15,18 +15,16 @@ class FitCondition:
     """One condition to fit: its stimulus (on the model grid) and the measured
     cycle-averaged, zero-mean LS and TS (one cycle, on the same grid).
 
-    ``noise`` optionally describes the measurement noise of that average, estimated from
-    the spread of the individual cycles (:meth:`deccasadi.data.io.Trial.fit_condition`):
-    ``{"LS": S, "TS": S}`` with S the one-sided power per DFT line of the averaged signal's
-    noise (length n // 2 + 1, ``rfft`` order, normalised so that Σ over the full spectrum is
-    the expected Σ noise² over the n samples). The identifiability analysis uses it for
-    intervals that account for the noise's colour (docs/model.md, "Identifiability").
+    ``cycles`` optionally holds the individual cycles that were averaged: ``{"indices": [the
+    cycles' numbers in the trial, 0-based], "LS": (K, n), "TS": (K, n)}`` on the model grid.
+    Their spread about their mean, less the model's own cycle-to-cycle change, estimates the
+    noise of the average, its spectrum included (docs/model.md, "Identifiability").
     """
 
     name: str
     stimulus: object
     measured: dict
-    noise: dict | None = field(default=None)
+    cycles: dict | None = field(default=None)
 
     def __post_init__(self):
         n = self.stimulus.n
@@ -37,3 +35,10 @@ class FitCondition:
             if not np.all(np.isfinite(y)):
                 raise InputError(f"condition {self.name}: measured {k} has non-finite values")
             self.measured[k] = y - y.mean()
+        if self.cycles is not None:
+            for k in ("LS", "TS"):
+                c = np.asarray(self.cycles[k], float)
+                if c.ndim != 2 or c.shape[1] != n or c.shape[0] != len(self.cycles["indices"]):
+                    raise InputError(f"condition {self.name}: cycles {k} has shape {c.shape}, expected "
+                                     f"({len(self.cycles['indices'])}, {n})")
+                self.cycles[k] = c

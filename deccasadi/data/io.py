@@ -115,12 +115,18 @@ class Trial:
         stim = Stimulus.from_samples(self.condition, tc, {"FS": avg["FS"], "VS": avg["VS"], "F_h": avg["Fh"],
                                                           "F_s": avg["Fs"]}, dt, self.period, f_max=f_max,
                                      meta={"source": self.path})
+        # the individual cycles that were averaged (their spread estimates the noise of the average)
+        used = list(cycles) if cycles is not None else list(range(skip, self.cycles))
+        n = self.samples_per_cycle
+        per = {k: self.data[k][:self.cycles * n].reshape(self.cycles, n)[used] for k in ("LS", "TS")}
         if n_file == n_model:
             meas = {"LS": avg["LS"], "TS": avg["TS"]}
         else:
             res = Stimulus.from_samples("resp", tc, {"F_h": avg["LS"], "F_s": avg["TS"]}, dt, self.period, f_max=f_max)
             meas = {"LS": res.channels["F_h"], "TS": res.channels["F_s"]}
-        return FitCondition(self.condition, stim, meas)
+            per = {k: np.vstack([Stimulus.from_samples("c", tc, {"F_h": c}, dt, self.period, f_max=f_max).channels["F_h"]
+                                 for c in v]) for k, v in per.items()}
+        return FitCondition(self.condition, stim, meas, cycles={"indices": used, **per})
 
 
 def _parse_header(lines, path):

@@ -38,6 +38,8 @@ from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgExperiment, FreiburgProble
 __all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "FRF_EFFECTS",
            "held_out_amplitudes"]
 
+#: the second start of the group fits: the foot-space tilt pathway open at both amplitudes
+GROUP_OPEN_START = {"g_fs": 1.5, "t_fs": 0.004}
 #: the parameters a tilt FRF determines, fitted per person (docs/model.md, "Freiburg: the fitted
 #: set"); the others keep their Table I / Table IIa "Start" values
 FRF_SEARCH_FITTED = ("g_ih", "g_gh", "g_ls", "t_ls", "g_ga", "g_pa", "g_ea", "g_fs", "t_fs", "td_h", "td_a",
@@ -310,8 +312,18 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     lo, hi = model.par.theta_lower, model.par.theta_upper
     starts = [model.par.clip(np.asarray(s, float)) for s in starts] or [np.zeros(model.par.n)]
     pts = list(starts) + [np.clip(starts[0] + rng.normal(0, spread, model.par.n), lo, hi) for _ in range(n_random)]
-    fresh = model.signals is None or not np.array_equal(model.signals_theta, starts[0])
-    H0 = model.update_signals(starts[0]) if fresh else None
+    # the search model's signals come from the first start that stands (a start may fall)
+    H0 = None
+    if model.signals is None or not np.array_equal(model.signals_theta, starts[0]):
+        for i, s0 in enumerate(starts):
+            try:
+                H0 = model.update_signals(s0)
+                starts = [s0] + starts[:i] + starts[i + 1:]
+                break
+            except FallError:
+                continue
+        else:
+            raise FallError("FRF fit: every start falls in the time-domain simulation")
     fun = _residual(model, measured, keys)
     best, recs = None, []
     for s in pts:
@@ -574,7 +586,12 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
         st = np.r_[full["theta"], me.par.theta({**me.params(np.zeros(me.par.n)),
                                                 **{pn: np.mean([v["effect_params"][pn] for v in best["heldout"].values()])
                                                    for pn in EFFECTS[best["effect"]].param_names}})[n0:]]
-        res = fit_frf(me, measured, keys, starts=[st], rng=rng, n_random=0, max_iter=max_iter)
+        try:
+            res = fit_frf(me, measured, keys, starts=[st, np.r_[full["theta"], st[n0:] * 0.5]], rng=rng, n_random=0,
+                          max_iter=max_iter)
+        except FallError as ex:
+            res = {"frf_vaf": -np.inf}
+            rec["note"] = f"the fit with {best['effect']} on both amplitudes fell ({ex}); kept without it"
         if res["frf_vaf"] > rec["frf_vaf"]:
             rec.update(selected=best["effect"], frf_vaf_after=res["frf_vaf"], params_after=res["params"],
                        H_after={f"{k[0]}_{k[1]}": res["H"][k] for k in res["H"]})
@@ -705,7 +722,7 @@ def _summary_stats(x) -> dict:
 
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
-              max_iter: int = 40, group_starts: int = 4, seed: int = 0, subjects=None) -> dict:
+              max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None) -> dict:
     """The whole FRF analysis of a data set (``load_freiburg`` form): group fits, the fitted set
     decided by the data, per-person fits with held-out amplitudes and the loop, baselines and
     population tests. ``subjects`` limits the per-person fits (the group fits and the
@@ -725,8 +742,21 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     group, fitted_by_eyes, ident = {}, {}, {}
     for e in eyes:
         G = group_mean(data, e)
-        gm = FRFModel(e, FRF_SEARCH_FITTED, base, amplitudes=sorted({a for _, a in G}))
-        g = fit_frf(gm, G, n_random=group_starts - 1, max_iter=4 * max_iter, rng=np.random.default_rng(seed))
+        amps_e = sorted({a for _, a in G})
+        g = None
+        # starts: the thesis' Start set, and the same with the foot-space tilt pathway open (the
+        # Start set's T_fs = 0.099 rad/s is 25× the PRTS tilt speed: κ_fs ≈ 0 and no gradient)
+        for over in ({}, GROUP_OPEN_START):
+            gm = FRFModel(e, FRF_SEARCH_FITTED, base.replace(**over), amplitudes=amps_e)
+            try:
+                gi = fit_frf(gm, G, n_random=group_starts - 2, max_iter=4 * max_iter, rng=np.random.default_rng(seed))
+            except FallError:
+                continue
+            gi["params"] = {**over, **gi["params"]}
+            if g is None or gi["frf_vaf"] > g["frf_vaf"]:
+                g = gi
+        if g is None:
+            raise FallError(f"FRF study: every group fit for eyes {e} falls")
         group[e] = {"params": g["params"], "frf_vaf": g["frf_vaf"], "H": g["H"], "measured": G,
                     "status": g["status"], "converged": g["converged"]}
         nv = noise_variance(data, e)

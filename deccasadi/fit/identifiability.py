@@ -54,6 +54,10 @@ class Identifiability:
     weak_directions: list = field(default_factory=list)
     n_residuals: int = 0
     notes: list = field(default_factory=list)
+    noise_source: str = "white"
+    unreliable: list = field(default_factory=list)
+    converged: bool | None = None
+    profiles: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         from ..jsonio import jsonable
@@ -74,6 +78,10 @@ class Identifiability:
             "weak_directions": self.weak_directions,
             "n_residuals": self.n_residuals,
             "notes": self.notes,
+            "noise_source": self.noise_source,
+            "unreliable": self.unreliable,
+            "converged": self.converged,
+            "profile_intervals": self.profiles,
         })
 
     def summary(self) -> str:
@@ -83,8 +91,64 @@ class Identifiability:
         return "\n".join(lines)
 
 
-def analyze(problem, params: dict, r=None, J=None) -> Identifiability:
-    """Identifiability report at ``params`` (a fitted {name: value} mapping)."""
+def noise_spectra(problem, params: dict, r):
+    """The noise of the fit's residual, as a power spectrum per block of residual rows (one
+    block per condition and signal), and where it came from.
+
+    With the individual cycles in the conditions (``FitCondition.cycles``): the cycles'
+    deviations from their mean, less the model's own cycle-to-cycle change (the decaying
+    transient from rest), at the fit's residual samples; their periodogram, averaged over the
+    K cycles and corrected by K/(K − 1), divided by K (the noise of the average), scaled like
+    the residual (``"cycles"``). Otherwise the residual's own periodogram smoothed over 7 lines
+    (``"residual"``: it holds any misfit too, so it overstates the noise of a misspecified fit).
+    Returns ([S_b], source): S_b has one value per DFT line of the block's ns samples, with
+    Σ_k S_b,k / ns the expected noise power per sample."""
+    ms = problem.transcription()
+    samples = ms.obj.samples
+    ns = len(samples)
+    conds = problem.conditions
+    blocks = []
+    if conds and all(c.cycles is not None and len(c.cycles["indices"]) >= 3 for c in conds):
+        sims = problem.simulate(params)
+        for c, sim in zip(conds, sims):
+            n = c.stimulus.n
+            for key in ("LS", "TS"):
+                y = np.asarray(c.cycles[key], float)
+                yh = getattr(sim, key)[:sim.cycles * n].reshape(sim.cycles, n)[c.cycles["indices"]]
+                d = ((y - y.mean(0)) - (yh - yh.mean(0)))[:, samples]
+                d = d - d.mean(axis=1, keepdims=True)
+                K = d.shape[0]
+                P = np.abs(np.fft.fft(d, axis=1)) ** 2 / ns
+                w = problem.weights[key] / (np.linalg.norm(c.measured[key][samples]) if problem.relative else 1.0)
+                blocks.append(w ** 2 * P.mean(axis=0) * K / (K - 1) / K)
+        return blocks, "cycles"
+    nb = max(1, len(r) // ns)
+    for b in range(nb):
+        P = np.abs(np.fft.fft(r[b * ns:(b + 1) * ns])) ** 2 / ns
+        kern = np.ones(7) / 7
+        blocks.append(np.real(np.fft.ifft(np.fft.fft(P) * np.fft.fft(np.r_[kern[3:], np.zeros(ns - 7), kern[:3]]))))
+    return blocks, "residual"
+
+
+def _sandwich_middle(Jrel, spectra):
+    """Σ_b Re(Ĵ_bᴴ diag(S_b) Ĵ_b)/ns: Jᵀ Σ J for block-stationary noise with spectra S_b."""
+    ns = len(spectra[0])
+    M = np.zeros((Jrel.shape[1], Jrel.shape[1]))
+    for b, S in enumerate(spectra):
+        Jh = np.fft.fft(Jrel[b * ns:(b + 1) * ns], axis=0)
+        M += np.real(Jh.conj().T @ (S[:, None] * Jh)) / ns
+    return M
+
+
+def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str = "") -> Identifiability:
+    """Identifiability report at ``params`` (a fitted {name: value} mapping).
+
+    Standard errors come from the sandwich covariance (JᵀJ)⁺ Jᵀ Σ J (JᵀJ)⁺ with the noise
+    spectra of :func:`noise_spectra` — temporally correlated noise widens them as it should
+    (docs/model.md, "Identifiability"). A fit whose noise is below 0.1 % relative (a noise-free
+    self-fit) is judged with white noise at that floor. With ``converged=False`` no intervals
+    are given (the point is not an optimum: a linearisation there says nothing about the
+    uncertainty) and ``reason`` says why."""
     if r is None or J is None:
         r, J = output_sensitivity(problem, params)
     names = tuple(problem.fitted)
@@ -95,15 +159,23 @@ def analyze(problem, params: dict, r=None, J=None) -> Identifiability:
     Jrel = J * scale[None, :]
     U, sv, Vt = np.linalg.svd(Jrel, full_matrices=False)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
-    ssr = float(r @ r)
-    sigma = np.sqrt(ssr / max(N - p, 1))
-    n_per_signal = N / max(1, 2 * len(getattr(problem, "conditions", [None])))
+    n_blocks = max(1, 2 * len(getattr(problem, "conditions", [None])))
+    n_per_signal = N / n_blocks
     floor = REL_NOISE_FLOOR / np.sqrt(n_per_signal)
+    try:
+        spectra, source = noise_spectra(problem, params, r)
+    except Exception:  # noqa: BLE001 - a problem without the BalRoom structure: white from the residual
+        spectra, source = None, "white"
+    if spectra is not None and len(spectra) * len(spectra[0]) != N:
+        spectra, source = None, "white"
+    sigma = float(np.sqrt(np.mean([np.mean(S) for S in spectra]))) if spectra else float(np.sqrt(r @ r / max(N - p, 1)))
     floored = sigma < floor
-    sig = max(sigma, floor)
-    # covariance in relative units from the SVD (pseudo-inverse below 1e-12 of the largest)
     keep = sv > 1e-12 * sv[0]
-    Cr = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep] * sig**2
+    Ainv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]  # (JᵀJ)⁺ in relative units
+    if floored or spectra is None:
+        Cr = Ainv * max(sigma, floor) ** 2
+    else:
+        Cr = Ainv @ _sandwich_middle(Jrel, spectra) @ Ainv
     C = Cr * np.outer(scale, scale)
     se = np.sqrt(np.maximum(np.diag(C), 0))
     # a direction the pseudo-inverse dropped has infinite variance
@@ -113,8 +185,12 @@ def analyze(problem, params: dict, r=None, J=None) -> Identifiability:
     with np.errstate(invalid="ignore", divide="ignore"):
         d = np.sqrt(np.diag(C))
         corr = C / np.outer(d, d)
-    ci = np.column_stack([vals - 1.96 * se, vals + 1.96 * se])
     rel_se = se / scale
+    # intervals: in log space for a positive parameter (it stays positive), else linear
+    pos = vals > 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        ci = np.where(pos[:, None], np.column_stack([vals * np.exp(-1.96 * rel_se), vals * np.exp(1.96 * rel_se)]),
+                      np.column_stack([vals - 1.96 * se, vals + 1.96 * se]))
     identifiable = [n for n, s in zip(names, rel_se) if s < IDENTIFIABLE_REL_SE]
     weak = []
     for i in np.where(sv < WEAK_RATIO * sv[0])[0]:
@@ -128,8 +204,23 @@ def analyze(problem, params: dict, r=None, J=None) -> Identifiability:
                     " together barely change the fit"
         weak.append({"singular_value_ratio": float(sv[i] / sv[0]), "combination": dict(main), "words": words,
                      "vector": dict(zip(names, map(float, v)))})
-    notes = ["intervals assume independent residual samples; sway residuals are correlated in time, so they are "
-             "lower bounds on the uncertainty"]
+    in_weak = {n for w in weak for n in w["combination"]}
+    unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5]
+    notes = {"cycles": "noise from the spread of the individual cycles about their mean (the model's own "
+                       "cycle-to-cycle change removed): its spectrum enters the intervals (sandwich covariance)",
+             "residual": "noise from the residual's smoothed spectrum (no individual cycles given): a misfit "
+                         "counts as noise, so the intervals are conservative",
+             "white": "white noise from the residual's variance"}
+    notes = [notes[source]]
     if floored:
-        notes.append(f"residual SD {sigma:.3g} below the floor {floor:.3g} (0.1 % relative noise): the floor is used")
-    return Identifiability(names, vals, sv, cond, float(sig), bool(floored), se, ci, corr, identifiable, weak, N, notes)
+        notes.append(f"noise {sigma:.3g} below the floor {floor:.3g} (0.1 % relative noise): the floor is used")
+    if unreliable:
+        notes.append("linearised intervals unreliable (weak direction or relative SE above 50 %) for "
+                     + ", ".join(unreliable) + "; see profile intervals where computed")
+    if converged is False:
+        ci = np.full_like(ci, np.nan)
+        notes.insert(0, f"no intervals: the fit did not converge ({reason or 'not a stationary point'})")
+    out = Identifiability(names, vals, sv, cond, float(max(sigma, floor) if floored else sigma), bool(floored), se, ci,
+                          corr, identifiable, weak, N, notes)
+    out.noise_source, out.unreliable, out.converged = source, unreliable, converged
+    return out

@@ -33,7 +33,11 @@ from ..errors import FallError, InputError, NotFittedError
 from ..metrics import vaf
 from ..model.parameters import FITTED, REGISTRY, ParameterSet
 
-__all__ = ["IdentificationProblem", "IdentificationResult", "draw_starts", "fit"]
+__all__ = ["IdentificationProblem", "IdentificationResult", "draw_starts", "fit", "METHODS"]
+
+#: the fitting methods: the multiple-shooting NLP (default), single-shooting least squares with
+#: exact or finite-difference Jacobians (``peers.py``), and the thesis' procedure
+METHODS = ("ipopt", "lsq_exact", "lsq_fd", "thesis")
 
 
 def draw_starts(center: dict, names, k: int, seed: int, spread: float = 0.3, bounds=None) -> list:
@@ -53,7 +57,7 @@ def draw_starts(center: dict, names, k: int, seed: int, spread: float = 0.3, bou
 class ProblemSpec:
     """Everything needed to rebuild a problem in another process (plain, picklable data)."""
 
-    conditions: list  # of (name, period, dt, channels dict, measured dict)
+    conditions: list  # of (name, period, dt, channels dict, measured dict, cycles dict or None)
     body: dict
     base: dict  # explicit parameter overrides
     fitted: tuple
@@ -117,7 +121,7 @@ class IdentificationProblem:
         from dataclasses import asdict
 
         conds = [(c.name, c.stimulus.period, c.stimulus.dt, {k: np.asarray(v) for k, v in c.stimulus.channels.items()},
-                  {k: np.asarray(v) for k, v in c.measured.items()}) for c in self.conditions]
+                  {k: np.asarray(v) for k, v in c.measured.items()}, c.cycles) for c in self.conditions]
         return ProblemSpec(conds, asdict(self.base.body), dict(self.base.overrides), self.fitted,
                            {"dt": self.spec.dt, "smooth": self.spec.smooth, "effects": list(self.spec.effects),
                             "td_max": self.spec.td_max, "vision": self.spec.vision, "kappa": self.spec.kappa,
@@ -130,7 +134,8 @@ class IdentificationProblem:
         from ..model.stimuli import Stimulus
         from ..data.condition import FitCondition
 
-        conds = [FitCondition(n, Stimulus(n, per, dt, dict(ch)), dict(meas)) for n, per, dt, ch, meas in ps.conditions]
+        conds = [FitCondition(n, Stimulus(n, per, dt, dict(ch)), dict(meas), cycles=cyc)
+                 for n, per, dt, ch, meas, cyc in ps.conditions]
         base = ParameterSet(Body(**ps.body), ps.base)
         return cls(conds, base, ps.fitted, ModelSpec(**{**ps.spec, "effects": tuple(ps.spec["effects"])}), ps.cycles,
                    ps.skip, ps.weights, ps.relative, ps.hessian, ps.fit_every)
@@ -275,8 +280,25 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
                        history=[(round(t + off, 4), p) for t, p in out["history"]],
                        n_simulations=out["n_simulations"], phases=out["phases"])
             ok_status = True
+        elif method in ("lsq_exact", "lsq_fd"):
+            from .peers import single_shooting
+            from .solver import EXACT_FIT, STATIONARY_TOL
+
+            ms = prob.transcription(threads=options.get("threads", 2))
+            off = time.perf_counter() - t0
+            out = single_shooting(ms, start, jac="exact" if method == "lsq_exact" else "2-point",
+                                  max_nfev=options.get("max_nfev", 100))
+            params = out["params"]
+            dec = ms.stationarity(out["theta"])
+            exact = out["cost"] <= EXACT_FIT * float(np.sum(np.asarray(ms.obj.d) ** 2))
+            ok_status = bool(exact or (np.isfinite(dec) and dec < STATIONARY_TOL))
+            rec.update(status=out["status"], iterations=out["simulations"], n_simulations=out["simulations"],
+                       converged=ok_status, predicted_decrease=dec,
+                       history=[(round(t + off, 4), p) for t, p in out["history"]])
+            if not ok_status:
+                rec["reason"] = f"not converged: {out['status']} (a Gauss-Newton step would still lower the objective by {100 * dec:.2g} %)"
         else:
-            raise InputError(f"unknown method {method!r}; use 'ipopt' or 'thesis'")
+            raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
         # the reported error and VAFs come from a forward simulation at every model step
         ev = prob.evaluate(params)
         rec.update(params=params, objective=ev["objective"], vaf=ev["vaf"], success=bool(ok_status))
@@ -302,8 +324,8 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     """
     from .runner import run_tasks
 
-    if method not in ("ipopt", "thesis"):
-        raise InputError(f"unknown method {method!r}; use 'ipopt' or 'thesis'")
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
     if start_points is None:
         if not isinstance(starts, int) or starts < 1:
             raise InputError(f"--starts must be a positive integer, got {starts!r}")

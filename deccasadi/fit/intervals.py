@@ -38,23 +38,59 @@ class IntervalFunctions:
             raise InputError(f"fit: sensitivities must be 'structured' or 'ad', got {sensitivities!r}")
         self.model, self.par, self.L = model, par, int(L)
         self.n_out = model.nx + 2 * self.L
+        self._compile, self._phi_sens = compile, None
         phi = self.symbolic()
         self.phi_symbolic = self.bind(phi, "ms_phi_sym")
         self.phi_core = compiled(phi) if compile else phi
         self.phi = self.bind(self.phi_core, "ms_phi_bound")
-        self.phi_jac_core = self.phi_jac = None
-        if not jacobian:
-            return
-        if sensitivities == "ad":
-            x, U, th, pb, sc = (ca.MX.sym(n, *phi.size_in(i)) for i, n in enumerate(("x", "U", "th", "pb", "sc")))
-            out = phi(x, U, th, pb, sc)
-            jac = ca.Function("ms_phi_jac", [x, U, th, pb, sc], [out, ca.densify(ca.jacobian(out, ca.vertcat(x, th)))])
-        else:
-            jac = structured_jacobian(model, par, self.L)
-        # everything the Function is built from (base values and scales are its inputs)
-        key = repr(("ms_phi_jac", sensitivities, self.L, par.key(), dataclasses.astuple(model.spec)))
-        self.phi_jac_core = compiled(jac, key=key) if compile else jac
-        self.phi_jac = self.bind(self.phi_jac_core, "ms_phi_jac_bound")
+        self._jacobian, self._sensitivities = jacobian, sensitivities
+        self._phi_jac_core = self._phi_jac = None
+
+    @property
+    def phi_jac_core(self):
+        """``(x, U, th, pb, sc) -> (out, J)`` with J w.r.t. (x, θ̃): the multiple-shooting
+        sensitivities, compiled on first use (single shooting and the score tests never need
+        them: ``phi_sens``)."""
+        if self._phi_jac_core is None and self._jacobian:
+            model, par = self.model, self.par
+            if self._sensitivities == "ad":
+                phi = self.symbolic()
+                x, U, th, pb, sc = (ca.MX.sym(n, *phi.size_in(i)) for i, n in enumerate(("x", "U", "th", "pb", "sc")))
+                out = phi(x, U, th, pb, sc)
+                jac = ca.Function("ms_phi_jac", [x, U, th, pb, sc],
+                                  [out, ca.densify(ca.jacobian(out, ca.vertcat(x, th)))])
+            else:
+                jac = structured_jacobian(model, par, self.L)
+            # everything the Function is built from (base values and scales are its inputs)
+            key = repr(("ms_phi_jac", self._sensitivities, self.L, par.key(), dataclasses.astuple(model.spec)))
+            self._phi_jac_core = compiled(jac, key=key) if self._compile else jac
+        return self._phi_jac_core
+
+    @property
+    def phi_jac(self):
+        """``phi_jac_core`` with this problem's base values and scales bound: ``(x, U, th)``."""
+        if self._phi_jac is None and self.phi_jac_core is not None:
+            self._phi_jac = self.bind(self.phi_jac_core, "ms_phi_jac_bound")
+        return self._phi_jac
+
+    @property
+    def phi_sens(self) -> ca.Function:
+        """(x, S0, U, th) -> (out, J): the interval's outputs and their sensitivities to θ̃ only,
+        from the initial sensitivity S0 (single shooting: chained along a trial from S0 = 0),
+        compiled on first use."""
+        if self._phi_sens is None:
+            import dataclasses as _dc
+
+            f = structured_jacobian(self.model, self.par, self.L, state_columns=False)
+            key = repr(("ss_phi_sens", self.L, self.par.key(), _dc.astuple(self.model.spec)))
+            core = compiled(f, key=key) if self._compile else f
+            x = ca.MX.sym("x", self.model.nx)
+            S0 = ca.MX.sym("S0", self.model.nx, self.par.n)
+            U = ca.MX.sym("U", len(INPUTS), self.L)
+            th = ca.MX.sym("th", self.par.n)
+            self._phi_sens = ca.Function("ss_phi_sens_bound", [x, S0, U, th],
+                                         list(core(x, S0, U, th, ca.DM(self.par.p_base), ca.DM(self.par.scale))))
+        return self._phi_sens
 
     def symbolic(self) -> ca.Function:
         m, L = self.model, self.L
@@ -76,17 +112,23 @@ class IntervalFunctions:
         return ca.Function(name, [x, U, th], list(outs))
 
 
-def structured_jacobian(model, par, L: int) -> ca.Function:
+def structured_jacobian(model, par, L: int, state_columns: bool = True) -> ca.Function:
     """Interval outputs and their exact Jacobian w.r.t. (start state, θ̃) by forward
     sensitivities that exploit the model's structure: the delay lines only shift, and
     they reach the core only through the delayed torques it reads (weighted sums of a
     line each), so S_next = [G_xc S_c + G_T dT + G_θ ; command rows ; shifted line rows]
     with dT = wᵀ S_line + lineᵀ ∂w/∂θ̃. Same numbers as AD of the whole interval
     (``sensitivities="ad"``; the tests compare them), a third of the work.
+
+    ``state_columns=False``: the sensitivities to θ̃ only, propagated from an initial
+    sensitivity ``S0`` (an input: nx × nθ, zero at a trial's start) — single shooting needs
+    nθ columns where multiple shooting needs nx + nθ. Signature then (x, S0, U, th, pb, sc)
+    -> (out, J) with J's rows x_end, then the outputs of every step.
     """
     m, nth = model, par.n
     nx, nc_core, D, nw = m.nx, m.n_core, m.D, m.nw
-    ncol = nx + nth
+    ncx = nx if state_columns else 0  # the state columns of S
+    ncol = ncx + nth
     xs = ca.SX.sym("x", nx)
     S = ca.SX.sym("S", nx, ncol)
     us = ca.SX.sym("u", len(INPUTS))
@@ -103,7 +145,7 @@ def structured_jacobian(model, par, L: int) -> ca.Function:
     for i, (ln, _) in enumerate(m.reads):
         wi, dwi = ws[i * D:(i + 1) * D], dws[i * D:(i + 1) * D, :]
         T.append(ca.dot(wi, lines[ln]))
-        dT.append(ca.mtimes(wi.T, S[rows[ln], :]) + ca.horzcat(ca.SX.zeros(1, nx), ca.mtimes(lines[ln].T, dwi)))
+        dT.append(ca.mtimes(wi.T, S[rows[ln], :]) + ca.horzcat(ca.SX.zeros(1, ncx), ca.mtimes(lines[ln].T, dwi)))
     T, dT = ca.vertcat(*T), ca.vertcat(*dT)
     # the core and its Jacobian w.r.t. its state, the delayed torques and θ̃
     xcs, Ts = ca.SX.sym("xc", nc_core), ca.SX.sym("T", len(m.reads))
@@ -114,7 +156,7 @@ def structured_jacobian(model, par, L: int) -> ca.Function:
     xcn, y, uh, ua, Gx, GT, Gth = G(xc, T, us, ths, pbs, scs)
     outc = ca.vertcat(xcn, uh, ua)
     dout = ca.mtimes(Gx, S[:nc_core, :]) + ca.mtimes(GT, dT)
-    dout = dout + ca.horzcat(ca.SX.zeros(outc.shape[0], nx), Gth)
+    dout = dout + ca.horzcat(ca.SX.zeros(outc.shape[0], ncx), Gth)
     dxcn, duh, dua = dout[:nc_core, :], dout[nc_core, :], dout[nc_core + 1, :]
     bh, ba = lines["h"], lines["a"]
     xn = ca.vertcat(xcn, uh, bh[:-1], ua, ba[:-1])
@@ -139,7 +181,12 @@ def structured_jacobian(model, par, L: int) -> ca.Function:
     pfull = par.full(th, pb, sc)
     w = m.weights(pfull)
     dw = ca.jacobian(w, th)
-    acc0 = ca.vertcat(x, ca.vec(ca.horzcat(ca.MX.eye(nx), ca.MX.zeros(nx, nth))))
+    if state_columns:
+        S0 = None
+        acc0 = ca.vertcat(x, ca.vec(ca.horzcat(ca.MX.eye(nx), ca.MX.zeros(nx, nth))))
+    else:
+        S0 = ca.MX.sym("S0", nx, nth)
+        acc0 = ca.vertcat(x, ca.vec(S0))
     Aend, Yall = block.mapaccum("ms_sens_acc", L // B)(acc0, U, th, w, ca.densify(dw), pb, sc)
     a_end = Aend[:, -1]
     x_end = a_end[:nx]
@@ -147,7 +194,9 @@ def structured_jacobian(model, par, L: int) -> ca.Function:
     out = ca.vertcat(x_end, ca.vec(Yall[0:2, :]))
     # Jacobian rows: x_end, then for each step l the two outputs (LS, TS)
     J = ca.vertcat(S_end, _stack_blocks(Yall[2:, :], L, ncol))
-    return ca.Function("ms_phi_jac", [x, U, th, pb, sc], [out, J])
+    if state_columns:
+        return ca.Function("ms_phi_jac", [x, U, th, pb, sc], [out, J])
+    return ca.Function("ss_phi_sens", [x, S0, U, th, pb, sc], [out, J])
 
 
 def _stack_blocks(SY, L, ncol):

@@ -84,8 +84,7 @@ class Parametrization:
 
     def theta(self, values) -> np.ndarray:
         """θ̃ of physical values (a mapping with the fitted names); clipped into the bounds."""
-        v = np.clip(np.array([float(values[n]) for n in self.names]), self.lower, self.upper)
-        return np.where(self.log, np.log(np.maximum(v, 1e-300) / self.scale), v / self.scale)
+        return self._to_theta(np.clip(np.array([float(values[n]) for n in self.names]), self.lower, self.upper))
 
     def values(self, theta) -> np.ndarray:
         """Physical values of θ̃ (fitted order)."""
@@ -97,13 +96,18 @@ class Parametrization:
         th = np.asarray(theta, float)
         return np.where(self.log, self.scale * np.exp(np.minimum(th, 700.0)), self.scale)
 
+    def _to_theta(self, v) -> np.ndarray:
+        out = np.asarray(v, float) / self.scale
+        out[self.log] = np.log(np.maximum(out[self.log], 1e-300))
+        return out
+
     @property
     def theta_lower(self) -> np.ndarray:
-        return np.where(self.log, np.log(self.lower / self.scale), self.lower / self.scale)
+        return self._to_theta(self.lower)
 
     @property
     def theta_upper(self) -> np.ndarray:
-        return np.where(self.log, np.log(self.upper / self.scale), self.upper / self.scale)
+        return self._to_theta(self.upper)
 
     def clip(self, theta) -> np.ndarray:
         return np.clip(np.asarray(theta, float), self.theta_lower, self.theta_upper)

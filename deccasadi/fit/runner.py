@@ -18,11 +18,11 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-__all__ = ["run_tasks", "read_journal"]
+__all__ = ["run_tasks", "read_journal", "repair_journal"]
 
 
 def read_journal(path) -> list:
-    """Records of a journal; a last line cut off by a kill is ignored."""
+    """Records of a journal; a last line cut off by a kill is ignored (see :func:`repair_journal`)."""
     path = Path(path)
     if not path.exists():
         return []
@@ -36,6 +36,39 @@ def read_journal(path) -> list:
         except json.JSONDecodeError:
             continue  # a partial line written when the process was killed
     return out
+
+
+def repair_journal(path) -> int:
+    """Cut a journal back to its last complete line (a record that parses, ending in a newline),
+    so that appends continue on a line of their own; warns, naming the file and what was cut.
+    Returns the number of bytes removed."""
+    import warnings
+
+    path = Path(path)
+    if not path.exists():
+        return 0
+    data = path.read_bytes()
+    good = 0
+    pos = 0
+    while pos < len(data):
+        nl = data.find(b"\n", pos)
+        if nl < 0:
+            break
+        line = data[pos:nl].strip()
+        if line:
+            try:
+                json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                break
+        good = nl + 1
+        pos = nl + 1
+    cut = len(data) - good
+    if cut:
+        with open(path, "r+b") as fh:
+            fh.truncate(good)
+        warnings.warn(f"{path}: the last line was incomplete ({cut} bytes, cut mid-write); it is dropped and its "
+                      "task will be redone", RuntimeWarning, stacklevel=3)
+    return cut
 
 
 def _append(path, rec):
@@ -71,6 +104,7 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
         ensure_writable_dir(run_dir)
         jpath = Path(run_dir) / journal
         if resume:
+            repair_journal(jpath)
             for r in read_journal(jpath):
                 done[r.get("index")] = r
         elif jpath.exists():
@@ -115,7 +149,36 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     return records
 
 
+_BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+class _worker_env:
+    """BLAS threads per worker: the cores divided among the workers (unless the user set
+    them). Without it every worker's OpenBLAS starts a thread per core, and with two workers
+    on two cores the small dense solves of the FRF fits ran 5–15× slower (spinning threads)."""
+
+    def __init__(self, workers):
+        self.n = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+
+    def __enter__(self):
+        self.old = {k: os.environ.get(k) for k in _BLAS_VARS}
+        for k in _BLAS_VARS:
+            os.environ.setdefault(k, self.n)
+
+    def __exit__(self, *exc):
+        for k, v in self.old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _run_local(fn, shared, todo, args, workers, finish):
+    with _worker_env(workers):
+        _run_local_(fn, shared, todo, args, workers, finish)
+
+
+def _run_local_(fn, shared, todo, args, workers, finish):
     ctx = mp.get_context("spawn")
     queue = list(todo)
     active = {}  # connection -> (process, index, started)
@@ -166,6 +229,11 @@ def _pool_worker(conn, fn, shared, args):
 
 
 def _run_pool(fn, shared, todo, args, workers, finish):
+    with _worker_env(workers):
+        _run_pool_(fn, shared, todo, args, workers, finish)
+
+
+def _run_pool_(fn, shared, todo, args, workers, finish):
     ctx = mp.get_context("spawn")
     queue = list(todo)
     idle, busy = [], {}  # busy: connection -> (process, index, started)

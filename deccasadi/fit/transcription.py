@@ -112,6 +112,7 @@ class MultipleShooting:
         self.layout.set_formulation(lifted)
         self.xscale = np.ones(self.model.nx)
         self._map_built = False  # state scales and the Jacobian assembly are built on first use
+        self._rj_funs = None
         self.build_s = time.perf_counter() - t0
         self._solver = None
 
@@ -218,7 +219,7 @@ class MultipleShooting:
             opts["no_nlp_grad"] = True
         for k, v in (ipopt_options_ or {}).items():
             opts[k if k.startswith("ipopt.") or k in ("print_time",) else "ipopt." + k] = v
-        check = self.stationarity if self.intervals.phi_jac is not None else None
+        check = self.stationarity
         self._recorder = IterationRecorder(lay.nv, lay.ng, self.par.n, self.stall_tol, self.stall_iter, check)
         opts["iteration_callback"] = self._recorder
         t0 = time.perf_counter()
@@ -313,7 +314,7 @@ class MultipleShooting:
         """Set ``converged``/``success`` and ``reason`` of a solution (``solver.py``)."""
         if rec := self._recorder.stationary:
             sol.predicted_decrease = rec
-        elif self.intervals.phi_jac is not None:
+        else:
             sol.predicted_decrease = self.stationarity(sol.theta)
         dec = sol.predicted_decrease
         exact = sol.objective <= EXACT_FIT * float(np.sum(np.asarray(self.obj.d) ** 2))
@@ -338,18 +339,40 @@ class MultipleShooting:
             return float("nan")
         return predicted_decrease(r, J, self.par.theta_lower, self.par.theta_upper, np.asarray(theta_s, float))
 
-    # --- single-shooting residual Jacobian (identifiability, stationarity, peers) -----------
+    # --- single-shooting residual and Jacobian (identifiability, stationarity, peers) -----------
+    def residual(self, theta_s) -> np.ndarray:
+        """The objective's residual vector at ``theta_s`` from a forward simulation from rest
+        (μ at its optimum): ‖residual‖² is the NLP's objective at the simulated trajectory."""
+        outs, _ = self._simulate_outputs(np.asarray(theta_s, float))
+        a = self.lifted_values(outs) if self.obj.transform is not None else self._lift_plain(outs)
+        C = sp.csr_matrix(self.obj.C)
+        lay = self.layout
+        mu = self.obj.mu_start(a)
+        return C[:, :lay.na] @ a + (C[:, lay.na:] @ mu if lay.nmu else 0) - self.obj.d
+
+    def _lift_plain(self, outs) -> np.ndarray:
+        """A·Y summed over the intervals, numerically (no output transform)."""
+        lay = self.layout
+        a = np.zeros(lay.na)
+        for q in range(lay.Q):
+            if len(lay.A_rows[q]):
+                a[lay.A_rows[q]] += lay.A_blocks[q][lay.A_rows[q], :] @ outs[lay.nx:, q]
+        return a
+
     def residual_jacobian(self, theta_s, unscaled: bool = True):
         """(r, J): the objective's residual vector at ``theta_s`` (μ at its optimum) and its
         exact Jacobian w.r.t. the fitted parameters (physical units; θ̃ with ``unscaled=False``),
         by chaining the interval sensitivities along each trial from rest."""
         lay, nx, nth = self.layout, self.model.nx, self.par.n
-        if self.intervals.phi_jac is None:
-            raise InputError("residual_jacobian needs the Gauss-Newton build (hessian='gauss-newton')")
-        o = ca.MX.sym("o", self.n_out)
-        Jq = ca.MX.sym("J", self.n_out, nx + nth)
-        zfun = ca.Function("z", [o], [self.maps.z(o[nx:])[0]])
-        Pfuns = {}
+        if self._rj_funs is None:  # the per-interval output maps, built once
+            o = ca.MX.sym("o", self.n_out)
+            Jq = ca.MX.sym("J", self.n_out, nx + nth)
+            zfun = ca.Function("z", [o], [self.maps.z(o[nx:])[0]]) if self.obj.transform is not None else None
+            Pf = {q: ca.Function("P", [o, Jq], [self.maps.P(q, o, Jq)]) if self.obj.transform is not None else None
+                  for q in range(lay.Q) if lay.A_dm[q] is not None}
+            Ad = {q: lay.A_blocks[q][lay.A_rows[q], :] for q in Pf}
+            self._rj_funs = (zfun, Pf, Ad)
+        zfun, Pf, Ad = self._rj_funs
         a = np.zeros(lay.na)
         Ja = np.zeros((lay.na, nth))
         S = np.zeros((nx, nth))
@@ -357,18 +380,20 @@ class MultipleShooting:
         for q in range(lay.Q):
             if q in lay.trial_first:
                 x, S = np.zeros(nx), np.zeros((nx, nth))
-            out, J = self.phi_jac(x, lay.U_all[:, q * self.L:(q + 1) * self.L], theta_s)
-            out, J = np.asarray(out).ravel(), np.asarray(J)
-            Jchain = np.vstack([J[:nx, :nx] @ S + J[:nx, nx:], J[nx:, :nx] @ S + J[nx:, nx:]])
-            if lay.A_dm[q] is not None:
-                if q not in Pfuns:
-                    Pfuns[q] = ca.Function("P", [o, Jq], [self.maps.P(q, o, Jq)])
+            # θ̃-only sensitivities chained from the previous interval's end (S = 0 at rest)
+            out, Jchain = self.intervals.phi_sens(x, S, lay.U_all[:, q * self.L:(q + 1) * self.L], theta_s)
+            out, Jchain = np.asarray(out).ravel(), np.asarray(Jchain)
+            if q in Pf:
                 rq = lay.A_rows[q]
-                z = np.asarray(zfun(out)).ravel()
-                a[rq] += np.asarray(ca.mtimes(lay.A_dm[q], ca.DM(z))).ravel()
-                # P with the chained (θ-only) Jacobian: pad to the x+θ layout the map expects
-                Jfull = np.hstack([np.zeros((self.n_out, nx)), Jchain])
-                Ja[rq] += np.asarray(Pfuns[q](out, Jfull))[:, nx:]
+                if zfun is None:  # plain outputs: A_q applied to the samples and their sensitivities
+                    a[rq] += Ad[q] @ out[nx:]
+                    Ja[rq] += Ad[q] @ Jchain[nx:]
+                else:
+                    z = np.asarray(zfun(out)).ravel()
+                    a[rq] += Ad[q] @ z
+                    # P with the chained (θ-only) Jacobian: pad to the x+θ layout the map expects
+                    Jfull = np.hstack([np.zeros((self.n_out, nx)), Jchain])
+                    Ja[rq] += np.asarray(Pf[q](out, Jfull))[:, nx:]
             S = Jchain[:nx]
             x = out[:nx]
         Cfull = sp.csr_matrix(self.obj.C)

@@ -1,38 +1,41 @@
 """Close the loop: fit, find the residual, trace it to an effect the model lacks, add it.
 
-Procedure (``discover``)
-------------------------
-1. **Split the cycles.** Cycles 2, 4, 6, 8 (set A) are for fitting, cycles 3, 5, 7
-   (set B) are held out. A and B see the same periodic steady state with
-   independent noise, so ‖avg_A − avg_B‖² also estimates the noise floor of the fit.
-2. **Base fit** on A (IPOPT, ``starts`` random starts around the start preset).
-3. **Residual** of the base fit (on the average of all cycles 2–8), attributed to
-   the input pathways and bands (``residuals.py``).
-4. **Score every library effect without refitting**: a Lagrange-multiplier (score)
-   test at the effect's null value. With r the base residual and J = [J_base, J_E]
-   its exact sensitivity to the base parameters and the effect's score parameters
-   (one forward-sensitivity pass of the model with the effect switched on at its
-   null), the first-order reduction of the error from adding the effect, with the
-   base parameters free to re-adjust and the effect's parameters kept feasible
-   (a time constant cannot be negative), is ΔSSR = ‖r‖² − min ‖r + J δ‖². The score
-   is ΔSSR/σ² (χ² with as many degrees of freedom as score parameters under the
-   null); its p-value is reported. Also reported: how well the predicted correction
-   J δ matches where the residual sits (cosine of their by-input attributions).
-5. **Refit the best few in full** (``n_refit``, default 3) on A with the effect's
-   parameters free, started from the score test's linear prediction.
-6. **Choose** with a criterion that penalises complexity and checks generalisation:
-   a candidate passes if its BIC on A is lower than the base's by more than 10
-   (N ln(SSR/N) + k ln N) *and* its error on the held-out cycles B is lower than
-   the base's by more than 10 %. Among those passing, the lowest held-out error
-   wins. Its **confidence** is the fraction of the reducible error on A it removes,
-   (SSR_base − SSR_E)/(SSR_base − floor); below 0.75 the effect is only reported
-   as the best candidate and ``selected`` is null ("an effect outside the library
-   may be at work"). When no candidate passes, ``selected`` is null and the
-   residual attribution says where the unexplained error sits.
+Procedure (``discover``; docs/model.md, "Discovery")
+-----------------------------------------------------
+1. **Split the data.** Cycles 2, 4, 6, 8 (set A) are for fitting, cycles 3, 5, 7 (set B)
+   are held out: A and B see the same periodic steady state with independent noise, so
+   ‖avg_A − avg_B‖² estimates the noise floor. With two or more conditions, the condition
+   with the largest support-surface tilt is also held out (set C): a candidate is refitted
+   on the other conditions and must predict it — data that *differ* from the fitted ones,
+   which an effect that merely compensates for another misfit fails.
+2. **Base fit** on A (IPOPT, ``starts`` random starts around the start set).
+3. **Residual** of the base fit, attributed to the input pathways and bands.
+4. **Score every candidate without refitting**: one forward-sensitivity pass of the model
+   with every candidate switched on at its null (the model is then the base model exactly)
+   gives the exact sensitivity to every candidate's score parameters; each candidate's
+   Lagrange-multiplier score ΔSSR/σ² (the first-order error reduction with the base free to
+   re-adjust and the candidate's parameters feasible) and its χ² p-value. Candidates: the
+   effect library and, beyond it, generic augmentations at each entry point of the loop
+   (``model/effects.py``: a static odd nonlinearity or a first-order dynamic term on a
+   sensor, a PD command, an actuator or a passive torque).
+5. **Refit the best few library candidates** (``n_refit``) on A, started along the score
+   step (the fraction of it with the smallest forward error; nothing from any documented
+   magnitude), and each also on the conditions without C.
+6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
+   its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
+   base refitted on the same conditions). Candidates whose held-out errors differ by less
+   than twice their sampling spread are **indistinguishable on these data**: they are
+   reported together, the one with the fewest parameters is preferred, and the known
+   equivalences between library effects are named (torque feedback with G → 1 is integral
+   action with K_I = 1/τ). The **confidence** of the choice is the fraction of the
+   reducible error on A it removes, clipped to [0, 1]; below 0.75 nothing is claimed.
+7. **Beyond the library**: when no library candidate is selected, the best augmentations
+   are refitted and judged by the same three tests; one that passes is reported as
+   ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
+   the held-out errors before and after, and the library effect its correction resembles.
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -40,16 +43,26 @@ import numpy as np
 from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
-from ..model.effects import EFFECTS, LIBRARY
-from ..errors import InputError
+from ..errors import FallError, InputError
+from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY
 
-__all__ = ["discover", "score_effects", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B"]
+__all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates"]
 
 CYCLES_A = (1, 3, 5, 7)  # 0-based: cycles 2, 4, 6, 8
 CYCLES_B = (2, 4, 6)  # cycles 3, 5, 7
 BIC_MARGIN = 10.0
 HELDOUT_GAIN = 0.10
 CONFIDENT = 0.75
+#: known equivalences between library effects (in a limit of their parameters)
+EQUIVALENCES = [
+    {"effects": ("torque_feedback", "integral_control"),
+     "words": "positive low-pass torque feedback with G_tf → 1 acts as integral action with K_I ≈ 1/τ_tf",
+     "separate_by": "a longer perturbation period or content below 1/(2π τ_tf): the two differ at the lowest "
+                    "frequencies, where the feedback's gain stays finite"},
+    {"effects": ("activation_lag", "force_lag"),
+     "words": "a lag of the active torques and a lag of the rod forces both delay the response to the pushes",
+     "separate_by": "the support-surface tilt: only an activation lag changes the response to it"},
+]
 
 
 def _conditions(trials, dt, cycles=None):
@@ -57,8 +70,8 @@ def _conditions(trials, dt, cycles=None):
 
 
 def _problem(conds, base, fitted, effects=(), cycles=8):
-    from ..model.dec import ModelSpec
     from ..fit.identify import IdentificationProblem
+    from ..model.dec import ModelSpec
 
     return IdentificationProblem(conds, base=base, fitted=fitted, spec=ModelSpec(effects=tuple(effects)), cycles=cycles)
 
@@ -88,33 +101,41 @@ def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
     return f
 
 
-def score_effects(condsA, base_params, fitted, cycles=8, effects=None, progress=False) -> list:
-    """Score test of every effect at its null value (no refit). Returns a list of dicts."""
-    from ..fit.identifiability import output_sensitivity
-    from .residuals import attribute, stimulus_lines
+def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
+    """Expected E_tot of a perfect model on the A averages (relative units, Eq. 7)."""
+    f = 0.0
+    for a, b in zip(condsA, condsB):
+        for k in ("LS", "TS"):
+            d = a.measured[k] - b.measured[k]
+            f += float(np.sum(d**2)) * (1 / nA) / (1 / nA + 1 / nB) / float(np.sum(a.measured[k] ** 2))
+    return f
 
-    effects = list(effects or LIBRARY)
+
+def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
+    """Score test of every candidate at its null from one sensitivity pass of the model with
+    all of them switched on (at their nulls it is the base model exactly). Returns one dict per
+    candidate, best first: score, p-value, the predicted step, the predicted reduction and the
+    predicted correction of the residual (for comparing candidates' shapes)."""
+    from ..fit.identifiability import output_sensitivity
+
+    cands = list(candidates)
+    score_params = tuple(pn for c in cands for pn in EFFECTS[c].score)
+    nulls = {k: v for c in cands for k, v in EFFECTS[c].null().items()}
+    prob = _problem(condsA, base_params.replace(**nulls), tuple(fitted) + score_params, cands, cycles)
+    vals = {k: prob.base[k] for k in prob.fitted}
+    r, J = output_sensitivity(prob, vals)
+    nb = len(fitted)
+    sigma2 = float(r @ r) / max(len(r) - nb, 1)
+    ssr0 = float(r @ r)
     out = []
-    sigma2 = None
-    for name in effects:
-        e = EFFECTS[name]
-        base = base_params.replace(**e.null())
-        prob = _problem(condsA, base, tuple(fitted) + e.score, (name,), cycles)
-        vals = {k: base[k] for k in prob.fitted}
-        r, J = output_sensitivity(prob, vals)
-        nb = len(fitted)
-        if sigma2 is None:
-            sigma2 = float(r @ r) / max(len(r) - nb, 1)
-        sc = lm_score(r, J, nb, e, sigma2)
-        score, red, ssr0, delta_step, corr = sc["score"], sc["reduction"], float(r @ r), sc["step"], sc["correction"]
-        # where the predicted correction sits, against where the residual sits
-        match = _attribution_match(r, corr, condsA, attribute, stimulus_lines)
-        out.append({"effect": name, "score": score, "df": len(e.score), "p_value": sc["p_value"],
-                    "predicted_reduction": red, "predicted_reduction_fraction": red / ssr0 if ssr0 > 0 else 0.0,
-                    "step": delta_step, "match": match})
-        if progress:
-            print(f"  score {name}: {score:.3g}")
-    return sorted(out, key=lambda d: -d["score"])
+    for c in cands:
+        e = EFFECTS[c]
+        cols = [nb + score_params.index(pn) for pn in e.score]
+        sc = lm_score(r, np.hstack([J[:, :nb], J[:, cols]]), nb, e, sigma2)
+        out.append({"effect": c, "library": e.library, "augmentation": e.augmentation, "score": sc["score"],
+                    "df": len(e.score), "p_value": sc["p_value"], "predicted_reduction_fraction":
+                    sc["reduction"] / ssr0 if ssr0 > 0 else 0.0, "step": sc["step"], "_correction": sc["correction"]})
+    return sorted(out, key=lambda d: -d["score"]), r
 
 
 def lm_score(r, J, nb: int, effect, sigma2: float | None = None) -> dict:
@@ -222,29 +243,80 @@ def _backtrack(prob, start, effect, step):
 
 
 def _refit_task(shared, index, payload):
-    """One candidate's full refit on A (runs in a worker process)."""
-    from ..fit.identify import IdentificationProblem, run_start
+    """One candidate's refit (runs in a worker process)."""
+    from ..fit.identify import run_start
 
     ps, start = payload
     rec = run_start(ps, index, start, "ipopt", {"threads": shared.get("threads", 1)})
-    rec["effect"] = shared["names"][index]
+    rec["label"] = shared["labels"][index]
     return rec
 
 
-def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, run_dir=None, resume=False,
-             progress=False, workers=None, base_start=None, dt: float = 0.01, fitted=None, base=None,
-             executor="local", scheduler=None) -> dict:
+def _prediction(name, params, conds, base_params, fitted, cycles):
+    """Cycle averages of LS and TS predicted by candidate ``name`` (or "base") with ``params``."""
+    e = EFFECTS.get(name)
+    eff = (name,) if e else ()
+    bp = base_params.replace(**e.null()) if e else base_params
+    prob = _problem(conds, bp, tuple(fitted) + (e.param_names if e else ()), eff, cycles)
+    return [s.average(prob.skip) for s in prob.simulate(params)]
+
+
+def _spread(pred_a, pred_b, conds, sigma2_rel) -> float:
+    """Sampling spread (SD) of the difference of two models' held-out errors on ``conds``:
+    the data's noise enters both errors only through the difference of the two predictions,
+    Var(E_a − E_b) ≈ 4 Σ (ŷ_a − ŷ_b)² σ²/‖y‖⁴ (σ² the noise variance per sample of the held-out
+    average, from the A/B cycle split)."""
+    var = 0.0
+    for a1, a2, c in zip(pred_a, pred_b, conds):
+        for k in ("LS", "TS"):
+            nrm2 = float(np.sum(c.measured[k] ** 2))
+            s2 = sigma2_rel[(c.name, k)] * nrm2 / len(c.measured[k])  # noise variance per sample
+            var += 4 * float(np.sum((a1[k] - a2[k]) ** 2)) * s2 / nrm2 ** 2
+    return float(np.sqrt(var))
+
+
+def _describe_augmentation(name: str, params: dict) -> dict:
+    """The fitted augmentation in words and as a curve."""
+    e = EFFECTS[name]
+    entry = e.augmentation
+    stage, sig, X, words = ENTRY_POINTS[entry]
+    if name.startswith("aug_static"):
+        c = params[f"c3_{entry}"]
+        if c > 0:
+            x10 = X * np.sqrt((1 / 0.81 - 1) / c)
+            shape = f"gain falls with the signal's size: 10 % lower at |x| ≈ {x10:.3g}, saturation-like"
+        else:
+            x10 = X * np.sqrt((1.21 - 1) / max(-c, 1e-12))
+            shape = f"gain grows with the signal's size: 10 % higher at |x| ≈ {x10:.3g} (a stiffening or dead-zone-like shape)"
+        x = np.linspace(-2.5 * X, 2.5 * X, 101)
+        r2 = (x / X) ** 2
+        y = x / np.sqrt(1 + c * r2) if c >= 0 else x * np.sqrt(1 - c * r2)
+        curve = {"x": x, "y": y, "kind": "static"}
+    else:
+        g, tau = params[f"g_{entry}"], params[f"tau_{entry}"]
+        shape = (f"{'lags' if g > 0 else 'leads'}: {abs(g):.2g} of the signal passes a first-order lag of τ = {tau:.3g} s "
+                 f"(corner {1 / (2 * np.pi * tau):.2g} Hz)")
+        f = np.logspace(-2, np.log10(3), 60)
+        H = 1 + g * (1 / (1 + 2j * np.pi * f * tau) - 1)
+        curve = {"f": f, "gain": np.abs(H), "phase_deg": np.degrees(np.angle(H)), "kind": "dynamic"}
+    return {"entry_point": entry, "where": words, "stage": stage, "signal": sig, "shape": shape, "curve": curve}
+
+
+def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
+             n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
+             dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None) -> dict:
     """Run the procedure of the module docstring on trial objects; returns the result dict.
 
     ``fitted``: the base parameters fitted (default the 22 of Table AI); ``base``: the
     ParameterSet of every other value (default the start preset with the trials' body);
-    ``effects``: the candidates (default the library).
+    ``effects``: the library candidates (default the library); ``augment``: try the generic
+    augmentations when no library effect is selected.
     """
-    from ..fit.identify import IdentificationProblem, fit
+    from ..fit.identify import fit
+    from ..fit.runner import run_tasks
     from ..model.parameters import FITTED as FITTED_ALL
     from ..model.parameters import ParameterSet
-    from .residuals import residual_analysis
-    from ..fit.runner import run_tasks
+    from .residuals import attribute, residual_analysis, stimulus_lines
 
     t_start = time.perf_counter()
     for tr in trials:
@@ -258,6 +330,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     body = trials[0].body()
     start_set = base if base is not None else ParameterSet.from_preset("start", body)
     FITTED = tuple(fitted) if fitted else FITTED_ALL
+    # the held-out condition: the largest support-surface tilt
+    amp = [float(np.max(np.abs(c.stimulus.channels.get("FS", np.zeros(1))))) for c in condsAll]
+    ic = int(np.argmax(amp)) if len(condsAll) >= 2 else None
+    keepC = [i for i in range(len(condsAll)) if i != ic]
     # 2. base fit on A
     probA = _problem(condsA, start_set, FITTED, (), cyc)
     pts = [base_start] if base_start else None
@@ -270,102 +346,246 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     probAll = _problem(condsAll, start_set, FITTED, (), cyc)
     e0, v0, fit_before = _ssr_against(probAll, base_fit["params"], condsAll, True)
     before = {"objective": e0, "vaf": v0}
-    fit_after = None
     ssrA0 = _ssr_against(probA, base_fit["params"], condsA)[0]
     ssrB0 = _ssr_against(probA, base_fit["params"], condsB)[0]
     floor = _noise_floor(condsA, condsB)
-    # 3. residual
+    # noise variance per signal (relative to its power) from the A/B split, for spreads
+    sigma2_rel = {}
+    for a, b in zip(condsA, condsB):
+        for k in ("LS", "TS"):
+            d = a.measured[k] - b.measured[k]
+            sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * (1 / 4) / (1 / 4 + 1 / 3) / float(np.mean(a.measured[k] ** 2) + 1e-300)
     resid = residual_analysis(probAll, base_fit["params"])
-    # 4. score tests
-    ranking = score_effects(condsA, base_params, FITTED, cyc, effects, progress=progress)
-    # 5. refit the best few
-    top = [d for d in ranking[:n_refit]]
-    tasks, names = [], []
-    for i, d in enumerate(top):
-        e = EFFECTS[d["effect"]]
-        bp = base_params.replace(**e.null())
-        prob = _problem(condsA, bp, FITTED + e.param_names, (e.name,), cyc)
-        start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"])
-        start = _backtrack(prob, start, e, d["step"])
-        tasks.append((i, (prob.to_spec(), start)))
-        names.append(d["effect"])
-    recs = run_tasks(_refit_task, {"names": names, "threads": 1}, tasks, workers=workers or min(2, len(tasks)),
-                     run_dir=run_dir, resume=resume, progress=progress, label="candidate refits",
-                     journal="candidates.jsonl", executor=executor, scheduler=scheduler)
-    recs = sorted(recs, key=lambda r: r["index"])
+    # 4. score tests: the library and the augmentations, one sensitivity pass
+    lib = list(effects or LIBRARY)
+    cands = lib + (list(AUGMENTATIONS) if augment else [])
+    ranking, r_base = score_candidates(condsA, base_params, FITTED, cands, cyc)
+    corr = {d["effect"]: d.pop("_correction") for d in ranking}
     N = sum(2 * c.stimulus.n for c in condsA)
-    candidates = []
-    for rec in recs:
-        name = names[rec["index"]]
-        e = EFFECTS[name]
-        c = {"effect": name, "success": bool(rec.get("success")), "status": rec.get("status"),
-             "reason": rec.get("reason")}
-        if rec.get("params"):
-            probE = _problem(condsA, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
-            ssrA = _ssr_against(probE, rec["params"], condsA)[0]
-            if ssrA > ssrA0:  # the model is nested: a refit worse than the base ended in a poorer
-                # local minimum; the base fit with the effect at its null is the better candidate
-                rec["params"] = {**base_fit["params"], **e.null()}
+
+    def refit_round(names):
+        """Refit the candidates ``names`` on A (all conditions) and on A without the held-out
+        condition, plus the base on the latter; judge each."""
+        tasks, labels, info = [], [], {}
+        probs = {}
+        for name in names:
+            e = EFFECTS[name]
+            bp = base_params.replace(**e.null())
+            d = next(x for x in ranking if x["effect"] == name)
+            for tag, conds in (("A", condsA), ("A-C", [condsA[i] for i in keepC] if ic is not None else None)):
+                if conds is None:
+                    continue
+                prob = _problem(conds, bp, FITTED + e.param_names, (name,), cyc)
+                start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"])
+                start = _backtrack(prob, start, e, d["step"])
+                tasks.append((len(tasks), (prob.to_spec(), start)))
+                labels.append((name, tag))
+                probs[(name, tag)] = prob
+        if ic is not None and "base" not in info:
+            pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc)
+            tasks.append((len(tasks), (pb.to_spec(), {k: base_fit["params"][k] for k in FITTED})))
+            labels.append(("base", "A-C"))
+            probs[("base", "A-C")] = pb
+        recs = run_tasks(_refit_task, {"labels": labels, "threads": 1}, tasks, workers=workers or min(2, len(tasks)),
+                         run_dir=run_dir, resume=resume, progress=progress, label="candidate refits",
+                         journal=f"candidates_{names[0]}.jsonl", executor=executor, scheduler=scheduler)
+        by = {labels[r["index"]]: r for r in recs}
+        ssrC0 = None
+        if ic is not None:
+            rb = by.get(("base", "A-C"))
+            pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
+            probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc)
+            ssrC0 = _ssr_against(probC, pC, [condsAll[ic]])[0]
+        out = []
+        for name in names:
+            e = EFFECTS[name]
+            rec = by.get((name, "A")) or {}
+            c = {"effect": name, "library": e.library, "augmentation": e.augmentation, "success": bool(rec.get("success")),
+                 "status": rec.get("status"), "converged": rec.get("converged"), "reason": rec.get("reason")}
+            if not rec.get("params"):
+                out.append(c)
+                continue
+            probE = probs[(name, "A")]
+            params = rec["params"]
+            ssrA = _ssr_against(probE, params, condsA)[0]
+            if ssrA > ssrA0:  # nested: a refit worse than the base ended in a poorer local minimum
+                params = {**base_fit["params"], **e.null()}
                 ssrA = ssrA0
                 c["note"] = "refit ended above the base error; the effect is kept at its null value"
-            ssrB = _ssr_against(probE, rec["params"], condsB)[0]
+            ssrB = _ssr_against(probE, params, condsB)[0]
             k = len(e.param_names)
             dbic = N * np.log(max(ssrA, 1e-300) / max(ssrA0, 1e-300)) + k * np.log(N)
-            gain = (ssrB0 - ssrB) / ssrB0 if ssrB0 > 0 else 0.0
-            explained = (ssrA0 - ssrA) / max(ssrA0 - floor, 1e-300)
-            c.update(params={pn: rec["params"][pn] for pn in e.param_names}, ssr_fit=ssrA, ssr_heldout=ssrB,
-                     delta_bic=float(dbic), heldout_gain=float(gain), explained_fraction=float(explained),
-                     passes=bool(dbic < -BIC_MARGIN and gain > HELDOUT_GAIN), all_params=rec["params"])
+            gainB = (ssrB0 - ssrB) / ssrB0 if ssrB0 > 0 else 0.0
+            reducible = ssrA0 - floor
+            explained = float(np.clip((ssrA0 - ssrA) / reducible, 0.0, 1.0)) if reducible > 0 else 0.0
+            c.update(params={pn: params[pn] for pn in e.param_names}, ssr_fit=ssrA, ssr_heldout=ssrB,
+                     delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
+                     all_params=params)
+            passes = dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN
+            if ic is not None:
+                rc = by.get((name, "A-C")) or {}
+                if rc.get("params"):
+                    probCe = _problem([condsAll[ic]], base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
+                    try:
+                        ssrC = _ssr_against(probCe, rc["params"], [condsAll[ic]])[0]
+                    except FallError:
+                        ssrC = np.inf
+                    gainC = (ssrC0 - ssrC) / ssrC0 if ssrC0 else 0.0
+                    c.update(ssr_heldout_condition=float(ssrC), heldout_condition_gain=float(gainC),
+                             heldout_condition=condsAll[ic].name)
+                    passes = passes and gainC > HELDOUT_GAIN
+                else:
+                    c["heldout_condition_gain"] = None
+                    passes = False
+            c["passes"] = bool(passes)
             try:
                 from ..fit.identifiability import analyze
 
-                ident = analyze(probE, rec["params"])
+                ident = analyze(probE, params, converged=bool(rec.get("converged")), reason=rec.get("reason") or "")
                 c["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
-            except Exception as ex:  # reported, never sinks the run
+            except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
                 c["intervals"] = {"error": str(ex)}
-        candidates.append(c)
+            out.append(c)
+        return out, ssrC0
+
+    # 5. refit the best library candidates (evidence at the null first)
+    top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
+    candidates, ssrC0 = refit_round(top) if top else ([], None)
     passing = [c for c in candidates if c.get("passes")]
-    best = min(passing, key=lambda c: c["ssr_heldout"]) if passing else None
-    selected, confidence, verdict = None, None, ""
-    after, after_params = before, base_fit["params"]
-    if best is not None:
-        confidence = max(0.0, min(1.0, best["explained_fraction"]))
+    selected, confidence, verdict, ambiguous = None, None, "", []
+    after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
+    if passing:
+        best = min(passing, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
+        # indistinguishable: held-out errors within twice their sampling spread of the best
+        pred_best = _prediction(best["effect"], best["all_params"], condsB, base_params, FITTED, cyc)
+        for c in passing:
+            if c is best:
+                continue
+            try:
+                sd = _spread(pred_best, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc),
+                             condsB, sigma2_rel)
+            except FallError:
+                sd = 0.0
+            if abs(c["ssr_heldout"] - best["ssr_heldout"]) < 2 * sd:
+                ambiguous.append({"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd})
+        if ambiguous:  # prefer the fewest parameters among the indistinguishable
+            group = [best] + [c for c in passing if c["effect"] in {a["effect"] for a in ambiguous}]
+            best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
+        confidence = best["explained_fraction"]
         probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
                          FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc)
         e1, v1, fit_after = _ssr_against(probE, best["all_params"], condsAll, True)
-        after = {"objective": e1, "vaf": v1}
-        after_params = best["all_params"]
+        after, after_params, after_effect = {"objective": e1, "vaf": v1}, best["all_params"], best["effect"]
         if confidence >= CONFIDENT:
             selected = best["effect"]
             verdict = (f"{selected} explains {100 * confidence:.0f} % of the reducible error, lowers BIC by "
-                       f"{-best['delta_bic']:.0f} and the held-out error by {100 * best['heldout_gain']:.0f} %")
+                       f"{-best['delta_bic']:.0f}, the held-out cycles' error by {100 * best['heldout_gain']:.0f} %"
+                       + (f" and the held-out condition's by {100 * best['heldout_condition_gain']:.0f} %"
+                          if best.get("heldout_condition_gain") is not None else ""))
         else:
-            verdict = (f"best candidate {best['effect']} passes the criterion but explains only "
-                       f"{100 * confidence:.0f} % of the reducible error: not claimed (an effect outside the library "
-                       f"may be at work)")
-    else:
+            verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
+                       f"{100 * confidence:.0f} % of the reducible error: not claimed")
+    equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
+                    and any(a["effect"] in q["effects"] for a in ambiguous)]
+    # 7. beyond the library
+    augmentation = None
+    if selected is None and augment:
+        top_aug = [d["effect"] for d in ranking if d["augmentation"] and d["p_value"] < 0.05][:n_augment]
+        aug_cands, _ = refit_round(top_aug) if top_aug else ([], None)
+        candidates += aug_cands
+        aug_pass = [c for c in aug_cands if c.get("passes")]
+        if aug_pass:
+            a = min(aug_pass, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
+            desc = _describe_augmentation(a["effect"], a["params"])
+            # other entry points that explain the data as well (within twice the sampling spread)
+            pred_a = _prediction(a["effect"], a["all_params"], condsB, base_params, FITTED, cyc)
+            alternatives = []
+            for c in aug_pass:
+                if c is a:
+                    continue
+                try:
+                    sd = _spread(pred_a, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc),
+                                 condsB, sigma2_rel)
+                except FallError:
+                    sd = 0.0
+                if abs(c["ssr_heldout"] - a["ssr_heldout"]) < 2 * sd:
+                    alternatives.append({"effect": c["effect"], "entry_point": c["augmentation"],
+                                         "ssr_heldout": c["ssr_heldout"], "spread": sd})
+            # which library effect's predicted correction this augmentation's resembles
+            ca_ = corr[a["effect"]]
+            sims = {lname: float(abs(ca_ @ corr[lname]) / (np.linalg.norm(ca_) * np.linalg.norm(corr[lname]) + 1e-300))
+                    for lname in lib if lname in corr}
+            near = max(sims, key=sims.get) if sims else None
+            band = _band_of(ca_, condsA, attribute, stimulus_lines)
+            probE = _problem(condsAll, base_params.replace(**EFFECTS[a["effect"]].null()),
+                             FITTED + EFFECTS[a["effect"]].param_names, (a["effect"],), cyc)
+            e1, v1, fit_after = _ssr_against(probE, a["all_params"], condsAll, True)
+            after, after_params, after_effect = {"objective": e1, "vaf": v1}, a["all_params"], a["effect"]
+            augmentation = {**desc, "effect": a["effect"], "params": a["params"], "band": band,
+                            "heldout_error_before": ssrB0, "heldout_error_after": a["ssr_heldout"],
+                            "heldout_condition_error_before": ssrC0,
+                            "heldout_condition_error_after": a.get("ssr_heldout_condition"),
+                            "explained_fraction": a["explained_fraction"],
+                            "resembles": near if near and sims[near] > 0.8 else None,
+                            "similarity": sims, "indistinguishable": alternatives}
+            verdict = ((verdict + "; ") if verdict else "") + (
+                f"no library effect explains the residual; an augmentation at the {desc['where']} does: "
+                f"{desc['shape']}; held-out error {ssrB0:.3g} → {a['ssr_heldout']:.3g}"
+                + (f", resembling {near}" if augmentation["resembles"] else "")
+                + (" (indistinguishable on these data from the same shape at: "
+                   + ", ".join(ENTRY_POINTS[x["entry_point"]][3] for x in alternatives) + ")" if alternatives else ""))
+    if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
-        verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gain {100 * HELDOUT_GAIN:.0f} %); the "
+        verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "
                    f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), "
                    f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
+    resid_after = resid
+    if after_effect is not None:
+        ea = EFFECTS[after_effect]
+        resid_after = residual_analysis(_problem(condsAll, base_params.replace(**ea.null()), FITTED + ea.param_names,
+                                                 (after_effect,), cyc), after_params)
     return {
         "baseline": {**before, "fit_cycles": [c + 1 for c in CYCLES_A], "objective_fit": ssrA0,
-                     "objective_heldout": ssrB0, "params": base_fit["params"], "status": base_fit.get("status")},
+                     "objective_heldout": ssrB0, "objective_heldout_condition": ssrC0,
+                     "params": base_fit["params"], "status": base_fit.get("status"),
+                     "converged": bool(base_fit.get("success"))},
         "residual": {"pooled": resid["pooled"], "conditions": resid["conditions"], "f_split_hz": resid["f_split_hz"]},
-        "ranking": [{k: d[k] for k in ("effect", "score", "p_value", "df", "predicted_reduction_fraction", "match",
-                                        "step")} for d in ranking],
+        "residual_after": {"pooled": resid_after["pooled"], "effect": after_effect},
+        "ranking": [{k: d[k] for k in ("effect", "library", "augmentation", "score", "p_value", "df",
+                                        "predicted_reduction_fraction", "step")} for d in ranking],
         "candidates": [{k: v for k, v in c.items() if k != "all_params"} for c in candidates],
         "selected": selected,
         "best_candidate": best["effect"] if best else None,
+        "indistinguishable": ambiguous,
+        "equivalences": equivalences,
         "confidence": confidence,
+        "augmentation": augmentation,
         "verdict": verdict,
         "after": after,
         "params": after_params,
         "noise_floor": floor,
         "criterion": {"fit_on_cycles": [c + 1 for c in CYCLES_A], "heldout_cycles": [c + 1 for c in CYCLES_B],
+                      "heldout_condition": condsAll[ic].name if ic is not None else None,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT},
         "wall_s": time.perf_counter() - t_start,
         "_spectra": resid["spectra"],
         "_conds": condsAll,
         "_fits": (fit_before, fit_after),
     }
+
+
+def _band_of(correction, conds, attribute, stimulus_lines) -> dict:
+    """Where a predicted correction of the residual acts: its power below / above 0.5 Hz."""
+    ns = len(correction) // (2 * len(conds))
+    low = high = 0.0
+    for i, c in enumerate(conds):
+        lines = stimulus_lines(c.stimulus)
+        lines = {k: v[v < ns // 2] for k, v in lines.items()}
+        for s in range(2):
+            seg = correction[(2 * i + s) * ns:(2 * i + s + 1) * ns]
+            a = attribute(seg, lines, c.stimulus.period)
+            w = float(seg @ seg)
+            low += w * a["by_band"]["low"]
+            high += w * a["by_band"]["high"]
+    tot = low + high
+    return {"below_0.5Hz": low / tot if tot else None, "above_0.5Hz": high / tot if tot else None}

@@ -10,7 +10,8 @@ exactly (``tests/test_effects.py`` checks it). An effect declares its parameters
 ``inputs``    transform the stimuli (e.g. rod forces through a lag)
 ``actuator``  act on the delayed active torques
 ``passive``   add to the passive joint torques
-``sensors``   bias a sensory signal
+``sensors``   bias a sensory signal (before the sensors are read)
+``sensed``    transform a sensed signal (after the sensors are read)
 ``command``   add to the PD commands
 ``update``    next values of the effect's own states
 
@@ -30,7 +31,8 @@ import casadi as ca
 from ..errors import InputError
 from .parameters import Parameter, register_effect_parameter
 
-__all__ = ["Effect", "EFFECTS", "LIBRARY", "parse_effect_arg", "null_values", "moderate_values"]
+__all__ = ["Effect", "EFFECTS", "LIBRARY", "AUGMENTATIONS", "ENTRY_POINTS", "parse_effect_arg", "null_values",
+           "moderate_values"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,7 @@ class Effect:
     states: tuple = ()
     hooks: dict = field(default_factory=dict)
     library: bool = True
+    augmentation: str | None = None  # the entry point of a generic augmentation
 
     @property
     def param_names(self) -> tuple:
@@ -142,6 +145,23 @@ def _sat_actuator(ctx, e):
     s["T_act_a"] = T / ca.sqrt(1 + (c * T) ** 2)
 
 
+# --- hip_ankle_coupling, vestibular_dead_zone (not in the library: tests of discovery) -----------
+def _coupling_passive(ctx, e):
+    s, p, u = ctx.sig, ctx.p, ctx.u
+    lf = s["LS"] - u["FS"]
+    tl = s["TS"] - s["LS"]
+    k = p["k_ah"]  # a biarticular-like passive coupling: each joint's torque depends on the other's angle
+    s["T_pas_a"] = s["T_pas_a"] - k * tl
+    s["T_pas_h"] = s["T_pas_h"] - k * lf
+
+
+def _vdz_sensed(ctx, e):
+    from .blocks import dead_zone_smooth
+
+    T = ctx.p["t_vdz"]
+    ctx.sig["ts_ves"] = dead_zone_smooth(ctx.sig["ts_ves"], T, 0.1 * T + 1e-6)
+
+
 _E = [
     Effect(
         "activation_lag",
@@ -215,11 +235,133 @@ _E = [
         hooks={"actuator": _sat_actuator},
         library=False,
     ),
+    Effect(
+        "hip_ankle_coupling",
+        "a passive coupling of ankle and hip (each joint's passive torque depends on the other's angle); "
+        "not in the discovery library",
+        (_par("hip_ankle_coupling", "k_ah", "k_{ah}", "N*m/rad", 0.0, -300.0, 300.0,
+              "passive ankle-hip coupling stiffness"),),
+        moderate={"k_ah": 60.0},
+        score=("k_ah",),
+        hooks={"passive": _coupling_passive},
+        library=False,
+    ),
+    Effect(
+        "vestibular_dead_zone",
+        "a dead zone on the vestibular trunk-in-space signal (a sensory threshold the model does not have); "
+        "not in the discovery library",
+        (_par("vestibular_dead_zone", "t_vdz", "T_{vdz}", "rad", 0.0, 0.0, 0.05,
+              "threshold of the vestibular dead zone"),),
+        moderate={"t_vdz": 0.004},
+        score=("t_vdz",),
+        hooks={"sensed": _vdz_sensed},
+        library=False,
+    ),
 ]
+
+# --- generic augmentations: beyond the library ----------------------------------------------
+#: Where a generic augmentation can enter the loop: (stage, signal, typical magnitude X, words).
+#: A "static" augmentation shapes the signal by a monotone odd map x → x·(1 + c(x/X)²)^(∓1/2)
+#: (c > 0: the gain falls at large |x|, saturation-like; c < 0: it grows); a "dynamic" one
+#: blends in a first-order lag,
+#: x → x + g·(lag_τ(x) − x) (g > 0: the signal lags, g < 0: it leads). Both are the identity
+#: at c = 0 or g = 0 (nested), and both have one score parameter (τ is a nuisance of the score
+#: test, free in the refit). docs/model.md, "Beyond the library".
+ENTRY_POINTS = {
+    "ankle_actuator": ("actuator", "T_act_a", 30.0, "active ankle torque (actuator)"),
+    "hip_actuator": ("actuator", "T_act_h", 10.0, "active hip torque (actuator)"),
+    "ankle_command": ("command", "u_a", 30.0, "ankle PD command"),
+    "hip_command": ("command", "u_h", 10.0, "hip PD command"),
+    "ankle_passive": ("passive", "lf", 0.05, "passive ankle torque (of the ankle angle)"),
+    "hip_passive": ("passive", "tl", 0.05, "passive hip torque (of the hip angle)"),
+    "vestibular_sensor": ("sensed", "ts_ves", 0.05, "vestibular trunk-in-space signal (sensor)"),
+    "ankle_proprioception": ("sensed", "lf", 0.05, "ankle angle sensed by proprioception (sensor)"),
+}
+
+
+def _odd_shape(x, c, X):
+    """x·(1 + c (x/X)²)^(−1/2) for c ≥ 0 (the gain falls at large |x|: saturation-like) and
+    x·(1 − c (x/X)²)^(1/2) for c < 0 (it grows); monotone for every c, the identity at c = 0,
+    and the same first-order term −c·x³/(2X²) on both sides (C¹ in c)."""
+    r2 = (x / X) ** 2
+    return ca.if_else(c >= 0, x / ca.sqrt(1 + c * r2), x * ca.sqrt(1 - c * r2))
+
+
+def _aug_static(entry):
+    stage, sig, X, _ = ENTRY_POINTS[entry]
+    pn = f"c3_{entry}"
+
+    def hook(ctx, e):
+        s, p = ctx.sig, ctx.p
+        if stage == "passive":
+            # the passive stiffness acts on the shaped joint angle
+            ankle = sig == "lf"
+            x = s["LS"] - ctx.u["FS"] if ankle else s["TS"] - s["LS"]
+            k = p["kpas_a"] if ankle else p["kpas_h"]
+            key = "T_pas_a" if ankle else "T_pas_h"
+            s[key] = s[key] + k * x - k * _odd_shape(x, p[pn], X)
+        else:
+            s[sig] = _odd_shape(s[sig], p[pn], X)
+
+    return hook
+
+
+def _aug_dynamic(entry):
+    stage, sig, X, _ = ENTRY_POINTS[entry]
+    g, tau, st = f"g_{entry}", f"tau_{entry}", f"aug_dynamic_{entry}.z"
+
+    def value(ctx):
+        s = ctx.sig
+        if stage == "passive":
+            return s["T_pas_a"] if sig == "lf" else s["T_pas_h"]
+        return s[sig]
+
+    def hook(ctx, e):
+        s, p = ctx.sig, ctx.p
+        x = value(ctx)
+        z = _implicit_lag(ctx.x[st], x, p[tau], ctx.dt)
+        s[f"_aug_{entry}_z"] = z
+        y = x + p[g] * (z - x)
+        if stage == "passive":
+            s["T_pas_a" if sig == "lf" else "T_pas_h"] = y
+        else:
+            s[sig] = y
+
+    def update(ctx, e):
+        ctx.nxt[st] = ctx.sig[f"_aug_{entry}_z"]
+
+    return hook, update
+
+
+def _augmentations():
+    out = []
+    for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
+        out.append(Effect(
+            f"aug_static_{entry}", f"static odd nonlinearity on the {words}",
+            (_par(f"aug_static_{entry}", f"c3_{entry}", f"c_{{3,{entry}}}", "1", 0.0, -5.0, 5.0,
+                  f"shape coefficient on the {words} (> 0 saturating, < 0 growing; at |x| = {X:g})"),),
+            moderate={f"c3_{entry}": 0.5}, score=(f"c3_{entry}",), hooks={stage: _aug_static(entry)},
+            library=False, augmentation=entry))
+        hook, update = _aug_dynamic(entry)
+        out.append(Effect(
+            f"aug_dynamic_{entry}", f"first-order lag blended into the {words}",
+            (_par(f"aug_dynamic_{entry}", f"g_{entry}", f"g_{{{entry}}}", "1", 0.0, -0.9, 2.0,
+                  f"gain of the lag blended into the {words}"),
+             _par(f"aug_dynamic_{entry}", f"tau_{entry}", fr"\tau_{{{entry}}}", "s", 0.1, 0.005, 5.0,
+                  f"time constant of the lag blended into the {words}", "time_constant")),
+            moderate={f"g_{entry}": 0.5, f"tau_{entry}": 0.1}, score=(f"g_{entry}",),
+            states=(("z", 1),), hooks={stage: hook, "update": update}, library=False, augmentation=entry))
+    return out
+
+
+for _e in _augmentations():
+    _E.append(_e)
 
 EFFECTS: dict[str, Effect] = {e.name: e for e in _E}
 #: The effects discovery searches over.
 LIBRARY: tuple = tuple(e.name for e in _E if e.library)
+#: The generic augmentations discovery falls back to when no library effect explains the data.
+AUGMENTATIONS: tuple = tuple(e.name for e in _E if e.augmentation)
 
 
 def null_values(names) -> dict:

@@ -235,6 +235,7 @@ def build_model(spec: ModelSpec | None = None, gains=None):
     # 5. controller
     hook("sensors")
     sense(ctx)
+    hook("sensed")
     fuse(ctx)
     estimate(ctx)
     convert_and_control(ctx)

@@ -1,0 +1,197 @@
+"""A zoo of undeclared effects: does discovery name what is there, and only that?
+
+    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--workers N] --out RUN_DIR
+
+Generated cases, each on its own random base truth (every fitted parameter of a random
+Table IIa subject moved by a factor in 0.8–1.25) with white measurement noise of a random
+SD in 1e-4–5e-4 rad, three BalRoom-like conditions, 8 cycles:
+
+* every visible library effect at 3 random magnitudes (0.3–2.5× its documented moderate
+  magnitude; a nuisance parameter such as τ_tf also random), 18 cases;
+* effects outside the library, 2 each: torque saturation, an ankle–hip passive coupling, a
+  dead zone on the vestibular signal;
+* 3 clean cases.
+
+A case whose truth falls is redrawn. Discovery fits the 22 base parameters from the
+subject's Table IIa values (within ±25 % of the truth: the base truth was drawn around
+them) and is told nothing about the effect. Per case: what was selected, the augmentation
+and its entry point, the parameters' errors, the held-out errors. Targets (issue 13):
+library effects named right ≥ 90 % with their parameters within 10 %; clean: nothing in
+every case; outside the library: no library effect claimed ≥ 90 %, the augmentation at the
+right entry point ≥ 2/3 with the held-out error reduced by ≥ 50 %. ``--quick``: 3 cases
+(one library effect, one outside, one clean) on 4-s cycles with four base parameters.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from deccasadi.errors import FallError  # noqa: E402
+from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
+from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
+
+#: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
+VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
+OUTSIDE = ("torque_saturation", "hip_ankle_coupling", "vestibular_dead_zone")
+#: the entry points at which an augmentation counts as right for each effect outside the library
+#: (the ankle command reaches the actuator through a pure delay: the two are the same place here)
+RIGHT_ENTRY = {"torque_saturation": {"ankle_actuator", "ankle_command"},
+               "hip_ankle_coupling": {"ankle_passive", "hip_passive"},
+               "vestibular_dead_zone": {"vestibular_sensor"}}
+QUICK_FIT = ("g_fs", "g_ls", "g_ga", "td_a")
+
+
+def draw_case(rng, effect, fitted, td_min):
+    """A random base truth around a random subject, the effect's values, and the noise."""
+    subj = f"subject{rng.integers(1, 7)}"
+    nominal = ParameterSet.from_preset(subj)
+    vals = {}
+    for n in fitted:
+        p = REGISTRY[n]
+        lo = max(p.lower, td_min if p.kind == "delay" else p.lower)
+        vals[n] = float(np.clip(nominal[n] * rng.uniform(0.8, 1.25), lo, p.upper))
+    eff = {}
+    if effect:
+        e = EFFECTS[effect]
+        for pn in e.param_names:
+            p = REGISTRY[pn]
+            if pn in e.score:  # 0.3-2.5 x the moderate deviation from the null
+                v = p.default + rng.uniform(0.3, 2.5) * (e.moderate[pn] - p.default)
+            else:  # a nuisance parameter: anywhere in a plausible part of its range
+                v = float(np.exp(rng.uniform(np.log(max(p.lower, 0.5)), np.log(min(p.upper, 10.0)))))
+            eff[pn] = float(np.clip(v, p.lower, p.upper))
+    return subj, nominal, vals, eff, float(np.exp(rng.uniform(np.log(1e-4), np.log(5e-4))))
+
+
+def run_case(shared, index, payload) -> dict:
+    """One case (runs in a worker)."""
+    from deccasadi.data.io import Trial
+    from deccasadi.loop.discover import discover
+    from deccasadi.model.body import Body
+    from deccasadi.sim.synthetic import simulate_trial
+
+    effect, seed = payload
+    rng = np.random.default_rng(seed)
+    fitted = shared["fitted"]
+    body = Body.winter()
+    for _ in range(30):
+        subj, nominal, vals, eff, noise = draw_case(rng, effect, fitted, 0.025)
+        truth = nominal.replace(**vals)
+        try:
+            trials = []
+            for i, c in enumerate(("low", "med", "high")):
+                t, d, m = simulate_trial(truth, body, c, 8, noise, seed * 10 + i, (effect,) if effect else (), eff,
+                                         period=shared["period"])
+                trials.append(Trial(f"<{effect}:{c}>", t, d, m))
+            break
+        except FallError:
+            continue
+    t0 = time.perf_counter()
+    res = discover(trials, fitted=fitted, base=nominal, n_refit=shared["n_refit"], workers=1, augment=True)
+    rec = {"index": index, "success": True, "truth_effect": effect, "truth_values": eff, "subject": subj,
+           "noise": noise, "selected": res["selected"], "best_candidate": res["best_candidate"],
+           "confidence": res["confidence"], "indistinguishable": [a["effect"] for a in res["indistinguishable"]],
+           "augmentation": None, "verdict": res["verdict"], "wall_s": time.perf_counter() - t0,
+           "heldout_before": res["baseline"]["objective_heldout"],
+           "heldout_condition_before": res["baseline"]["objective_heldout_condition"],
+           "ranking_top": [r["effect"] for r in res["ranking"][:5]]}
+    if res["selected"]:
+        c = next(c for c in res["candidates"] if c["effect"] == res["selected"])
+        rec["estimates"] = c["params"]
+        if res["selected"] == effect:
+            rec["param_errors"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None for pn in EFFECTS[effect].score}
+        rec["heldout_after"] = c["ssr_heldout"]
+    a = res.get("augmentation")
+    if a:
+        rec["augmentation"] = {"effect": a["effect"], "entry_point": a["entry_point"], "shape": a["shape"],
+                               "heldout_before": a["heldout_error_before"], "heldout_after": a["heldout_error_after"],
+                               "alternatives": [x["entry_point"] for x in a["indistinguishable"]],
+                               "resembles": a["resembles"]}
+    return rec
+
+
+def judge(rec) -> dict:
+    """Right or wrong, by the targets of the module docstring."""
+    t = rec["truth_effect"]
+    if t is None:
+        return {"kind": "clean", "right": rec["selected"] is None and rec["augmentation"] is None}
+    if t in OUTSIDE:
+        a = rec["augmentation"] or {}
+        entries = {a.get("entry_point")} | set(a.get("alternatives") or []) if a else set()
+        at_right = bool(entries & RIGHT_ENTRY[t])
+        reduced = bool(a and a["heldout_after"] < 0.5 * a["heldout_before"])
+        return {"kind": "outside", "no_library_claim": rec["selected"] is None, "augmentation_right": at_right,
+                "heldout_halved": reduced, "right": rec["selected"] is None and at_right and reduced}
+    errs = rec.get("param_errors") or {}
+    named = rec["selected"] == t or (t in rec["indistinguishable"] and rec["selected"] is not None)
+    within = named and rec["selected"] == t and all(e is not None and abs(e) < 0.10 for e in errs.values())
+    return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--period", type=float, default=8.0, help="cycle length of the generated conditions (s)")
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    import os
+
+    from deccasadi.data.io import ensure_writable_dir
+    from deccasadi.fit.runner import run_tasks
+    from deccasadi.plots import confusion_matrix, save
+    from deccasadi.report import table, write_report, write_result
+
+    out = ensure_writable_dir(a.out)
+    if a.quick:
+        cases = ["force_lag", "torque_saturation", None]
+        shared = {"fitted": QUICK_FIT, "period": 4.0, "n_refit": 2}
+    else:
+        cases = [e for e in VISIBLE for _ in range(3)] + [e for e in OUTSIDE for _ in range(2)] + [None] * 3
+        shared = {"fitted": FITTED, "period": a.period, "n_refit": 3}
+    tasks = [(i, (c, a.seed * 1000 + i)) for i, c in enumerate(cases)]
+    t0 = time.perf_counter()
+    recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
+                     progress=True, label="cases", journal="cases.jsonl")
+    recs = sorted(recs, key=lambda r: r["index"])
+    for r in recs:
+        if r.get("success"):
+            r["judged"] = judge(r)
+    ok = [r for r in recs if r.get("success")]
+    lib = [r for r in ok if r["judged"]["kind"] == "library"]
+    outs = [r for r in ok if r["judged"]["kind"] == "outside"]
+    clean = [r for r in ok if r["judged"]["kind"] == "clean"]
+    frac = lambda xs, k: float(np.mean([x["judged"][k] for x in xs])) if xs else None  # noqa: E731
+    summary = {"cases": len(cases), "failed": len(recs) - len(ok), "wall_s": time.perf_counter() - t0,
+               "library_named_right": frac(lib, "right"), "library_named": frac(lib, "named"),
+               "clean_nothing_claimed": frac(clean, "right"),
+               "outside_no_library_claim": frac(outs, "no_library_claim"),
+               "outside_augmentation_right_entry": frac(outs, "augmentation_right"),
+               "outside_heldout_halved": frac(outs, "heldout_halved"),
+               "median_case_s": float(np.median([r["wall_s"] for r in ok])) if ok else None}
+    fig = save(confusion_matrix(ok), out / "confusion.png")
+    write_result(out, {"summary": summary, "cases": recs}, options=vars(a), seed=a.seed)
+    rows = [[r["truth_effect"] or "clean", r["selected"] or "-", (r["augmentation"] or {}).get("entry_point", "-"),
+             r["judged"]["right"], ", ".join(f"{k} {100 * v:+.1f} %" for k, v in (r.get("param_errors") or {}).items()
+                                           if v is not None), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
+    write_report(out, "Discovery zoo", [
+        ("Summary", f"{len(ok)} of {len(cases)} cases ran. Library effects named right with their parameters within "
+         f"10 %: {summary['library_named_right']}; clean, nothing claimed: {summary['clean_nothing_claimed']}; "
+         f"outside the library, no library claim: {summary['outside_no_library_claim']}, augmentation at the right "
+         f"entry point: {summary['outside_augmentation_right_entry']}, held-out error halved: "
+         f"{summary['outside_heldout_halved']}.", [fig.name]),
+        ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error", "noise", "s"]), []),
+    ])
+    print(f"{summary}\nwrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

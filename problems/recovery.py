@@ -1,0 +1,124 @@
+"""Recovery from where a user starts: random truths far from the start preset.
+
+    python problems/recovery.py [--quick] [--truths 8] [--starts 4] [--seed 0] [--workers N] --out RUN_DIR
+
+Each truth draws every fitted parameter log-uniformly between 0.5× the smallest and 2× the
+largest of the six Table IIa subjects' values (clipped to the bounds; a truth that falls in
+any condition is redrawn). Its noise-free BalRoom-like data (three 16-s conditions, 8 cycles)
+are fitted from the ``start`` preset with ``--starts`` IPOPT starts (each parameter in ±30 %
+of its start value). Per truth: whether the best start converged (``solver.py``), its lowest
+VAF, the parameters within 1 % and 5 % of the truth, and whether every parameter the
+identifiability report calls identifiable is within 1 %. ``--quick``: 2 truths, 2 starts,
+8-s cycles, 4 cycles, two conditions (for the tests).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
+
+from deccasadi.errors import FallError  # noqa: E402
+from deccasadi.model.parameters import FITTED, PRESETS, REGISTRY, ParameterSet  # noqa: E402
+
+
+def draw_truth(rng, td_min: float) -> dict:
+    """One random truth: log-uniform between 0.5 × min and 2 × max of the six subjects."""
+    out = {}
+    for n in FITTED:
+        vals = [PRESETS[f"subject{i}"][n] for i in range(1, 7)]
+        lo, hi = 0.5 * min(vals), 2.0 * max(vals)
+        p = REGISTRY[n]
+        lo, hi = max(lo, p.lower, td_min if p.kind == "delay" else 0.0, 1e-12), min(hi, p.upper)
+        out[n] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--truths", type=int, default=8)
+    ap.add_argument("--starts", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    from deccasadi.fit.identifiability import analyze
+    from deccasadi.data.io import ensure_writable_dir
+    from deccasadi.model.dec import ModelSpec
+    from deccasadi.plots import recovery_truths, save
+    from deccasadi.report import table, write_report, write_result
+    from deccasadi.sim.simulator import Simulator
+
+    out = ensure_writable_dir(a.out)
+    st = QUICK if a.quick else FULL
+    n_truths, n_starts = (2, 2) if a.quick else (a.truths, a.starts)
+    conds_names = ("low", "high") if a.quick else ("low", "med", "high")
+    rng = np.random.default_rng(a.seed)
+    sim = Simulator(ModelSpec())
+    start = ParameterSet.from_preset("start")
+    rows, results, t0 = [], [], time.perf_counter()
+    for k in range(n_truths):
+        for attempt in range(50):  # a truth that falls is redrawn
+            tv = draw_truth(rng, sim.spec.td_min)
+            truth = start.replace(**tv)
+            try:
+                conds = synthetic_conditions(truth, 0.0, a.seed + k, st["period"], st["cycles"], conds_names, sim=sim)
+                break
+            except FallError:
+                continue
+        prob = problem(conds, start, cycles=st["cycles"])  # fitted from the start preset
+        pts = prob.starts(n_starts, a.seed + k)
+        res = prob.fit("ipopt", start_points=pts, workers=a.workers, run_dir=out / f"truth{k}", progress=False)
+        best = res["starts"][res["best_index"]] if res.get("params") else {}
+        rec = {"truth": tv, "draws": attempt + 1, "converged": bool(best.get("converged")),
+               "status": best.get("status"), "vaf_min": None, "params": res.get("params")}
+        if res.get("params"):
+            rec["vaf_min"] = float(min(min(v.values()) for v in res["vaf"].values()))
+            err = {n: res["params"][n] / tv[n] - 1 for n in FITTED}
+            rec["relative_error"] = err
+            rec["within_1pct"] = sum(abs(e) < 0.01 for e in err.values())
+            rec["within_5pct"] = sum(abs(e) < 0.05 for e in err.values())
+            if rec["converged"]:
+                ident = analyze(prob, res["params"])
+                rec["identifiable"] = ident.identifiable
+                rec["identifiable_within_1pct"] = all(abs(err[n]) < 0.01 for n in ident.identifiable)
+                rec["identifiable_worst_error"] = max((abs(err[n]) for n in ident.identifiable), default=0.0)
+            else:
+                rec["identifiable"] = None
+                rec["identifiable_within_1pct"] = None
+            rec["starts_converged"] = sum(bool(s.get("converged")) for s in res["starts"])
+        results.append(rec)
+        rows.append([k, rec["converged"], rec["status"], rec["vaf_min"], rec.get("within_1pct"), rec.get("within_5pct"),
+                     len(rec.get("identifiable") or []), rec.get("identifiable_within_1pct"),
+                     rec.get("identifiable_worst_error"), rec.get("starts_converged")])
+        print(f"truth {k}: converged {rec['converged']} ({rec['status']}), VAF {rec['vaf_min']}, within 1 % "
+              f"{rec.get('within_1pct')}, 5 % {rec.get('within_5pct')}, identifiable {len(rec.get('identifiable') or [])} "
+              f"all within 1 %: {rec.get('identifiable_within_1pct')}", flush=True)
+    ok = [r for r in results if r["converged"] and (r["vaf_min"] or 0) >= 0.9999]
+    summary = {"truths": n_truths, "converged_with_vaf_9999": len(ok),
+               "identifiable_within_1pct": sum(bool(r.get("identifiable_within_1pct")) for r in results),
+               "median_within_1pct": float(np.median([r.get("within_1pct") or 0 for r in results])),
+               "median_within_5pct": float(np.median([r.get("within_5pct") or 0 for r in results])),
+               "wall_s": time.perf_counter() - t0}
+    fig = save(recovery_truths(results, FITTED), out / "recovery.png")
+    write_result(out, {"summary": summary, "truths": results}, options=vars(a), seed=a.seed)
+    write_report(out, "Recovery from the start preset to random truths", [
+        ("Summary", f"{summary['converged_with_vaf_9999']} of {n_truths} truths: the best start converged with VAF ≥ "
+         f"99.99 %; for {summary['identifiable_within_1pct']} every parameter the identifiability report calls "
+         f"identifiable is within 1 %. Median parameters within 1 % / 5 %: {summary['median_within_1pct']:.0f} / "
+         f"{summary['median_within_5pct']:.0f} of 22.\n\n" +
+         table(rows, ["truth", "converged", "status", "lowest VAF", "within 1 %", "within 5 %", "identifiable",
+                      "identifiable within 1 %", "worst identifiable error", "starts converged"]), [fig.name]),
+    ])
+    print(f"{summary}; wrote {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
