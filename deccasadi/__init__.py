@@ -20,13 +20,14 @@ _API = {
     "Body": "model.body", "ParameterSet": "model.parameters", "REGISTRY": "model.parameters",
     "PRESETS": "model.parameters", "FITTED": "model.parameters", "glossary": "model.parameters",
     "ModelSpec": "model.dec", "build_model": "model.dec", "condition": "model.stimuli", "Stimulus": "model.stimuli",
-    "EFFECTS": "model.effects", "LIBRARY": "model.effects",
+    "EFFECTS": "model.effects", "LIBRARY": "model.effects", "AUGMENTATIONS": "model.effects",
     "Simulator": "sim.simulator", "simulate_trial": "sim.synthetic",
     "FitCondition": "data.condition", "read_trial": "data.io", "read_trials": "data.io", "write_trial": "data.io",
     "IdentificationProblem": "fit.identify", "IdentificationResult": "fit.identify",
     "MultipleShooting": "fit.transcription", "analyze": "fit.identifiability",
     "discover": "loop.discover", "residual_analysis": "loop.residuals",
     "FreiburgProblem": "experiments.freiburg", "load_freiburg": "experiments.freiburg",
+    "frf_study": "experiments.frf_fit", "person_fit": "experiments.frf_fit", "read_frf_file": "data.frf_files",
 }
 __all__ = sorted(_API) + ["__version__"]
 

@@ -229,6 +229,50 @@ def bench_freiburg(people: int = 6) -> dict:
             "freiburg_projection": f"group fits + mean per person-eye × {n_all} / 2 workers"}
 
 
+METHOD_WORDS = {
+    "ipopt": "**multiple shooting + IPOPT** (default; exact sensitivities, Gauss–Newton)",
+    "lsq_exact": "single shooting, `scipy.optimize.least_squares` (trf, `x_scale=\"jac\"`), exact Jacobian",
+    "lsq_fd": "single shooting, `least_squares`, finite-difference Jacobian",
+    "thesis_small": "thesis' procedure, i = k = 100",
+    "thesis": "thesis' procedure, i = k = 1000",
+}
+
+
+def markdown_table(b: dict) -> str:
+    """The README's bench table from a ``deccasadi bench --fit`` JSON: one row per method."""
+    rows = ["| method | runs | time to VAF ≥ 99.9 % (median) | wall (median) | ratio to default | "
+            "params within 1 % / 5 % (of 22) | status |", "|---|---|---|---|---|---|---|"]
+    for m in ("ipopt", "lsq_exact", "lsq_fd", "thesis_small", "thesis"):
+        if f"time_to_target_{m}_s" not in b:
+            continue
+        t = b[f"time_to_target_{m}_s"]
+        reached = b.get(f"reached_target_{m}", True)
+        ratio = "1" if m == "ipopt" else (("≥ " if b.get(f"speedup_vs_{m}_is_lower_bound") else "")
+                                          + f"{b.get(f'speedup_vs_{m}', float('nan')):.1f}×")
+        runs = [r for r in (b.get("fit_runs") or {}).get(m, [])]
+        status = ", ".join(sorted({str(r.get("status")) for r in runs})) if runs else ""
+        rows.append(f"| {METHOD_WORDS.get(m, m)} | {b.get(f'runs_{m}', '')} | "
+                    f"{t:.1f} s{'' if reached else ' (not reached: wall time)'} | {b[f'wall_{m}_s']:.1f} s | {ratio} | "
+                    f"{b.get(f'params_within_1pct_{m}', '')} / {b.get(f'params_within_5pct_{m}', '')} | {status} |")
+    extra = []
+    if "compile_s" in b:
+        extra.append(f"Cold compile cache (first fit on a machine): time to target {b['time_to_target_ipopt_cold_s']:.1f} s, "
+                     f"of which about {b['compile_s']:.1f} s C compilation.")
+    if "simulate_ms" in b:
+        extra.append(f"One simulation of 3 conditions × 8 cycles: {b['simulate_ms']:.1f} ms (median of {b.get('repeats', '')}).")
+    if "discover_s" in b:
+        extra.append(f"Full-size discovery (3 conditions × 16-s cycles, 22 base parameters): {b['discover_s']:.0f} s, "
+                     f"selected {b.get('discover_selected')}.")
+    if "freiburg_person_s" in b:
+        extra.append(f"Freiburg FRFs: {b['freiburg_person_s']:.1f} s per person-eye (median of "
+                     f"{b['freiburg_people_measured']}), all 98 projected {b['freiburg_all_s_projected']:.0f} s "
+                     f"({b['freiburg_projection']}).")
+    m = b.get("machine") or {}
+    if m:
+        extra.append(f"Machine: {m.get('cores')} cores, {m.get('cpu')}.")
+    return "\n".join(rows) + ("\n\n" + " ".join(extra) if extra else "")
+
+
 def run_bench(fit: bool = False, discover: bool = False, quick: bool = False, repeats: int = 3,
               freiburg: bool = False) -> dict:
     out = {"machine": machine(), **bench_simulate(7 if quick else 21)}

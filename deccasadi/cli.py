@@ -131,8 +131,16 @@ def cmd_demo(args):
 
 
 def cmd_bench(args):
-    from .bench import run_bench
+    from .bench import markdown_table, run_bench
 
+    if args.table:
+        from .errors import InputError, read_json
+
+        b = read_json(args.table)
+        if not isinstance(b, dict) or not any(k.startswith("time_to_target_") for k in b):
+            raise InputError(f"{args.table}: not a 'deccasadi bench --fit' JSON (no time_to_target_* keys)")
+        print(markdown_table(b))
+        return 0
     out = run_bench(fit=args.fit, discover=args.discover, quick=args.quick, repeats=args.repeats,
                     freiburg=args.freiburg)
     from .jsonio import jsonable
@@ -170,7 +178,7 @@ def cmd_fit_frf(args):
             _check_name(n, "--fitted")
     res = run_fit_frf(args.frfs, args.out, eyes=eyes, discover=args.discover, subjects=subjects, workers=args.workers,
                       resume=args.resume, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
-                      fitted=fitted)
+                      fitted=fitted, prior=not args.no_prior)
     S = res["summary"]
     print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf "
           f"{S['all']['frf_vaf_before'].get('median', float('nan')):.3f} -> {S['all']['frf_vaf_after'].get('median', float('nan')):.3f} "
@@ -249,6 +257,8 @@ def build_parser():
     fr.add_argument("--subjects", help="comma-separated subset (the group fits and baselines use everybody)")
     fr.add_argument("--discover", action="store_true", help="try the effects on held-out amplitudes")
     fr.add_argument("--fitted", help="comma-separated parameters to fit per person (default: decided by the data)")
+    fr.add_argument("--no-prior", action="store_true",
+                    help="maximum-likelihood person fits (default: MAP under a population prior from everybody's fits)")
     fr.add_argument("--workers", type=int)
     fr.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR")
     fr.add_argument("--executor", choices=("local", "dask"), default="local")
@@ -264,6 +274,7 @@ def build_parser():
     b.add_argument("--repeats", type=int, default=3, help="runs of each fitting method (the median is reported)")
     b.add_argument("--quick", action="store_true", help="smaller settings (for a smoke run)")
     b.add_argument("--json")
+    b.add_argument("--table", metavar="BENCH_JSON", help="print the README's table from a bench JSON and exit")
     b.set_defaults(fn=cmd_bench)
     return p
 

@@ -148,7 +148,8 @@ def _before_after_figure(res):
 
 
 def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None, workers=None, resume=False,
-                progress=True, executor="local", scheduler=None, fitted=None, max_iter=40, options=None) -> dict:
+                progress=True, executor="local", scheduler=None, fitted=None, max_iter=40, options=None, prior=True,
+                prior_people=None) -> dict:
     """``deccasadi fit-frf``: fit the DEC model to the tilt FRFs in ``path`` (the schema of
     ``freiburg_np_frf.csv``, ``data/frf_files.py``) and write ``out/result.json`` (people,
     group fits, summary), ``people.jsonl`` (one line per person as it finishes; ``--resume``
@@ -170,7 +171,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
 
             raise InputError(f"{path}: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
     res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume, progress=progress,
-                    executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter, subjects=subjects)
+                    executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter, subjects=subjects,
+                    prior=prior, prior_people=prior_people)
     S = res["summary"]
     figs = [save(frf_vaf_against_ceiling(res["people"]), d / "frf_vaf_vs_ceiling.png")]
     for e, g in res["group"].items():
@@ -215,11 +217,19 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
     ptab = table([[k, v["n"], v["median_heldout_gain"], v["n_passing"], v["n_selected"], v["wilcoxon_p"]]
                   for k, v in pt.items()], ["effect", "people", "median held-out gain", "passing", "selected",
                                               "Wilcoxon p (gain > 0)"]) if pt else "not run"
+    pri = S.get("prior") or {}
+    ml_med = (S.get("all") or {}).get("frf_vaf_ml", {}).get("median")
+    prior_txt = (f" Every person's fits are MAP estimates under an empirical-Bayes population prior (centre and "
+                 f"spread of the other people's maximum-likelihood fits, from "
+                 + ", ".join(f"{v} eyes {k}" for k, v in (pri.get("ml_fits") or {}).items()) + "; "
+                 + f"{pri.get('people_with_prior')} person-eye fits had one); the maximum-likelihood fits themselves score a "
+                 f"median in-sample frf_vaf of {ml_med:.3f}." if pri.get("used") and ml_med is not None else
+                 " Maximum-likelihood person fits (no population prior).")
     unex = "\n\n".join(f"eyes {e}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in (S.get(f"unexplained_{e}") or {}).items()
                                                if v is not None) for e in eyes)
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
         ("Population", f"{S['n_ok']} of {S['n']} person-eye fits succeeded in {S['wall_s']:.0f} s. Fitted per person "
-         f"(decided by the identifiability at the group fit): {S['fitted']}. Medians (IQR):\n\n" + tab,
+         f"(decided by the identifiability at the group fit): {S['fitted']}.{prior_txt} Medians (IQR):\n\n" + tab,
          [f.name for f in figs[:1]]),
         ("Group-mean FRFs", "frf_vaf of the mean of the people's model FRFs against the measured group mean: " +
          ", ".join(f"eyes {e} {S.get(f'group_frf_vaf_before_{e}', float('nan')):.3f} before, "

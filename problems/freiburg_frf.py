@@ -1,7 +1,7 @@
 """Fit the DEC model to the Freiburg tilt FRFs of 49 people and close the loop on them.
 
     python problems/freiburg_frf.py [--data DIR] [--subjects XX,YY|all] [--eyes open|closed|both]
-                                    [--no-discover] [--quick] [--workers N] [--resume]
+                                    [--no-discover] [--no-prior] [--quick] [--workers N] [--resume]
                                     [--executor dask --scheduler ADDR] --out RUN_DIR
 
 The same pipeline as ``deccasadi fit-frf`` on ``DIR/freiburg_np_frf.csv``: group fits per eye
@@ -11,7 +11,7 @@ the reported frf_vaf), each amplitude predicted from the other, the effects trie
 held-out amplitude with a population-level test, the noise ceiling and the leave-one-out
 group mean as baselines. Writes RUN_DIR/result.json, people.jsonl (``--resume`` continues),
 figures and report.md. Data: ../shared/data/freiburg (see its README). ``--quick``: three
-people, eyes closed, fewer iterations (a smoke run for the tests).
+people, eyes closed, fewer iterations, the prior from ten people (a smoke run for the tests).
 """
 from __future__ import annotations
 
@@ -32,6 +32,7 @@ def main(argv=None):
     ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
     ap.add_argument("--quick", action="store_true", help="three people, eyes closed, fewer iterations")
     ap.add_argument("--no-discover", action="store_true")
+    ap.add_argument("--no-prior", action="store_true", help="maximum-likelihood person fits, no population prior")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--executor", choices=("local", "dask"), default="local")
@@ -59,7 +60,8 @@ def run(args):
         want = None if args.subjects == "all" else [s.strip() for s in args.subjects.split(",") if s.strip()]
     res = run_fit_frf(path, args.out, eyes=eyes, discover=not args.no_discover, subjects=want, workers=args.workers,
                       resume=args.resume, executor=args.executor, scheduler=args.scheduler,
-                      max_iter=15 if args.quick else 40, options={"quick": args.quick})
+                      max_iter=15 if args.quick else 40, options={"quick": args.quick},
+                      prior=not args.no_prior, prior_people=10 if args.quick else None)
     S = res["summary"]
     a = S["all"]
     print(f"{S['n_ok']}/{S['n']} fitted in {S['wall_s']:.0f} s; median frf_vaf {a['frf_vaf_before'].get('median', float('nan')):.3f}"

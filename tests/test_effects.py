@@ -25,7 +25,9 @@ def test_effect_at_null_reproduces_the_base_model(name, reference, get_sim):
     np.testing.assert_allclose(r.TS, base.TS, rtol=0, atol=1e-13)
 
 
-@pytest.mark.parametrize("name", [n for n in EFFECTS if n != "vestibular_bias"])
+# the generic augmentations have no documented magnitude (their shapes are fitted), so only the
+# named effects are held to "moderate"
+@pytest.mark.parametrize("name", [n for n in EFFECTS if n != "vestibular_bias" and not EFFECTS[n].augmentation])
 def test_moderate_magnitude_changes_the_sway(name, reference, get_sim):
     P, st, base = reference
     e = EFFECTS[name]

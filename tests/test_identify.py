@@ -119,9 +119,12 @@ def test_noise_free_self_fit_recovers_identifiable_parameters(make_small_problem
     assert best["max_gap_rel"] < 1e-5  # a converged NLP solution is a simulation (gaps relative to state size)
     assert min(min(v.values()) for v in res.vaf.values()) > 0.999  # forward simulation, every model step
     ident = analyze(prob, res.params)
-    assert len(ident.identifiable) >= 4
-    for k in ident.identifiable:
+    # independent of the package's own verdict: noise-free data determine all six parameters here
+    # (each has its own pathway in the three conditions), so every one must come home, and the
+    # analysis must agree that each is identifiable
+    for k in FIT6:
         assert abs(res.params[k] / truth[k] - 1) < 0.01, k
+    assert set(ident.identifiable) == set(FIT6)
 
 
 def test_output_sensitivity_matches_finite_differences(make_small_problem, truth):
@@ -186,15 +189,21 @@ def test_thesis_baseline_runs_and_improves(make_small_problem, truth, monkeypatc
 
 
 def test_coverage_of_intervals_on_noisy_self_fits(make_small_problem, truth):
-    """Monte Carlo (small): 95 % intervals cover the truth at about their nominal rate."""
+    """Monte Carlo (small): 95 % intervals cover the truth at about their nominal rate, and they
+    are not so wide that they cover everything. Fits start 25 % away from the truth."""
     fitted = ("g_fs", "g_ls", "g_ga")
-    hits, total = 0, 0
+    hits, wrong, total = 0, 0, 0
     for rep in range(8):
         prob = make_small_problem(fitted, truth, noise=5e-4, seed=100 + rep)
-        sol = prob.transcription().solve(params_start={**prob.base.values, **{k: truth[k] for k in fitted}})
+        start = {k: truth[k] * (1.25 if (rep + j) % 2 else 0.8) for j, k in enumerate(fitted)}
+        sol = prob.transcription().solve(params_start={**prob.base.values, **start})
+        assert sol.converged, sol.reason
         ident = analyze(prob, sol.params)
         for k, (lo, hi) in zip(fitted, ident.ci95):
             hits += lo <= truth[k] <= hi
+            # a value 10 % off is well outside a 95 % interval at this noise level (a few per cent)
+            wrong += lo <= 1.1 * truth[k] <= hi or lo <= truth[k] / 1.1 <= hi
             total += 1
     # 24 intervals at 95 %: P(fewer than 19 hits) < 1 % for a calibrated estimator
     assert hits >= 19, f"{hits}/{total} intervals cover the truth"
+    assert wrong <= 2, f"{wrong}/{total} intervals also cover a value 10 % off"

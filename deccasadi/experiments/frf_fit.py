@@ -260,10 +260,14 @@ class FRFModel:
 STABILITY_SCALE = 1e-3
 
 
-def _residual(model: FRFModel, measured: dict, keys, stable: bool = True):
+def _residual(model: FRFModel, measured: dict, keys, stable: bool = True, prior=None):
     """fun(θ̃, jac) -> (r, J or None) on the measured (finite) bins of ``keys``: r = [Re ΔH; Im ΔH]
     and, with ``stable``, one more row that is zero while the quasi-linear loop is stable and
-    grows with its instability (an FRF of an unstable loop describes no steady state)."""
+    grows with its instability (an FRF of an unstable loop describes no steady state).
+
+    ``prior`` (optional): (θ̃₀, w), rows w ⊙ (θ̃ − θ̃₀) appended last: a Gaussian prior on the
+    scaled parameters with standard deviation σ/w, σ the per-residual noise SD (see
+    :func:`population_prior`)."""
     masks = {k: np.isfinite(measured[k]) for k in keys}
     amps = tuple(sorted({a for _, a in keys}))
     c = np.sqrt(sum(float(np.sum(np.abs(measured[k][masks[k]]) ** 2)) for k in keys)) / STABILITY_SCALE
@@ -282,8 +286,14 @@ def _residual(model: FRFModel, measured: dict, keys, stable: bool = True):
             r = np.r_[r, c * ex]
             if jac:
                 Jr = np.vstack([Jr, c * dex])
+        if prior is not None:
+            th0, w = prior
+            r = np.r_[r, w * (np.asarray(theta) - th0)]
+            if jac:
+                Jr = np.vstack([Jr, np.diag(w)])
         return r, Jr
 
+    fun.n_data = 2 * sum(int(m.sum()) for m in masks.values())
     return fun
 
 
@@ -293,7 +303,7 @@ def _cost(fun, theta):
 
 
 def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_random: int = 1,
-            spread: float = 0.5, max_iter: int = 40, rounds: int = 3, tol: float = 0.005) -> dict:
+            spread: float = 0.5, max_iter: int = 40, rounds: int = 3, tol: float = 0.005, prior=None) -> dict:
     """Fit ``model`` to the measured FRFs of ``keys`` (default all of ``measured``); every
     candidate is judged by its time-domain simulation.
 
@@ -324,7 +334,11 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
                 continue
         else:
             raise FallError("FRF fit: every start falls in the time-domain simulation")
-    fun = _residual(model, measured, keys)
+    if prior is not None:  # a prior on the first parameters (the base's); effect parameters go free
+        th0, w = (np.asarray(v, float) for v in prior)
+        pad = model.par.n - len(w)
+        prior = (np.r_[th0, np.zeros(pad)], np.r_[w, np.zeros(pad)])
+    fun = _residual(model, measured, keys, prior=prior)
     best, recs = None, []
     for s in pts:
         try:
@@ -348,7 +362,7 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
             trail.append({"round": rnd, "fall": str(e)})
             break
         v_time = frf_vaf(H, measured, keys)
-        v_surr = 1.0 - float(np.sum(fun(fit.theta, jac=False)[0][:-1] ** 2)) / sum(
+        v_surr = 1.0 - float(np.sum(fun(fit.theta, jac=False)[0][:fun.n_data] ** 2)) / sum(
             float(np.nansum(np.abs(measured[k]) ** 2)) for k in keys)
         trail.append({"round": rnd, "frf_vaf": v_time, "frf_vaf_search": v_surr, "status": fit.status})
         if chosen is None or v_time > chosen["frf_vaf"]:
@@ -499,9 +513,14 @@ def _score_effect(model_e: FRFModel, measured, keys, theta_base, n_base):
 
 def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_SEARCH_FITTED, effects=FRF_EFFECTS,
                discover: bool = True, seed: int = 0, n_random: int = 1, max_iter: int = 40,
-               heldout_gain: float = 0.05, cache=None) -> dict:
+               heldout_gain: float = 0.05, cache=None, prior=None, start=None) -> dict:
     """Fit one person and eye condition, predict each amplitude from the other, and try the
     effects (docs/model.md, "Freiburg: closing the loop").
+
+    ``prior``: (θ̃₀, w) on the scaled base parameters (:func:`population_prior`), used by every
+    fit of this person (the base parameters' MAP estimate; effect parameters go free); the
+    held-out fits start from θ̃₀, never from a fit that saw the held-out amplitude. ``start``:
+    θ̃ of a first fit on both amplitudes (default the group fit, θ̃ = 0).
 
     Returns a record: in-sample frf_vaf (time-domain), per-amplitude held-out frf_vaf, the
     fitted parameters, the residual per bin, and per candidate effect its score test, its
@@ -526,8 +545,13 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
 
     m0 = model()
     th_g = np.zeros(m0.par.n)  # the group fit: gbase holds its values, θ̃ = 0 is the start
-    rec = {"eyes": eyes}
-    full = fit_frf(m0, measured, keys, starts=[th_g], rng=rng, n_random=n_random, max_iter=max_iter)
+    th_p = th_g if prior is None else np.asarray(prior[0], float)  # the prior's centre
+    rec = {"eyes": eyes, "prior": None if prior is None else
+           {"centre": m0.params(th_p), "sd_scaled": (float(prior[2]) / np.asarray(prior[1])).tolist(),
+            "noise_sd": float(prior[2])}}
+    prior = None if prior is None else tuple(prior[:2])
+    starts = [th_g] if start is None else [np.asarray(start, float), th_g]
+    full = fit_frf(m0, measured, keys, starts=starts, rng=rng, n_random=n_random, max_iter=max_iter, prior=prior)
     rec.update(frf_vaf=full["frf_vaf"], params=full["params"], status=full["status"], converged=full["converged"],
                rounds=full["rounds"], H={f"{k[0]}_{k[1]}": full["H"][k] for k in full["H"]},
                residual={f"{k[0]}_{k[1]}": (measured[k] - full["H"][k]) for k in keys})
@@ -539,7 +563,7 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
         if not ok:
             continue
         mh = model()
-        res = fit_frf(mh, measured, fk, starts=[full["theta"]], rng=rng, n_random=0, max_iter=max_iter)
+        res = fit_frf(mh, measured, fk, starts=[th_p], rng=rng, n_random=0, max_iter=max_iter, prior=prior)
         H = mh.time_domain.model_frf(res["params"])
         ho[a] = {"fit_frf_vaf": frf_vaf(H, measured, fk), "heldout_frf_vaf": frf_vaf(H, measured, ok),
                  "heldout_sse": _sse(H, measured, ok)}
@@ -565,7 +589,7 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
                 mh = model((name,))
                 st = th_start.copy()
                 st[:n0] = ho_theta[a]
-                res = fit_frf(mh, measured, fk, starts=[st], rng=rng, n_random=0, max_iter=max_iter)
+                res = fit_frf(mh, measured, fk, starts=[st], rng=rng, n_random=0, max_iter=max_iter, prior=prior)
                 H = mh.time_domain.model_frf(res["params"])
                 ho_e[a] = {"heldout_sse": _sse(H, measured, ok), "heldout_frf_vaf": frf_vaf(H, measured, ok),
                            "effect_params": {pn: res["params"][pn] for pn in EFFECTS[name].param_names}}
@@ -588,7 +612,7 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
                                                    for pn in EFFECTS[best["effect"]].param_names}})[n0:]]
         try:
             res = fit_frf(me, measured, keys, starts=[st, np.r_[full["theta"], st[n0:] * 0.5]], rng=rng, n_random=0,
-                          max_iter=max_iter)
+                          max_iter=max_iter, prior=prior)
         except FallError as ex:
             res = {"frf_vaf": -np.inf}
             rec["note"] = f"the fit with {best['effect']} on both amplitudes fell ({ex}); kept without it"
@@ -682,6 +706,64 @@ def noise_variance(data: dict, eyes: str, remnant: str = "constant") -> float:
     return float(np.median(out)) if out else float("nan")
 
 
+# --- the population prior ---------------------------------------------------------------------
+#: fewer other people than this and a person's fits go without a population prior
+PRIOR_MIN_PEOPLE = 6
+#: the smallest prior SD in scaled (log) units: a parameter every person fits alike is still free
+PRIOR_MIN_SD = 0.05
+
+
+def population_prior(theta_ml: dict, subject: str, noise_sd: float, min_people: int = PRIOR_MIN_PEOPLE):
+    """The empirical-Bayes prior for one person's fits, from the maximum-likelihood fits of the
+    *other* people (same eye condition): centre the median of their scaled parameters θ̃
+    (log units for positive parameters), SD 1.4826 × the median absolute deviation (floored
+    at :data:`PRIOR_MIN_SD`). The SD of the ML estimates includes their estimation noise, so
+    the prior is a little wider than the population's (errs towards the data).
+
+    ``theta_ml``: {subject: θ̃}; ``noise_sd``: this person's per-residual noise SD (the
+    amplitude-replicate estimate), which turns the prior into residual rows w ⊙ (θ̃ − θ̃₀),
+    w = noise_sd / SD. Returns (θ̃₀, w, noise_sd), or None with fewer than ``min_people``."""
+    others = np.array([t for s, t in theta_ml.items() if s != subject and t is not None])
+    if len(others) < min_people or not np.isfinite(noise_sd) or noise_sd <= 0:
+        return None
+    med = np.median(others, axis=0)
+    sd = np.maximum(1.4826 * np.median(np.abs(others - med), axis=0), PRIOR_MIN_SD)
+    return med, noise_sd / sd, float(noise_sd)
+
+
+def person_noise_sd(data: dict, subject: str, eyes: str, fallback: float) -> float:
+    """This person's per-residual noise SD from their amplitude replicate (:func:`noise_ceiling`),
+    or ``fallback`` where it cannot be estimated."""
+    me = data[(subject, eyes)]
+    c = noise_ceiling(data, subject, eyes)
+    tot = sum(float(np.nansum(np.abs(v) ** 2)) for v in me.values())
+    n = sum(2 * int(np.sum(np.isfinite(v))) for v in me.values())
+    if not (np.isfinite(c) and n):
+        return float(fallback)
+    return float(np.sqrt(max(1.0 - c, 0.02) * tot / n))
+
+
+def ml_task(shared, index, payload) -> dict:
+    """First pass of the population: one person's maximum-likelihood fit on both amplitudes
+    (the data of the empirical-Bayes prior); never raises."""
+    subject, eyes, measured = payload
+    rec = {"index": index, "subject": subject, "eyes": eyes}
+    try:
+        cache = shared.setdefault("cache", {})
+        key = ("ml", eyes)
+        if key not in cache:
+            cache[key] = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]))
+        m = cache[key]
+        amps = sorted({a for _, a in measured})
+        if tuple(amps) != m.amplitudes:
+            m = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]), amplitudes=amps)
+        r = fit_frf(m, measured, starts=[np.zeros(m.par.n)], n_random=0, max_iter=shared.get("max_iter", 40))
+        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"])
+    except Exception as e:  # noqa: BLE001 - recorded; the person gets no prior contribution
+        rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
+    return rec
+
+
 # --- the population ---------------------------------------------------------------------------
 def person_task(shared, index, payload) -> dict:
     """One person and eye condition (runs in a worker; ``shared["cache"]`` keeps the worker's
@@ -693,9 +775,12 @@ def person_task(shared, index, payload) -> dict:
     t0 = time.perf_counter()
     rec = {"index": index, "subject": subject, "eyes": eyes}
     try:
+        pr = shared.get("priors", {}).get((subject, eyes))
+        st = shared.get("ml", {}).get((subject, eyes))
         r = person_fit(measured, eyes, shared["base"], shared["group"][eyes], fitted=shared["fitted"][eyes],
                        effects=shared.get("effects", FRF_EFFECTS), discover=shared.get("discover", True),
-                       seed=index, max_iter=shared.get("max_iter", 40), cache=shared.setdefault("cache", {}))
+                       seed=index, max_iter=shared.get("max_iter", 40), cache=shared.setdefault("cache", {}),
+                       prior=pr, start=st)
         rec.update(r)
         rec["success"] = True
     except Exception as e:  # noqa: BLE001 - recorded; the population run goes on
@@ -722,11 +807,15 @@ def _summary_stats(x) -> dict:
 
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
-              max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None) -> dict:
+              max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
+              prior_people=None) -> dict:
     """The whole FRF analysis of a data set (``load_freiburg`` form): group fits, the fitted set
     decided by the data, per-person fits with held-out amplitudes and the loop, baselines and
     population tests. ``subjects`` limits the per-person fits (the group fits and the
-    baselines use everybody). Returns plain data (``people``, ``group``, ``summary``);
+    baselines use everybody). With ``prior`` every person's fits are MAP estimates under the
+    empirical-Bayes population prior (:func:`population_prior`) from a first pass of
+    maximum-likelihood fits of everybody (or of the first ``prior_people`` people per eye
+    condition, plus the ones fitted). Returns plain data (``people``, ``group``, ``summary``);
     figures and the report are written by the application layer (``runs.run_fit_frf``)."""
     import os
     import time
@@ -771,11 +860,37 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     workers = workers or max(1, min(len(tasks), os.cpu_count() or 1))
     shared = {"base": base, "group": {e: group[e]["params"] for e in eyes}, "fitted": fitted_by_eyes,
               "effects": tuple(effects), "discover": discover, "max_iter": max_iter}
+    priors, ml, ml_vaf, n_prior = {}, {}, {}, {}
+    if prior:
+        pkeys = []
+        for e in eyes:
+            everyone = sorted(k for k in data if k[1] == e)
+            pool = everyone if prior_people is None else everyone[:prior_people]
+            pkeys += sorted(set(pool) | {k for k in keys if k[1] == e})
+        mtasks = [(i, (s, e, data[(s, e)])) for i, (s, e) in enumerate(pkeys)]
+        mrecs = run_tasks(ml_task, shared, mtasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
+                          executor=executor, scheduler=scheduler, label="prior fits", journal="prior.jsonl",
+                          persistent=True)
+        for r in mrecs:
+            if r.get("success"):
+                ml[(r["subject"], r["eyes"])] = np.asarray(r["theta"], float)
+                ml_vaf[(r["subject"], r["eyes"])] = r["frf_vaf"]
+        for e in eyes:
+            th_e = {s: t for (s, ee), t in ml.items() if ee == e}
+            n_prior[e] = len(th_e)
+            fb = float(np.sqrt(noise_variance(data, e)))
+            for s, ee in keys:
+                if ee == e:
+                    pr = population_prior(th_e, s, person_noise_sd(data, s, e, fb))
+                    if pr is not None:
+                        priors[(s, e)] = pr
+        shared.update(priors=priors, ml=ml)
     recs = run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                      executor=executor, scheduler=scheduler, label="people", journal="people.jsonl", persistent=True)
     recs = sorted(recs, key=lambda r: r["index"])
     for r in recs:  # baselines (need everybody's data)
         s, e = r["subject"], r["eyes"]
+        r["frf_vaf_ml"] = ml_vaf.get((s, e))  # the first pass's fit without the prior
         r["ceiling"] = noise_ceiling(data, s, e)
         r["ceiling_equal_noise"] = noise_ceiling(data, s, e, remnant="equal")
         r["loo_group_mean"] = loo_group_mean(data, s, e)
@@ -785,11 +900,13 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             r["beats_loo"] = bool(r["frf_vaf"] > r["loo_group_mean"])
     ok = [r for r in recs if r.get("success")]
     summary = {"n": len(recs), "n_ok": len(ok), "wall_s": time.perf_counter() - t0, "fitted": fitted_by_eyes,
-               "group_frf_vaf_fit": {e: group[e]["frf_vaf"] for e in eyes}}
+               "group_frf_vaf_fit": {e: group[e]["frf_vaf"] for e in eyes},
+               "prior": {"used": bool(priors), "people_with_prior": len(priors), "ml_fits": n_prior}}
     for tag, sub in [("all", ok)] + [(e, [r for r in ok if r["eyes"] == e]) for e in eyes]:
         summary[tag] = {"ceiling": _summary_stats(r["ceiling"] for r in sub),
                         "loo_group_mean": _summary_stats(r["loo_group_mean"] for r in sub),
                         "frf_vaf_before": _summary_stats(r["frf_vaf"] for r in sub),
+                        "frf_vaf_ml": _summary_stats(r.get("frf_vaf_ml") for r in sub),
                         "frf_vaf_after": _summary_stats(r["frf_vaf_after"] for r in sub),
                         "heldout_frf_vaf": _summary_stats(r.get("heldout_frf_vaf") for r in sub),
                         "fraction_of_ceiling": _summary_stats(r.get("fraction_of_ceiling") for r in sub),

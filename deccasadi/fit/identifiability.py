@@ -6,13 +6,16 @@ parameters, exact, chained through the shooting intervals' structured
 sensitivities (``transcription.py``). With relative parameters
 (∂r/∂log θ) the singular values compare like with like.
 
-Fisher information F = Jᵀ J / σ², σ² = SSR / (N − p) from the residuals at the
-optimum; covariance F⁻¹ (pseudo-inverse); standard errors, 95 % intervals
-(θ ± 1.96 se), and the correlation matrix. Two caveats, reported with the
-numbers: the residual samples of real sway are correlated in time (the intervals
-are then too narrow), and with a residual near zero (a noise-free self-fit) σ is
-floored at a relative noise of 0.1 % of the signal's RMS, so that "identifiable"
-means "determined to better than 10 % by data with 0.1 % noise".
+Covariance: the sandwich (JᵀJ)⁺ JᵀΣJ (JᵀJ)⁺ with the residual noise Σ taken as stationary
+per block of rows (condition × signal) with the spectrum estimated from the spread of the
+individual cycles about their mean (:func:`noise_spectra`): temporally correlated noise
+widens the intervals as it should. Without individual cycles, the residual's own smoothed
+spectrum (conservative: a misfit counts as noise). 95 % intervals in log space for positive
+parameters. With a residual near zero (a noise-free self-fit) the noise is floored at 0.1 %
+of the signal's RMS, so that "identifiable" means "determined to better than 10 % by data
+with 0.1 % noise". At a point that is not a converged optimum no intervals are given.
+Parameters in a weak direction or with a relative SE above 50 % are listed as
+``unreliable`` (the linearisation cannot be trusted there) and never called identifiable.
 
 Weak directions: right singular vectors whose singular value is below 1e-3 of
 the largest; each is named in words by the parameters that dominate it.
@@ -57,7 +60,6 @@ class Identifiability:
     noise_source: str = "white"
     unreliable: list = field(default_factory=list)
     converged: bool | None = None
-    profiles: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         from ..jsonio import jsonable
@@ -81,7 +83,6 @@ class Identifiability:
             "noise_source": self.noise_source,
             "unreliable": self.unreliable,
             "converged": self.converged,
-            "profile_intervals": self.profiles,
         })
 
     def summary(self) -> str:
@@ -191,7 +192,6 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     with np.errstate(over="ignore", invalid="ignore"):
         ci = np.where(pos[:, None], np.column_stack([vals * np.exp(-1.96 * rel_se), vals * np.exp(1.96 * rel_se)]),
                       np.column_stack([vals - 1.96 * se, vals + 1.96 * se]))
-    identifiable = [n for n, s in zip(names, rel_se) if s < IDENTIFIABLE_REL_SE]
     weak = []
     for i in np.where(sv < WEAK_RATIO * sv[0])[0]:
         v = Vt[i]
@@ -206,6 +206,8 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
                      "vector": dict(zip(names, map(float, v)))})
     in_weak = {n for w in weak for n in w["combination"]}
     unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5]
+    # identifiable: a small relative SE from a linearisation that can be trusted
+    identifiable = [n for n, s in zip(names, rel_se) if s < IDENTIFIABLE_REL_SE and n not in unreliable]
     notes = {"cycles": "noise from the spread of the individual cycles about their mean (the model's own "
                        "cycle-to-cycle change removed): its spectrum enters the intervals (sandwich covariance)",
              "residual": "noise from the residual's smoothed spectrum (no individual cycles given): a misfit "
@@ -215,8 +217,9 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     if floored:
         notes.append(f"noise {sigma:.3g} below the floor {floor:.3g} (0.1 % relative noise): the floor is used")
     if unreliable:
-        notes.append("linearised intervals unreliable (weak direction or relative SE above 50 %) for "
-                     + ", ".join(unreliable) + "; see profile intervals where computed")
+        notes.append("linearised intervals unreliable (in a weak direction or relative SE above 50 %) for "
+                     + ", ".join(unreliable) + ": their intervals are indicative only and none of them is called "
+                     "identifiable (no profile-likelihood intervals are computed)")
     if converged is False:
         ci = np.full_like(ci, np.nan)
         notes.insert(0, f"no intervals: the fit did not converge ({reason or 'not a stationary point'})")

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .solver import STATIONARY_TOL, NumericFunction, predicted_decrease
+from .solver import EXACT_FIT, STATIONARY_TOL, IterationRecorder, NumericFunction, predicted_decrease
 
 __all__ = ["LeastSquaresResult", "ipopt_least_squares"]
 
@@ -88,47 +88,10 @@ def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping:
         "hess": NumericFunction("ls_hess", [("x", dense(n)), ("p", dense(0)), ("lam_f", dense(1)),
                                             ("lam_g", dense(0))], [("hess_gamma_x_x", hs)], hess),
     }
-    history, t0 = [], time.perf_counter()
-    stop = {"stationary": None}
-
-    class Recorder(ca.Callback):
-        def __init__(self):
-            ca.Callback.__init__(self)
-            self.construct("ls_iter", {})
-
-        def get_n_in(self):
-            return ca.nlpsol_n_out()
-
-        def get_n_out(self):
-            return 1
-
-        def get_name_in(self, i):
-            return ca.nlpsol_out(i)
-
-        def get_name_out(self, i):
-            return "ret"
-
-        def get_sparsity_in(self, i):
-            nm = ca.nlpsol_out(i)
-            if nm == "f":
-                return ca.Sparsity.scalar()
-            if nm in ("x", "lam_x"):
-                return dense(n)
-            return ca.Sparsity(0, 0)
-
-        def eval(self, arg):
-            x = np.asarray(arg[0]).ravel()
-            f = float(arg[1])
-            history.append((time.perf_counter() - t0, x.copy(), f))
-            if len(history) > stall_iter and history[-1 - stall_iter][2] - f < 1e-4 * f:
-                r, J = cache(x)
-                dec = predicted_decrease(r, J, lower, upper, x)
-                if dec < tol:
-                    stop["stationary"] = dec
-                    return [1]
-            return [0]
-
-    rec = Recorder()
+    t0 = time.perf_counter()
+    rec = IterationRecorder(n, 0, n, stall_tol=1e-4, stall_iter=stall_iter, tol=tol,
+                            check=lambda x: predicted_decrease(*cache(x), lower, upper, x))
+    rec.t_start = t0
     X = ca.MX.sym("x", n)
     opts = {"print_time": False, "ipopt.sb": "yes", "ipopt.print_level": 5 if verbose else 0,
             "ipopt.max_iter": int(max_iter), "ipopt.tol": 1e-12, "ipopt.acceptable_tol": 1e-9,
@@ -141,8 +104,10 @@ def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping:
     st = solver.stats()
     th = np.clip(np.asarray(sol["x"]).ravel(), lower, upper)
     r, J = cache(th)
-    dec = stop["stationary"] if stop["stationary"] is not None else predicted_decrease(r, J, lower, upper, th)
-    status = "Stationary" if stop["stationary"] is not None else str(st.get("return_status"))
+    dec = rec.stationary if rec.stationary is not None else predicted_decrease(r, J, lower, upper, th)
+    status = "Stationary" if rec.stationary is not None else str(st.get("return_status"))
     cost = float(r @ r)
-    return LeastSquaresResult(th, cost, bool(dec < tol or cost == 0.0), status, int(st.get("iter_count", -1)),
-                              cache.n, time.perf_counter() - t0, float(dec), history)
+    cost0 = float(np.sum(cache(theta0, jac=False)[0] ** 2))
+    exact = cost <= EXACT_FIT * cost0  # at rounding level of where it started: an exact fit
+    return LeastSquaresResult(th, cost, bool(dec < tol or exact), status, int(st.get("iter_count", -1)),
+                              cache.n, time.perf_counter() - t0, float(dec), rec.history)

@@ -132,7 +132,10 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
         if executor == "dask":
             _run_dask(fn, shared, todo, args, scheduler, finish)
         elif executor == "local":
-            if workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1":
+            import multiprocessing as mp
+
+            # a worker's own tasks run in it: a daemonic process cannot start children
+            if mp.current_process().daemon or (workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1"):
                 for i, p in todo:
                     finish(fn(shared, i, p, *args))
             elif persistent:

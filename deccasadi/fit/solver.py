@@ -104,9 +104,9 @@ class IterationRecorder(ca.Callback):
     (the next check after another ``stall_iter`` iterations), until IPOPT's own tests or
     its iteration limit end the solve."""
 
-    def __init__(self, nv, ng, nth, stall_tol=0.01, stall_iter=5, check=None):
+    def __init__(self, nv, ng, nth, stall_tol=0.01, stall_iter=5, check=None, tol=STATIONARY_TOL):
         ca.Callback.__init__(self)
-        self.nv, self.ng, self.nth = nv, ng, nth
+        self.nv, self.ng, self.nth, self.tol = nv, ng, nth, float(tol)
         self.stall_tol, self.stall_iter, self.check = float(stall_tol), int(stall_iter), check
         self.reset()
         self.construct("iter_cb", {})
@@ -152,7 +152,7 @@ class IterationRecorder(ca.Callback):
                     self.stationary = None
                     return [1]
                 dec = self.check(x[:self.nth])
-                if dec is not None and dec < STATIONARY_TOL:
+                if dec is not None and dec < self.tol:
                     self.stationary = dec
                     return [1]
                 self._next_check = len(h) + k

@@ -101,16 +101,6 @@ def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
     return f
 
 
-def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
-    """Expected E_tot of a perfect model on the A averages (relative units, Eq. 7)."""
-    f = 0.0
-    for a, b in zip(condsA, condsB):
-        for k in ("LS", "TS"):
-            d = a.measured[k] - b.measured[k]
-            f += float(np.sum(d**2)) * (1 / nA) / (1 / nA + 1 / nB) / float(np.sum(a.measured[k] ** 2))
-    return f
-
-
 def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
     """Score test of every candidate at its null from one sensitivity pass of the model with
     all of them switched on (at their nulls it is the base model exactly). Returns one dict per
@@ -448,6 +438,23 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             out.append(c)
         return out, ssrC0
 
+    def indistinguishable(best, others):
+        """(candidate, spread) of the ``others`` whose held-out error on B is within twice its
+        sampling spread of ``best``'s (they explain these data equally well)."""
+        pred_best = _prediction(best["effect"], best["all_params"], condsB, base_params, FITTED, cyc)
+        out = []
+        for c in others:
+            if c is best:
+                continue
+            try:
+                sd = _spread(pred_best, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc),
+                             condsB, sigma2_rel)
+            except FallError:
+                sd = 0.0
+            if abs(c["ssr_heldout"] - best["ssr_heldout"]) < 2 * sd:
+                out.append((c, sd))
+        return out
+
     # 5. refit the best library candidates (evidence at the null first)
     top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
     candidates, ssrC0 = refit_round(top) if top else ([], None)
@@ -457,17 +464,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if passing:
         best = min(passing, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
         # indistinguishable: held-out errors within twice their sampling spread of the best
-        pred_best = _prediction(best["effect"], best["all_params"], condsB, base_params, FITTED, cyc)
-        for c in passing:
-            if c is best:
-                continue
-            try:
-                sd = _spread(pred_best, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc),
-                             condsB, sigma2_rel)
-            except FallError:
-                sd = 0.0
-            if abs(c["ssr_heldout"] - best["ssr_heldout"]) < 2 * sd:
-                ambiguous.append({"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd})
+        ambiguous = [{"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd}
+                     for c, sd in indistinguishable(best, passing)]
         if ambiguous:  # prefer the fewest parameters among the indistinguishable
             group = [best] + [c for c in passing if c["effect"] in {a["effect"] for a in ambiguous}]
             best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
@@ -498,19 +496,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             a = min(aug_pass, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
             desc = _describe_augmentation(a["effect"], a["params"])
             # other entry points that explain the data as well (within twice the sampling spread)
-            pred_a = _prediction(a["effect"], a["all_params"], condsB, base_params, FITTED, cyc)
-            alternatives = []
-            for c in aug_pass:
-                if c is a:
-                    continue
-                try:
-                    sd = _spread(pred_a, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc),
-                                 condsB, sigma2_rel)
-                except FallError:
-                    sd = 0.0
-                if abs(c["ssr_heldout"] - a["ssr_heldout"]) < 2 * sd:
-                    alternatives.append({"effect": c["effect"], "entry_point": c["augmentation"],
-                                         "ssr_heldout": c["ssr_heldout"], "spread": sd})
+            alternatives = [{"effect": c["effect"], "entry_point": c["augmentation"], "ssr_heldout": c["ssr_heldout"],
+                             "spread": sd} for c, sd in indistinguishable(a, aug_pass)]
             # which library effect's predicted correction this augmentation's resembles
             ca_ = corr[a["effect"]]
             sims = {lname: float(abs(ca_ @ corr[lname]) / (np.linalg.norm(ca_) * np.linalg.norm(corr[lname]) + 1e-300))
