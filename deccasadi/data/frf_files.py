@@ -121,6 +121,8 @@ def write_frf_file(path, data: dict) -> Path:
         for (seg, amp), H in d.items():
             items = H.items() if isinstance(H, dict) else enumerate(np.asarray(H))
             for b, h in items:
+                if not np.isfinite(h):  # a bin not measured is a row not written
+                    continue
                 rows.append(f"{subj},{eyes},{seg},{amp:g},{F_BINS[b]:.2f},{h.real:.10g},{h.imag:.10g}")
     path.write_text("\n".join(rows) + "\n")
     return path

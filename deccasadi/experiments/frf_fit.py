@@ -303,16 +303,19 @@ def _cost(fun, theta):
 
 
 def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_random: int = 1,
-            spread: float = 0.5, max_iter: int = 40, rounds: int = 3, tol: float = 0.005, prior=None) -> dict:
+            spread: float = 0.5, max_iter: int = 40, rounds: int = 3, tol: float = 1e-6, prior=None) -> dict:
     """Fit ``model`` to the measured FRFs of ``keys`` (default all of ``measured``); every
     candidate is judged by its time-domain simulation.
 
     Starts: the given θ̃ ``starts`` (e.g. the group fit) and ``n_random`` more, each θ̃ moved by
     N(0, ``spread``²) around the first (log space), clipped to the bounds; each is fitted on the
-    quasi-linear model and the best one is simulated in time. Then up to ``rounds`` times: the
-    dead zones' recorded signals are refreshed from that simulation and the fit continues from
-    there, until the quasi-linear and the time-domain frf_vaf agree within ``tol``. The result
-    is the round with the best *time-domain* frf_vaf (a round whose simulation falls is
+    quasi-linear model and the best one is simulated in time. Then up to ``rounds`` times
+    (defect correction): the dead zones' recorded signals are refreshed from that simulation,
+    the search model's remaining error there, D = H_time − H_search, is subtracted from the
+    data, and the fit continues on measured − D — so that at convergence the *time-domain*
+    model fits the data, not its quasi-linear image. Rounds stop when D is below ``tol``
+    (relative to the data's power) or the time-domain frf_vaf no longer improves. The result
+    is the round with the best time-domain frf_vaf (a round whose simulation falls is
     skipped). Returns θ̃, params, the time-domain FRFs and frf_vaf, the search model's, and
     the convergence of the final fit."""
     from ..fit.least_squares import ipopt_least_squares
@@ -355,6 +358,8 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     if H0 is not None:  # the first start itself is a candidate (its simulation is already known)
         chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1}
     fit = best
+    power = sum(float(np.nansum(np.abs(measured[k]) ** 2)) for k in keys)
+    amps = tuple(sorted({a for _, a in keys}))
     for rnd in range(rounds):
         try:
             H = model.update_signals(fit.theta)
@@ -362,13 +367,16 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
             trail.append({"round": rnd, "fall": str(e)})
             break
         v_time = frf_vaf(H, measured, keys)
-        v_surr = 1.0 - float(np.sum(fun(fit.theta, jac=False)[0][:fun.n_data] ** 2)) / sum(
-            float(np.nansum(np.abs(measured[k]) ** 2)) for k in keys)
-        trail.append({"round": rnd, "frf_vaf": v_time, "frf_vaf_search": v_surr, "status": fit.status})
+        Hs = model.H(fit.theta, amplitudes=amps)
+        D = {k: H[k] - Hs[k] for k in keys}
+        gap = sum(float(np.nansum(np.abs(D[k][np.isfinite(measured[k])]) ** 2)) for k in keys) / power
+        trail.append({"round": rnd, "frf_vaf": v_time, "search_gap": gap, "status": fit.status})
+        improved = chosen is None or v_time > chosen["frf_vaf"] + 1e-6
         if chosen is None or v_time > chosen["frf_vaf"]:
             chosen = {"theta": fit.theta, "H": H, "frf_vaf": v_time, "fit": fit, "round": rnd}
-        if abs(v_time - v_surr) < tol or rnd == rounds - 1:
+        if gap < tol or not improved or rnd == rounds - 1:
             break
+        fun = _residual(model, {**measured, **{k: measured[k] - D[k] for k in keys}}, keys, prior=prior)
         fit = ipopt_least_squares(fun, fit.theta, lo, hi, max_iter=max_iter)
     if chosen is None:
         raise FallError("FRF fit: every candidate falls in the time-domain simulation")

@@ -1,0 +1,84 @@
+"""FRF files (the schema of freiburg_np_frf.csv) and the fit-frf command."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from deccasadi.data.frf import F_BINS
+from deccasadi.data.frf_files import read_frf_file, write_frf_file
+from deccasadi.errors import InputError
+
+HEADER = "subject,eyes,segment,tilt_pp_deg,freq_hz,frf_re,frf_im\n"
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "deccasadi", *args], capture_output=True, text=True)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.floats(-10, 10), st.floats(-10, 10)).filter(lambda z: abs(complex(*z)) > 1e-6),
+                min_size=11, max_size=11),
+       st.sampled_from([0.5, 1.0, 2.5]), st.sampled_from(["open", "closed"]), st.sampled_from(["hip", "shoulder"]))
+def test_write_then_read_gives_the_same_frf(tmp_path_factory, vals, amp, eyes, seg):
+    H = np.array([complex(*v) for v in vals])
+    H[3] = np.nan  # a bin not measured
+    p = write_frf_file(tmp_path_factory.mktemp("f") / "x.csv", {("AB", eyes): {(seg, amp): H}})
+    d = read_frf_file(p)[("AB", eyes)][(seg, amp)]
+    assert set(d) == set(range(11)) - {3}
+    for b, h in d.items():
+        assert h == pytest.approx(H[b], rel=1e-9, abs=1e-12)
+
+
+def test_polar_columns_are_read_as_gain_and_phase(tmp_path):
+    p = tmp_path / "polar.csv"
+    p.write_text("subject,eyes,segment,tilt_pp_deg,freq_hz,gain,phase_deg\nAB,open,hip,1,0.40,2.0,-90\n")
+    h = read_frf_file(p)[("AB", "open")][("hip", 1.0)][3]
+    assert h == pytest.approx(-2j, abs=1e-12)
+
+
+@pytest.mark.parametrize("body,words", [
+    ("", "empty"),
+    ("subject,eyes,segment,freq_hz,frf_re,frf_im\nAB,open,hip,0.05,1,0\n", "missing column 'tilt_pp_deg'"),
+    (HEADER + "AB,half,hip,0.5,0.05,1,0\n", "row 2, column 'eyes'"),
+    (HEADER + "AB,open,knee,0.5,0.05,1,0\n", "row 2, column 'segment'"),
+    (HEADER + "AB,open,hip,0.5,0.07,1,0\n", "row 2, column 'freq_hz'"),
+    (HEADER + "AB,open,hip,0.5,0.05,x,0\n", "row 2, column 'frf_re'"),
+    (HEADER + "AB,open,hip,0.5,0.05,1,0\nAB,open,hip,0.5,0.05,2,0\n", "row 3"),
+    (HEADER + "AB,open,hip,-1,0.05,1,0\n", "column 'tilt_pp_deg'"),
+    (HEADER + "AB,open,hip,0.5,0.05,1\n", "number of fields"),
+])
+def test_malformed_frf_files_are_refused_with_one_line(tmp_path, body, words):
+    p = tmp_path / "bad.csv"
+    p.write_text(body)
+    with pytest.raises(InputError) as e:
+        read_frf_file(p)
+    assert words in str(e.value) and str(p) in str(e.value)
+    r = run("fit-frf", str(p), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and words in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_fit_frf_on_a_users_small_file_writes_the_study_outputs(tmp_path, freiburg_dir):
+    """Three people, eyes closed, both amplitudes, a few bins missing: the same result.json,
+    report.md and figures as the study; too few people for a population prior, said so."""
+    from deccasadi.experiments.freiburg import load_freiburg
+
+    everyone = load_freiburg(path=freiburg_dir / "freiburg_np_frf.csv")
+    data = {k: v for k, v in everyone.items() if k[1] == "closed" and k[0] in sorted({s for s, _ in everyone})[:3]}
+    some = next(iter(data))
+    data[some] = {k: (np.where(np.arange(11) == 10, np.nan, v) if k[0] == "hip" else v) for k, v in data[some].items()}
+    p = write_frf_file(tmp_path / "mine.csv", data)
+    out = tmp_path / "run"
+    r = run("fit-frf", str(p), "--eyes", "closed", "--quiet", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "result.json").read_text())
+    S = res["summary"]
+    assert S["n_ok"] == 3 and S["prior"]["used"] is False
+    for rec in res["people"]:
+        assert rec["frf_vaf"] > rec["loo_group_mean"] - 0.2 and np.isfinite(rec["ceiling"])
+    rep = (out / "report.md").read_text()
+    assert "Maximum-likelihood person fits" in rep and "leave-one-out group mean" in rep
+    assert (out / "frf_vaf_vs_ceiling.png").stat().st_size > 1000 and (out / "bode_group_closed.png").exists()
