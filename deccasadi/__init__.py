@@ -24,7 +24,7 @@ _API = {
     "Simulator": "sim.simulator", "simulate_trial": "sim.synthetic",
     "FitCondition": "data.condition", "read_trial": "data.io", "read_trials": "data.io", "write_trial": "data.io",
     "IdentificationProblem": "fit.identify", "IdentificationResult": "fit.identify",
-    "MultipleShooting": "fit.transcription", "analyze": "fit.identifiability",
+    "MultipleShooting": "fit.transcription", "analyze": "fit.identifiability", "profile_intervals": "fit.profile",
     "discover": "loop.discover", "residual_analysis": "loop.residuals",
     "FreiburgProblem": "experiments.freiburg", "load_freiburg": "experiments.freiburg",
     "frf_study": "experiments.frf_fit", "person_fit": "experiments.frf_fit", "read_frf_file": "data.frf_files",

@@ -83,6 +83,12 @@ def _run_dir(args):
     return bool(args.resume)
 
 
+def _profile_arg(value):
+    if value is None:
+        return None
+    return True if value == "unreliable" else [n.strip() for n in value.split(",") if n.strip()]
+
+
 def cmd_fit(args):
     from .runs import run_fit
 
@@ -92,7 +98,8 @@ def cmd_fit(args):
 
     body = Body.from_file(args.body) if args.body else None
     res, result = run_fit(args.trials, args.out, args.starts, args.seed, args.method, args.workers, args.resume,
-                          not args.quiet, args.executor, args.scheduler, body, _fit_options(args))
+                          not args.quiet, args.executor, args.scheduler, body, _fit_options(args),
+                          profile=_profile_arg(args.profile))
     print(f"{res['message']}")
     if res.get("vaf"):
         for c, v in res["vaf"].items():
@@ -232,6 +239,9 @@ def build_parser():
     f.add_argument("--executor", choices=("local", "dask"), default="local")
     f.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
     f.add_argument("--verbose", action="store_true", help="show IPOPT's output")
+    f.add_argument("--profile", nargs="?", const="unreliable", metavar="NAMES",
+                   help="profile-likelihood intervals for the parameters whose linearised interval is unreliable "
+                        "(or for the comma-separated NAMES); a few refits each")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.add_argument("--thesis-i", type=int, default=1000)
     f.add_argument("--thesis-j", type=int, default=1)

@@ -14,8 +14,11 @@ __all__ = ["run_fit", "run_discover", "write_discovery_figures"]
 
 
 def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=False, progress=True,
-            executor="local", scheduler=None, body=None, options=None, identifiability=True):
-    """Fit trial files and write the run directory; returns the result."""
+            executor="local", scheduler=None, body=None, options=None, identifiability=True, profile=None):
+    """Fit trial files and write the run directory; returns the result.
+
+    ``profile``: profile-likelihood intervals (``fit/profile.py``) at a converged fit, for the
+    parameters the linearisation calls unreliable (``True``) or for the given names."""
     from .model.dec import ModelSpec
     from .fit.identify import IdentificationProblem
     from .data.io import ensure_writable_dir
@@ -24,6 +27,12 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
 
     ensure_writable_dir(out)
     prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec())
+    if profile not in (None, False, True):
+        from .errors import InputError
+
+        bad = [n for n in profile if n not in prob.fitted]
+        if bad:
+            raise InputError(f"--profile: {bad[0]!r} is not a fitted parameter (fitted: {', '.join(prob.fitted)})")
     res = prob.fit(method, starts=starts, seed=seed, workers=workers, run_dir=out, resume=resume, progress=progress,
                    executor=executor, scheduler=scheduler, **(options or {}))
     d = Path(out)
@@ -38,9 +47,21 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
             from .fit.identifiability import analyze
 
             try:
-                result["identifiability"] = analyze(prob, res["params"]).to_json()
+                best = next((r for r in res["starts"] if r.get("index") == res.get("best_index")), {})
+                ident = analyze(prob, res["params"], converged=bool(res.get("success")),
+                                reason=best.get("reason") or res.get("message", ""))
+                result["identifiability"] = ident.to_json()
             except Exception as e:  # reported, never sinks the run
+                ident = None
                 result["identifiability"] = {"error": f"{type(e).__name__}: {e}"}
+            if profile and ident is not None:
+                if not res.get("success"):
+                    result["identifiability"]["profile"] = {"error": "no profile: the fit did not converge"}
+                else:
+                    from .fit.profile import profile_intervals
+
+                    names = None if profile is True else list(profile)
+                    result["identifiability"]["profile"] = profile_intervals(prob, res["params"], ident, names)
     result["trials"] = [str(t) for t in trials]
     write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},
                  seed=seed)
@@ -49,8 +70,28 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
         ("Result", f"{res['message']}. E_tot = {res.get('objective')}\n\n" + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
          [f.name for f in figs]),
         ("Parameters", table([[k, v] for k, v in (res.get("params") or {}).items()], ["parameter", "value"]), []),
+        *_profile_section(result.get("identifiability", {}).get("profile")),
     ])
     return res, result
+
+
+def _profile_section(prof) -> list:
+    from .report import table
+
+    if not prof:
+        return []
+    if "error" in prof:
+        return [("Profile-likelihood intervals", prof["error"], [])]
+    rows = []
+    for n, p in prof.items():
+        lo, hi = p["ci"]
+        rows.append([n, f"{p['value']:.4g}", f"{lo:.4g}" + (" (open)" if p["open"][0] else ""),
+                     f"{hi:.4g}" + (" (open)" if p["open"][1] else ""), len(p["points"]) - 1])
+    notes = "\n".join(f"- {n}: {note}" for n, p in prof.items() for note in p["notes"])
+    return [("Profile-likelihood intervals",
+             "95 % intervals from the rise of the cost with the parameter held and the others refitted "
+             "(threshold χ²₁ · C_jj/(JᵀJ)⁻¹_jj: the sandwich interval if the model were linear; fit/profile.py).\n\n"
+             + table(rows, ["parameter", "value", "lower", "upper", "refits"]) + ("\n\n" + notes if notes else ""), [])]
 
 
 def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, workers=None, executor="local",

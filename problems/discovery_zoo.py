@@ -1,6 +1,6 @@
 """A zoo of undeclared effects: does discovery name what is there, and only that?
 
-    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--workers N] --out RUN_DIR
+    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--workers N] [--resume] --out RUN_DIR
 
 Generated cases, each on its own random base truth (every fitted parameter of a random
 Table IIa subject moved by a factor in 0.8–1.25) with white measurement noise of a random
@@ -140,6 +140,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--period", type=float, default=8.0, help="cycle length of the generated conditions (s)")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     import os
@@ -154,12 +155,16 @@ def main(argv=None):
         cases = ["force_lag", "torque_saturation", None]
         shared = {"fitted": QUICK_FIT, "period": 4.0, "n_refit": 2}
     else:
-        cases = [e for e in VISIBLE for _ in range(3)] + [e for e in OUTSIDE for _ in range(2)] + [None] * 3
+        # kinds interleaved (each round: every library effect, every outside effect, a clean case), so that
+        # the cases finished first are a fair sample if a run is stopped and read with --resume
+        rounds = [list(VISIBLE) + list(OUTSIDE) + [None], list(VISIBLE) + list(OUTSIDE) + [None],
+                  list(VISIBLE) + [None]]
+        cases = [c for r in rounds for c in r]
         shared = {"fitted": FITTED, "period": a.period, "n_refit": 3}
     tasks = [(i, (c, a.seed * 1000 + i)) for i, c in enumerate(cases)]
     t0 = time.perf_counter()
     recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
-                     progress=True, label="cases", journal="cases.jsonl")
+                     resume=a.resume, progress=True, label="cases", journal="cases.jsonl")
     recs = sorted(recs, key=lambda r: r["index"])
     for r in recs:
         if r.get("success"):

@@ -14,7 +14,7 @@ spectrum (conservative: a misfit counts as noise). 95 % intervals in log space f
 parameters. With a residual near zero (a noise-free self-fit) the noise is floored at 0.1 %
 of the signal's RMS, so that "identifiable" means "determined to better than 10 % by data
 with 0.1 % noise". At a point that is not a converged optimum no intervals are given.
-Parameters in a weak direction or with a relative SE above 50 % are listed as
+Parameters in a weak direction, at a bound, or with a relative SE above 50 % are listed as
 ``unreliable`` (the linearisation cannot be trusted there) and never called identifiable.
 
 Weak directions: right singular vectors whose singular value is below 1e-3 of
@@ -60,6 +60,7 @@ class Identifiability:
     noise_source: str = "white"
     unreliable: list = field(default_factory=list)
     converged: bool | None = None
+    lr_scale: np.ndarray | None = None  # C_jj / (JᵀJ)⁻¹_jj: the profile threshold per χ² unit (profile.py)
 
     def to_json(self) -> dict:
         from ..jsonio import jsonable
@@ -131,6 +132,30 @@ def noise_spectra(problem, params: dict, r):
     return blocks, "residual"
 
 
+def _at_bound(names, vals, bounds, rel=1e-4):
+    """The parameters at (or within IPOPT's interior distance of) a bound: within ``rel`` of
+    the range for a finite range, within a factor 1 + 10·``rel`` of a positive bound
+    otherwise (log-space parameters approach their floors geometrically)."""
+    out = []
+    for n, v in zip(names, vals):
+        if n not in bounds:
+            continue
+        lo, hi = bounds[n]
+        span = hi - lo if np.isfinite(lo) and np.isfinite(hi) else np.inf
+        for b in (lo, hi):
+            if not np.isfinite(b):
+                continue
+            near = abs(v - b) <= rel * span if np.isfinite(span) and span < 1e3 * max(abs(v), abs(b), 1e-300) else False
+            if b > 0 and v > 0:
+                near = near or abs(np.log(v / b)) <= 10 * rel
+            if b == 0:
+                near = near or v == 0
+            if near:
+                out.append(n)
+                break
+    return out
+
+
 def _sandwich_middle(Jrel, spectra):
     """Σ_b Re(Ĵ_bᴴ diag(S_b) Ĵ_b)/ns: Jᵀ Σ J for block-stationary noise with spectra S_b."""
     ns = len(spectra[0])
@@ -178,6 +203,10 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     else:
         Cr = Ainv @ _sandwich_middle(Jrel, spectra) @ Ainv
     C = Cr * np.outer(scale, scale)
+    s_eff = max(sigma, floor) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lr_scale = np.where(np.diag(Ainv) > 1e-300, np.diag(Cr) / np.diag(Ainv), s_eff)
+    lr_scale = np.where(np.isfinite(lr_scale) & (lr_scale > 0), lr_scale, s_eff)
     se = np.sqrt(np.maximum(np.diag(C), 0))
     # a direction the pseudo-inverse dropped has infinite variance
     if (~keep).any():
@@ -205,7 +234,11 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
         weak.append({"singular_value_ratio": float(sv[i] / sv[0]), "combination": dict(main), "words": words,
                      "vector": dict(zip(names, map(float, v)))})
     in_weak = {n for w in weak for n in w["combination"]}
-    unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5]
+    try:  # a parameter at a bound: the optimum is not a stationary point in it, the linearisation is one-sided
+        at_bound = set(_at_bound(names, vals, problem.bounds()))
+    except (AttributeError, TypeError):
+        at_bound = set()
+    unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5 or n in at_bound]
     # identifiable: a small relative SE from a linearisation that can be trusted
     identifiable = [n for n, s in zip(names, rel_se) if s < IDENTIFIABLE_REL_SE and n not in unreliable]
     notes = {"cycles": "noise from the spread of the individual cycles about their mean (the model's own "
@@ -217,13 +250,13 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     if floored:
         notes.append(f"noise {sigma:.3g} below the floor {floor:.3g} (0.1 % relative noise): the floor is used")
     if unreliable:
-        notes.append("linearised intervals unreliable (in a weak direction or relative SE above 50 %) for "
+        notes.append("linearised intervals unreliable (in a weak direction, at a bound, or relative SE above 50 %) for "
                      + ", ".join(unreliable) + ": their intervals are indicative only and none of them is called "
-                     "identifiable (no profile-likelihood intervals are computed)")
+                     "identifiable (profile-likelihood intervals: ``deccasadi fit --profile``, fit/profile.py)")
     if converged is False:
         ci = np.full_like(ci, np.nan)
         notes.insert(0, f"no intervals: the fit did not converge ({reason or 'not a stationary point'})")
     out = Identifiability(names, vals, sv, cond, float(max(sigma, floor) if floored else sigma), bool(floored), se, ci,
                           corr, identifiable, weak, N, notes)
-    out.noise_source, out.unreliable, out.converged = source, unreliable, converged
+    out.noise_source, out.unreliable, out.converged, out.lr_scale = source, unreliable, converged, lr_scale
     return out

@@ -262,7 +262,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
             params = sol.params
             off = ms._recorder.t_start - t0  # history times count from the start of this start's work
             rec.update(status=sol.status, iterations=sol.iterations, nlp_objective=sol.objective,
-                       converged=sol.converged, max_gap=sol.max_gap, max_gap_rel=sol.max_gap_rel,
+                       converged=sol.converged, polished=sol.polished, max_gap=sol.max_gap, max_gap_rel=sol.max_gap_rel,
                        inf_du=sol.inf_du, inf_pr=sol.inf_pr, predicted_decrease=sol.predicted_decrease,
                        history=[(round(t + off, 4), dict(zip(prob.fitted, ms.par.values(th).tolist())))
                                 for t, th, _ in sol.history],

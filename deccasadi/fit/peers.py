@@ -30,14 +30,15 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
     """Fit the problem of the transcription ``ms`` by single-shooting least squares.
 
     ``jac``: "exact" (chained interval sensitivities) or "2-point" (finite differences).
-    Returns {"params", "theta", "cost", "status", "nfev", "njev", "history": [(t, params)], "wall_s"}."""
+    Returns {"params", "theta", "cost", "status", "simulations", "history": [(t, params)] at every
+    improvement, "history_cost" (the objective there), "wall_s"}."""
     t0 = time.perf_counter()
     par = ms.par
     th0 = par.theta({**dict(zip(ms.model.param_names, ms.p_base)), **start})
     lo, hi = par.theta_lower, par.theta_upper
     n_res = len(ms.obj.d)
     best = {"f": np.inf}
-    history = []
+    history, history_cost = [], []
     nsim = {"n": 0}
 
     def record(th, r):
@@ -45,6 +46,7 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
         if f < best["f"]:
             best.update(f=f, th=np.array(th))
             history.append((round(time.perf_counter() - t0, 4), ms.fitted_values(th)))
+            history_cost.append(f)
 
     def fun(th):
         nsim["n"] += 1
@@ -76,4 +78,5 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
         th = best.get("th", th0)
     th = best.get("th", th)
     return {"params": ms.fitted_values(th), "theta": th, "cost": best["f"], "status": status,
-            "simulations": nsim["n"], "history": history, "wall_s": time.perf_counter() - t0}
+            "simulations": nsim["n"], "history": history, "history_cost": history_cost,
+            "wall_s": time.perf_counter() - t0}

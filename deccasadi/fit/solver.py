@@ -58,6 +58,7 @@ class NLPSolution:
     inf_pr: float = float("nan")
     predicted_decrease: float = float("nan")
     reason: str = ""
+    polished: bool = False  # finished by the single-shooting end game (transcription.MultipleShooting._polish)
 
 
 def ipopt_options(verbose=False) -> dict:
@@ -100,19 +101,23 @@ class IterationRecorder(ca.Callback):
 
     Stall: the objective fell by less than ``stall_tol``·f over the last ``stall_iter``
     iterations on a feasible point. Then ``check(theta)`` (the problem's stationarity
-    test) decides: stationary → stop ("Stationary", converged); not stationary → go on
-    (the next check after another ``stall_iter`` iterations), until IPOPT's own tests or
-    its iteration limit end the solve."""
+    test) decides: stationary → stop ("Stationary", converged); not stationary → with
+    ``handover`` stop too (``handed_over``: the caller finishes with its end game, e.g. the
+    single-shooting polish of ``MultipleShooting.solve``), else go on (the next check after
+    another ``stall_iter`` iterations), until IPOPT's own tests or its iteration limit end
+    the solve."""
 
-    def __init__(self, nv, ng, nth, stall_tol=0.01, stall_iter=5, check=None, tol=STATIONARY_TOL):
+    def __init__(self, nv, ng, nth, stall_tol=0.01, stall_iter=5, check=None, tol=STATIONARY_TOL, handover=False):
         ca.Callback.__init__(self)
         self.nv, self.ng, self.nth, self.tol = nv, ng, nth, float(tol)
+        self.handover = bool(handover)
         self.stall_tol, self.stall_iter, self.check = float(stall_tol), int(stall_iter), check
         self.reset()
         self.construct("iter_cb", {})
 
     def reset(self):
         self.history, self.t_start, self.stationary, self._next_check = [], None, None, 0
+        self.handed_over = False
 
     def get_n_in(self):
         return ca.nlpsol_n_out()
@@ -154,6 +159,9 @@ class IterationRecorder(ca.Callback):
                 dec = self.check(x[:self.nth])
                 if dec is not None and dec < self.tol:
                     self.stationary = dec
+                    return [1]
+                if self.handover and dec is not None and np.isfinite(dec):
+                    self.handed_over = True
                     return [1]
                 self._next_check = len(h) + k
         return [0]

@@ -64,6 +64,10 @@ class MultipleShooting:
     damping, damping_rel : Levenberg–Marquardt damping on θ̃: damping + damping_rel·f
     stall_tol, stall_iter : a stall (f fell by less than stall_tol·f over stall_iter
         iterations) triggers the stationarity test; a stationary point ends the solve
+    polish : the end game (default on): a solve that stalls at a point that is not
+        stationary, or that IPOPT ends unconverged, is finished by single-shooting
+        trust-region Gauss–Newton from its parameters (``peers.single_shooting``, exact
+        sensitivities, at most ``polish_nfev`` evaluations); docs/model.md, "Convergence"
     formulation : "auto" (default), "lifted" or "condensed" (Gauss–Newton only)
     log : which fitted parameters live in log space ("auto": the positive gains,
         thresholds, delays, time constants; see ``parametrization.py``)
@@ -72,7 +76,7 @@ class MultipleShooting:
     def __init__(self, simulator, objective, base, fitted=None, cycles=8, skip=1, interval=None, weights=None,
                  relative=True, hessian="gauss-newton", threads=2, damping=1e-8, damping_rel=1e-1,
                  sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5, formulation="auto",
-                 log="auto"):
+                 log="auto", polish=True, polish_nfev=60):
         from ..model.parameters import FITTED
 
         if not isinstance(objective, Objective):
@@ -89,6 +93,7 @@ class MultipleShooting:
         self.hessian, self.formulation, self.sensitivities = hessian, formulation, sensitivities
         self.damping, self.damping_rel = float(damping), float(damping_rel)
         self.stall_tol, self.stall_iter = float(stall_tol), int(stall_iter)
+        self.polish, self.polish_nfev = bool(polish), int(polish_nfev)
         self.threads = threads
         t0 = time.perf_counter()
         self.par = Parametrization(self.model, base, tuple(fitted or FITTED), log)
@@ -220,7 +225,8 @@ class MultipleShooting:
         for k, v in (ipopt_options_ or {}).items():
             opts[k if k.startswith("ipopt.") or k in ("print_time",) else "ipopt." + k] = v
         check = self.stationarity
-        self._recorder = IterationRecorder(lay.nv, lay.ng, self.par.n, self.stall_tol, self.stall_iter, check)
+        self._recorder = IterationRecorder(lay.nv, lay.ng, self.par.n, self.stall_tol, self.stall_iter, check,
+                                           handover=self.polish)
         opts["iteration_callback"] = self._recorder
         t0 = time.perf_counter()
         self._solver = ca.nlpsol("dec_ms", "ipopt", {"x": V, "f": f, "g": g}, opts)
@@ -306,9 +312,47 @@ class MultipleShooting:
             max_gap=float(np.max(np.abs(gap * np.tile(self.xscale, len(lay.gap_q))))) if len(gap) else 0.0,
             max_gap_rel=gap_rel, inf_du=float(it["inf_du"][-1]) if it.get("inf_du") else float("nan"),
             inf_pr=float(it["inf_pr"][-1]) if it.get("inf_pr") else float("nan"))
+        if rec.handed_over:
+            sol.status = "Stalled"
         self._judge(sol, status in IPOPT_SOLVED)
+        if self.polish and not sol.converged:
+            self._polish(sol)
         sol.wall_s = time.perf_counter() - t0
         return sol
+
+    def _polish(self, sol):
+        """The end game of an unconverged solve: single-shooting trust-region Gauss–Newton
+        (exact sensitivities) from its parameters. Kept if it lowers the simulated objective;
+        the solution is then judged again as a simulation (no gaps)."""
+        from .peers import single_shooting
+
+        rec = self._recorder
+        t_off = time.perf_counter() - (rec.t_start or time.perf_counter())
+        try:
+            f_ipopt = float(np.sum(self.residual(sol.theta) ** 2))
+        except Exception:  # noqa: BLE001 - its simulation fails (a fall): the polish starts from nothing usable
+            return
+        try:
+            out = single_shooting(self, sol.params, jac="exact", max_nfev=self.polish_nfev)
+        except Exception as e:  # noqa: BLE001 - the polish is optional: the IPOPT result stands
+            sol.reason += f"; polish failed ({type(e).__name__})"
+            return
+        if not np.isfinite(out["cost"]) or out["cost"] >= f_ipopt:
+            return
+        th = self.par.clip(np.asarray(out["theta"], float))
+        base = dict(zip(self.model.param_names, self.p_base))
+        for (t, params), f in zip(out["history"], out["history_cost"]):
+            if f < f_ipopt:
+                sol.history.append((t_off + t, self.theta_from_params({**base, **params}), f))
+        sol.theta, sol.params, sol.objective = th, self.fitted_values(th), float(out["cost"])
+        sol.status = f"{sol.status} + polished"
+        sol.iterations += int(out["simulations"])
+        sol.max_gap = sol.max_gap_rel = 0.0  # a forward simulation: no gaps
+        sol.inf_pr = 0.0
+        sol.reason = ""
+        self._recorder.stationary = None
+        self._judge(sol, False)
+        sol.polished = True
 
     def _judge(self, sol, ipopt_solved: bool):
         """Set ``converged``/``success`` and ``reason`` of a solution (``solver.py``)."""
