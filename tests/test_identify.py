@@ -127,6 +127,43 @@ def test_noise_free_self_fit_recovers_identifiable_parameters(make_small_problem
     assert set(ident.identifiable) == set(FIT6)
 
 
+def test_an_unconverged_ipopt_solve_is_finished_by_the_single_shooting_end_game(make_small_problem, truth):
+    """IPOPT cut off after 3 iterations is not converged; the polish (single-shooting
+    Gauss-Newton from its point) must finish it: converged by the same stationarity test, its
+    reported objective a forward simulation's, every parameter home. Without the polish the
+    same solve stays unconverged."""
+    prob = make_small_problem(FIT6, truth)
+    start = {k: truth[k] * f for k, f in zip(FIT6, (1.2, 0.8, 1.25, 0.85, 1.15, 0.9))}
+    out = {}
+    for polish in (False, True):
+        ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6, polish=polish)
+        out[polish] = ms.solve(params_start={**prob.base.values, **start}, ipopt_options={"max_iter": 3})
+    assert not out[False].converged and not out[False].polished
+    s = out[True]
+    assert s.polished and s.converged and s.status.endswith("+ polished"), (s.status, s.reason)
+    assert s.objective == pytest.approx(float(np.sum(ms.residual(s.theta) ** 2)), rel=1e-9)
+    assert s.objective < out[False].objective
+    for k in FIT6:
+        assert abs(s.params[k] / truth[k] - 1) < 0.01, k
+
+
+def test_thresholds_started_30_times_from_their_truth_come_home(make_small_problem, truth):
+    """Log-space parametrization: the foot-space tilt threshold started 30x below its truth and
+    the leg-space threshold 30x above (both still inside the signals' range, where the dead
+    zones have a gradient) reach their truths within 1 %, noise-free, in one start."""
+    fitted = ("t_fs", "t_ls", "g_ls", "td_a")
+    prob = make_small_problem(fitted, truth)
+    start = {"t_fs": truth["t_fs"] / 30, "t_ls": truth["t_ls"] * 30, "g_ls": truth["g_ls"] * 1.1,
+             "td_a": truth["td_a"] * 0.9}
+    ms = prob.transcription()
+    logs = dict(zip(ms.par.names, ms.par.log))
+    assert logs["t_fs"] and logs["t_ls"]  # the thresholds live in log space
+    sol = ms.solve(params_start={**prob.base.values, **start})
+    assert sol.converged, (sol.status, sol.reason)
+    for k in fitted:
+        assert abs(sol.params[k] / truth[k] - 1) < 0.01, (k, sol.params[k], truth[k])
+
+
 def test_output_sensitivity_matches_finite_differences(make_small_problem, truth):
     prob = make_small_problem(FIT6, truth)
     p0 = {k: truth[k] for k in FIT6}
