@@ -1,6 +1,6 @@
 """Recovery from where a user starts: random truths far from the start preset.
 
-    python problems/recovery.py [--quick] [--truths 8] [--starts 4] [--seed 0] [--workers N] --out RUN_DIR
+    python problems/recovery.py [--quick] [--truths 8] [--starts 4] [--seed 0] [--workers N] [--resume] --out RUN_DIR
 
 Each truth draws every fitted parameter log-uniformly between 0.5× the smallest and 2× the
 largest of the six Table IIa subjects' values (clipped to the bounds; a truth that falls in
@@ -46,6 +46,8 @@ def main(argv=None):
     ap.add_argument("--starts", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from deccasadi.fit.identifiability import analyze
@@ -74,7 +76,8 @@ def main(argv=None):
                 continue
         prob = problem(conds, start, cycles=st["cycles"])  # fitted from the start preset
         pts = prob.starts(n_starts, a.seed + k)
-        res = prob.fit("ipopt", start_points=pts, workers=a.workers, run_dir=out / f"truth{k}", progress=False)
+        res = prob.fit("ipopt", start_points=pts, workers=a.workers, run_dir=out / f"truth{k}", progress=False,
+                       resume=a.resume)
         best = res["starts"][res["best_index"]] if res.get("params") else {}
         rec = {"truth": tv, "draws": attempt + 1, "converged": bool(best.get("converged")),
                "status": best.get("status"), "vaf_min": None, "params": res.get("params")}
@@ -85,7 +88,8 @@ def main(argv=None):
             rec["within_1pct"] = sum(abs(e) < 0.01 for e in err.values())
             rec["within_5pct"] = sum(abs(e) < 0.05 for e in err.values())
             if rec["converged"]:
-                ident = analyze(prob, res["params"])
+                ident = analyze(prob, res["params"], converged=True)
+                rec["lack_of_fit"] = ident.lack_of_fit
                 rec["identifiable"] = ident.identifiable
                 rec["identifiable_within_1pct"] = all(abs(err[n]) < 0.01 for n in ident.identifiable)
                 rec["identifiable_worst_error"] = max((abs(err[n]) for n in ident.identifiable), default=0.0)

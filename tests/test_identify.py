@@ -244,3 +244,46 @@ def test_coverage_of_intervals_on_noisy_self_fits(make_small_problem, truth):
     # 24 intervals at 95 %: P(fewer than 19 hits) < 1 % for a calibrated estimator
     assert hits >= 19, f"{hits}/{total} intervals cover the truth"
     assert wrong <= 2, f"{wrong}/{total} intervals also cover a value 10 % off"
+
+
+def test_a_fit_that_misses_an_effect_reports_lack_of_fit_and_wider_intervals(truth):
+    """Noise-free data with a force lag the fitted model lacks: the converged fit's residual is
+    far above the 0.1 % noise floor, so the report says "lack of fit", takes the residual as the
+    noise and widens the intervals; the same analysis at an exact fit reports none."""
+    from conftest import SMALL, simulator
+    from deccasadi.data.condition import FitCondition
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.model.stimuli import condition
+
+    def conds_from(sim, params):
+        out = []
+        for c in SMALL["conditions"]:
+            st = condition(c, dt=0.01, period=SMALL["period"])
+            K, n = 4, st.n  # three cycles after the first: enough for the cycle-to-cycle noise estimate
+            r = sim.run(params, st, K)
+            per = {k: getattr(r, k)[:K * n].reshape(K, n)[1:] for k in ("LS", "TS")}  # the cycles: zero noise
+            out.append(FitCondition(c, st, r.average(), cycles={"indices": list(range(1, K)), **per}))
+        return out
+
+    clean = IdentificationProblem(conds_from(simulator(dt=0.01), truth), base=truth, fitted=FIT6, cycles=4)
+    exact = analyze(clean, {k: truth[k] for k in FIT6}, converged=True)
+    assert exact.lack_of_fit is None and exact.sigma_floored and exact.noise_source == "cycles"
+    sim_e = simulator(dt=0.01, smooth=True, effects=("force_lag",), vision=True)
+    prob = IdentificationProblem(conds_from(sim_e, truth.replace(tau_f=0.08)), base=truth, fitted=FIT6, cycles=4)
+    sol = prob.transcription().solve(params_start={**truth.values, **{k: truth[k] for k in FIT6}})
+    assert sol.converged, sol.reason
+    ident = analyze(prob, sol.params, converged=True)
+    assert ident.noise_source == "residual"
+    assert ident.lack_of_fit is not None and ident.lack_of_fit > 2
+    assert any("lack of fit" in n for n in ident.notes)
+    # the widening: the floor-based standard errors are the ones the residual replaced
+    from deccasadi.fit import identifiability as idm
+
+    old = idm.LACK_OF_FIT
+    try:
+        idm.LACK_OF_FIT = float("inf")
+        naive = analyze(prob, sol.params, converged=True)
+    finally:
+        idm.LACK_OF_FIT = old
+    assert naive.lack_of_fit is None
+    assert np.all(ident.std_errors >= naive.std_errors * 2)

@@ -31,6 +31,8 @@ __all__ = ["Identifiability", "analyze", "output_sensitivity"]
 REL_NOISE_FLOOR = 1e-3
 WEAK_RATIO = 1e-3
 IDENTIFIABLE_REL_SE = 0.10
+#: residual RMS above this multiple of the noise RMS: lack of fit (the residual is taken as the noise)
+LACK_OF_FIT = 2.0
 
 
 def output_sensitivity(problem, params: dict):
@@ -61,6 +63,7 @@ class Identifiability:
     unreliable: list = field(default_factory=list)
     converged: bool | None = None
     lr_scale: np.ndarray | None = None  # C_jj / (JᵀJ)⁻¹_jj: the profile threshold per χ² unit (profile.py)
+    lack_of_fit: float | None = None  # residual RMS / noise RMS where above LACK_OF_FIT (then the residual is the noise)
 
     def to_json(self) -> dict:
         from ..jsonio import jsonable
@@ -84,6 +87,7 @@ class Identifiability:
             "noise_source": self.noise_source,
             "unreliable": self.unreliable,
             "converged": self.converged,
+            "lack_of_fit": self.lack_of_fit,
         })
 
     def summary(self) -> str:
@@ -124,12 +128,17 @@ def noise_spectra(problem, params: dict, r):
                 w = problem.weights[key] / (np.linalg.norm(c.measured[key][samples]) if problem.relative else 1.0)
                 blocks.append(w ** 2 * P.mean(axis=0) * K / (K - 1) / K)
         return blocks, "cycles"
-    nb = max(1, len(r) // ns)
-    for b in range(nb):
+    return residual_spectra(r, ns), "residual"
+
+
+def residual_spectra(r, ns: int) -> list:
+    """The residual's own periodogram per block of ``ns`` rows, smoothed over 7 lines."""
+    blocks = []
+    for b in range(max(1, len(r) // ns)):
         P = np.abs(np.fft.fft(r[b * ns:(b + 1) * ns])) ** 2 / ns
         kern = np.ones(7) / 7
         blocks.append(np.real(np.fft.ifft(np.fft.fft(P) * np.fft.fft(np.r_[kern[3:], np.zeros(ns - 7), kern[:3]]))))
-    return blocks, "residual"
+    return blocks
 
 
 def _at_bound(names, vals, bounds, rel=1e-4):
@@ -195,6 +204,15 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     if spectra is not None and len(spectra) * len(spectra[0]) != N:
         spectra, source = None, "white"
     sigma = float(np.sqrt(np.mean([np.mean(S) for S in spectra]))) if spectra else float(np.sqrt(r @ r / max(N - p, 1)))
+    # lack of fit: a residual far above the noise (from the cycles, or the floor) is a local
+    # minimum or a missing effect; intervals that take the noise for the error would claim what
+    # the fit cannot know, so the residual itself is taken as the noise (conservative)
+    s_res = float(np.sqrt(r @ r / max(N - p, 1)))
+    lack_of_fit = None
+    if source != "residual" and s_res > LACK_OF_FIT * max(sigma, floor) and N % max(1, n_blocks) == 0:
+        lack_of_fit = s_res / max(sigma, floor)
+        spectra, source = residual_spectra(r, N // n_blocks), "residual"
+        sigma = float(np.sqrt(np.mean([np.mean(S) for S in spectra])))
     floored = sigma < floor
     keep = sv > 1e-12 * sv[0]
     Ainv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]  # (JᵀJ)⁺ in relative units
@@ -247,6 +265,10 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
                          "counts as noise, so the intervals are conservative",
              "white": "white noise from the residual's variance"}
     notes = [notes[source]]
+    if lack_of_fit is not None:
+        notes.insert(0, f"lack of fit: the residual is {lack_of_fit:.3g}x the noise level (a local minimum, or an "
+                        "effect the model lacks); the residual is taken as the noise, so the intervals are "
+                        "conservative and hold only if the model is right")
     if floored:
         notes.append(f"noise {sigma:.3g} below the floor {floor:.3g} (0.1 % relative noise): the floor is used")
     if unreliable:
@@ -259,4 +281,5 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     out = Identifiability(names, vals, sv, cond, float(max(sigma, floor) if floored else sigma), bool(floored), se, ci,
                           corr, identifiable, weak, N, notes)
     out.noise_source, out.unreliable, out.converged, out.lr_scale = source, unreliable, converged, lr_scale
+    out.lack_of_fit = lack_of_fit
     return out
