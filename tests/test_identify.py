@@ -276,6 +276,7 @@ def test_a_fit_that_misses_an_effect_reports_lack_of_fit_and_wider_intervals(tru
     assert ident.noise_source == "residual"
     assert ident.lack_of_fit is not None and ident.lack_of_fit > 2
     assert any("lack of fit" in n for n in ident.notes)
+    assert ident.identifiable == []  # nothing claimed at a point that does not fit the data
     # the widening: the floor-based standard errors are the ones the residual replaced
     from deccasadi.fit import identifiability as idm
 

@@ -16,6 +16,8 @@ of the signal's RMS, so that "identifiable" means "determined to better than 10 
 with 0.1 % noise". At a point that is not a converged optimum no intervals are given.
 Parameters in a weak direction, at a bound, or with a relative SE above 50 % are listed as
 ``unreliable`` (the linearisation cannot be trusted there) and never called identifiable.
+Lack of fit (the residual more than 2x the noise from the cycles): the residual is taken as
+the noise and nothing is called identifiable (docs/model.md, "Lack of fit").
 
 Weak directions: right singular vectors whose singular value is below 1e-3 of
 the largest; each is named in words by the parameters that dominate it.
@@ -33,6 +35,8 @@ WEAK_RATIO = 1e-3
 IDENTIFIABLE_REL_SE = 0.10
 #: residual RMS above this multiple of the noise RMS: lack of fit (the residual is taken as the noise)
 LACK_OF_FIT = 2.0
+#: ... and above this fraction of the 0.1 % floor (below it, the residual is rounding of an exact fit)
+LACK_OF_FIT_MIN = 0.01
 
 
 def output_sensitivity(problem, params: dict):
@@ -209,7 +213,8 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     # the fit cannot know, so the residual itself is taken as the noise (conservative)
     s_res = float(np.sqrt(r @ r / max(N - p, 1)))
     lack_of_fit = None
-    if source != "residual" and s_res > LACK_OF_FIT * max(sigma, floor) and N % max(1, n_blocks) == 0:
+    if source != "residual" and s_res > LACK_OF_FIT * max(sigma, LACK_OF_FIT_MIN * floor) \
+            and N % max(1, n_blocks) == 0:
         lack_of_fit = s_res / max(sigma, floor)
         spectra, source = residual_spectra(r, N // n_blocks), "residual"
         sigma = float(np.sqrt(np.mean([np.mean(S) for S in spectra])))
@@ -259,6 +264,8 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5 or n in at_bound]
     # identifiable: a small relative SE from a linearisation that can be trusted
     identifiable = [n for n, s in zip(names, rel_se) if s < IDENTIFIABLE_REL_SE and n not in unreliable]
+    if lack_of_fit is not None:  # intervals at a point that does not fit the data say nothing about the truth
+        identifiable = []
     notes = {"cycles": "noise from the spread of the individual cycles about their mean (the model's own "
                        "cycle-to-cycle change removed): its spectrum enters the intervals (sandwich covariance)",
              "residual": "noise from the residual's smoothed spectrum (no individual cycles given): a misfit "
@@ -268,7 +275,7 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     if lack_of_fit is not None:
         notes.insert(0, f"lack of fit: the residual is {lack_of_fit:.3g}x the noise level (a local minimum, or an "
                         "effect the model lacks); the residual is taken as the noise, so the intervals are "
-                        "conservative and hold only if the model is right")
+                        "conservative and hold only if the model is right; no parameter is called identifiable")
     if floored:
         notes.append(f"noise {sigma:.3g} below the floor {floor:.3g} (0.1 % relative noise): the floor is used")
     if unreliable:
