@@ -1,6 +1,6 @@
 """A zoo of undeclared effects: does discovery name what is there, and only that?
 
-    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--workers N] [--resume] --out RUN_DIR
+    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--workers N] [--resume [--report-only]] --out RUN_DIR
 
 Generated cases, each on its own random base truth (every fitted parameter of a random
 Table IIa subject moved by a factor in 0.8–1.25) with white measurement noise of a random
@@ -141,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--period", type=float, default=8.0, help="cycle length of the generated conditions (s)")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
+    ap.add_argument("--report-only", action="store_true",
+                    help="with --resume: report the cases in the journal and run no more (a partial zoo)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     import os
@@ -162,6 +164,12 @@ def main(argv=None):
         cases = [c for r in rounds for c in r]
         shared = {"fitted": FITTED, "period": a.period, "n_refit": 3}
     tasks = [(i, (c, a.seed * 1000 + i)) for i, c in enumerate(cases)]
+    if a.report_only:
+        from deccasadi.fit.runner import read_journal
+
+        have = {r.get("index") for r in read_journal(out / "cases.jsonl")} if (out / "cases.jsonl").exists() else set()
+        tasks, cases = [t for t in tasks if t[0] in have], [c for i, c in enumerate(cases) if i in have]
+        a.resume = True
     t0 = time.perf_counter()
     recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
                      resume=a.resume, progress=True, label="cases", journal="cases.jsonl")

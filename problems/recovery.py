@@ -98,9 +98,12 @@ def main(argv=None):
                 rec["identifiable_within_1pct"] = None
             rec["starts_converged"] = sum(bool(s.get("converged")) for s in res["starts"])
         results.append(rec)
-        rows.append([k, rec["converged"], rec["status"], rec["vaf_min"], rec.get("within_1pct"), rec.get("within_5pct"),
+        lof = rec.get("lack_of_fit")
+        rows.append([k, rec["converged"], rec["status"],
+                     f"{1 - rec['vaf_min']:.1e}" if rec["vaf_min"] is not None else None,
+                     rec.get("within_1pct"), rec.get("within_5pct"),
                      len(rec.get("identifiable") or []), rec.get("identifiable_within_1pct"),
-                     rec.get("identifiable_worst_error"), rec.get("starts_converged")])
+                     rec.get("identifiable_worst_error"), f"{lof:.3g}" if lof else "-", rec.get("starts_converged")])
         print(f"truth {k}: converged {rec['converged']} ({rec['status']}), VAF {rec['vaf_min']}, within 1 % "
               f"{rec.get('within_1pct')}, 5 % {rec.get('within_5pct')}, identifiable {len(rec.get('identifiable') or [])} "
               f"all within 1 %: {rec.get('identifiable_within_1pct')}", flush=True)
@@ -117,8 +120,9 @@ def main(argv=None):
          f"99.99 %; for {summary['identifiable_within_1pct']} every parameter the identifiability report calls "
          f"identifiable is within 1 %. Median parameters within 1 % / 5 %: {summary['median_within_1pct']:.0f} / "
          f"{summary['median_within_5pct']:.0f} of 22.\n\n" +
-         table(rows, ["truth", "converged", "status", "lowest VAF", "within 1 %", "within 5 %", "identifiable",
-                      "identifiable within 1 %", "worst identifiable error", "starts converged"]), [fig.name]),
+         table(rows, ["truth", "converged", "status", "1 − lowest VAF", "within 1 %", "within 5 %", "identifiable",
+                      "identifiable within 1 %", "worst identifiable error", "lack of fit", "starts converged"]),
+         [fig.name]),
     ])
     print(f"{summary}; wrote {out / 'report.md'}")
     return 0
