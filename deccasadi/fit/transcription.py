@@ -76,7 +76,7 @@ class MultipleShooting:
     def __init__(self, simulator, objective, base, fitted=None, cycles=8, skip=1, interval=None, weights=None,
                  relative=True, hessian="gauss-newton", threads=2, damping=1e-8, damping_rel=1e-1,
                  sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5, formulation="auto",
-                 log="auto", polish=True, polish_nfev=150):
+                 log="auto", polish=True, polish_nfev=60):
         from ..model.parameters import FITTED
 
         if not isinstance(objective, Objective):
