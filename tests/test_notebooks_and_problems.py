@@ -88,6 +88,12 @@ def test_discovery_zoo_script(tmp_path):
     assert len(cases) == 3 and all(c.get("success") for c in cases)
     for c in cases:
         assert c["judged"]["right"], (c["truth_effect"], c["verdict"])
+    # a partial run is reported from its journal without running anything more
+    lines = (tmp_path / "cases.jsonl").read_text().splitlines()
+    (tmp_path / "cases.jsonl").write_text("\n".join(lines[:2]) + "\n")
+    part = _run("discovery_zoo.py", "--resume", "--report-only", tmp=tmp_path)
+    assert len(part["cases"]) == 2 and part["summary"]["cases"] == 2
+    assert {c["index"] for c in part["cases"]} == {json.loads(x)["index"] for x in lines[:2]}
 
 
 def test_hessian_study_script(tmp_path):

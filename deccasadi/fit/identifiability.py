@@ -213,9 +213,9 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     # the fit cannot know, so the residual itself is taken as the noise (conservative)
     s_res = float(np.sqrt(r @ r / max(N - p, 1)))
     lack_of_fit = None
-    if source != "residual" and s_res > LACK_OF_FIT * max(sigma, LACK_OF_FIT_MIN * floor) \
-            and N % max(1, n_blocks) == 0:
-        lack_of_fit = s_res / max(sigma, floor)
+    ref = max(sigma, LACK_OF_FIT_MIN * floor)
+    if source != "residual" and s_res > LACK_OF_FIT * ref and N % max(1, n_blocks) == 0:
+        lack_of_fit = s_res / ref
         spectra, source = residual_spectra(r, N // n_blocks), "residual"
         sigma = float(np.sqrt(np.mean([np.mean(S) for S in spectra])))
     floored = sigma < floor
