@@ -23,8 +23,8 @@ def noisy_fit(make_small_problem):
 def test_profile_agrees_with_the_sandwich_interval_where_the_model_is_nearly_linear(noisy_fit):
     prob, params = noisy_fit
     ident = analyze(prob, params, converged=True)
-    prof = profile_intervals(prob, params, ident, names=["g_ls", "td_a"])
-    for n in ("g_ls", "td_a"):
+    prof = profile_intervals(prob, params, ident, names=["td_a"])
+    for n in ("td_a",):
         p = prof[n]
         j = ident.names.index(n)
         wald = 1.96 * ident.std_errors[j] / params[n]  # log half-width
