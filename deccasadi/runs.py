@@ -61,7 +61,10 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                     from .fit.profile import profile_intervals
 
                     names = None if profile is True else list(profile)
-                    result["identifiability"]["profile"] = profile_intervals(prob, res["params"], ident, names)
+                    try:
+                        result["identifiability"]["profile"] = profile_intervals(prob, res["params"], ident, names)
+                    except Exception as e:  # reported, never sinks the run (the fit is written either way)
+                        result["identifiability"]["profile"] = {"error": f"{type(e).__name__}: {e}"}
     result["trials"] = [str(t) for t in trials]
     write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},
                  seed=seed)

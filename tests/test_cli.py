@@ -70,3 +70,14 @@ def test_unwritable_output_directory(tmp_path):
     r = subprocess.run([sys.executable, "-m", "deccasadi", "simulate", "--condition", "low", "--cycles", "2",
                         "--out", str(blocker / "sub" / "t.csv")], capture_output=True, text=True)
     assert r.returncode == 2 and "cannot be written" in r.stderr
+
+
+def test_fit_profile_of_a_parameter_that_is_not_fitted_exits_2_before_fitting(tmp_path):
+    tr = tmp_path / "low.csv"
+    main(["simulate", "--params", "subject1", "--condition", "low", "--cycles", "2", "--out", str(tr)])
+    r = subprocess.run([sys.executable, "-m", "deccasadi", "fit", str(tr), "--profile", "g_ls,K_hp", "--out",
+                        str(tmp_path / "run")], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--profile" in lines[0] and "'K_hp'" in lines[0] and "not a fitted parameter" in lines[0]
+    assert not (tmp_path / "run" / "starts.jsonl").exists()  # refused before any fitting
