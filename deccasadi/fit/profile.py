@@ -39,9 +39,9 @@ def _sub_problem(problem, params: dict, name: str, value: float):
 
 
 def _cost(problem, params: dict) -> float:
-    from .identifiability import output_sensitivity
-
-    r, _ = output_sensitivity(problem, params)
+    """Σ r² at ``params``: the fit's residual from one forward simulation (no sensitivities)."""
+    ms = problem.transcription()
+    r = ms.residual(ms.theta_from_params({**dict(zip(ms.model.param_names, ms.p_base)), **params}))
     return float(r @ r)
 
 
