@@ -147,6 +147,47 @@ def test_an_unconverged_ipopt_solve_is_finished_by_the_single_shooting_end_game(
         assert abs(s.params[k] / truth[k] - 1) < 0.01, k
 
 
+@pytest.mark.parametrize("method,space", [("lm", "theta"), ("trf", "natural"), ("trf", "theta")])
+def test_every_end_game_stage_alone_brings_the_parameters_home(make_small_problem, truth, method, space):
+    """Each stage of the end game (``MultipleShooting.POLISH_STAGES``) and the peers' trf, on
+    its own from ±25 %: every parameter within 1 % of the truth on noise-free data."""
+    from deccasadi.fit.peers import single_shooting
+
+    prob = make_small_problem(FIT6, truth)
+    ms = prob.transcription()
+    start = {k: truth[k] * f for k, f in zip(FIT6, (1.2, 0.8, 1.25, 0.85, 1.15, 0.9))}
+    out = single_shooting(ms, start, jac="exact", max_nfev=60, method=method, space=space)
+    for k in FIT6:
+        assert abs(out["params"][k] / truth[k] - 1) < 0.01, (k, out["status"])
+    assert out["cost"] == pytest.approx(float(np.sum(ms.residual(out["theta"]) ** 2)), rel=1e-9)
+
+
+def test_natural_space_jacobian_is_the_chain_rule_of_the_log_space_one(make_small_problem, truth, monkeypatch):
+    """single_shooting(space="natural") hands the optimiser J·dθ̃/dz: checked against central
+    differences of the residual in the natural variables z = p/s."""
+    from deccasadi.fit import peers
+
+    prob = make_small_problem(FIT6, truth)
+    ms = prob.transcription()
+    seen = {}
+    real = peers.least_squares
+
+    def spy(fun, x0, jac=None, **kw):
+        seen["fun"], seen["jac"], seen["x0"] = fun, jac, np.array(x0)
+        return real(fun, x0, jac=jac, **{**kw, "max_nfev": 1})
+
+    monkeypatch.setattr(peers, "least_squares", spy)
+    peers.single_shooting(ms, {k: truth[k] * 1.1 for k in FIT6}, jac="exact", space="natural")
+    z = seen["x0"]
+    J = seen["jac"](z)
+    for i in range(len(z)):
+        h = 1e-6 * abs(z[i])
+        e = np.zeros_like(z)
+        e[i] = h
+        fd = (seen["fun"](z + e) - seen["fun"](z - e)) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd, rtol=1e-4, atol=1e-6 * np.abs(J).max())
+
+
 def test_thresholds_started_30_times_from_their_truth_come_home(make_small_problem, truth):
     """Log-space parametrization: the foot-space tilt threshold started 30x below its truth and
     the leg-space threshold 30x above (both still inside the signals' range, where the dead

@@ -26,16 +26,39 @@ __all__ = ["single_shooting"]
 
 
 def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ftol: float = 1e-10,
-                    xtol: float = 1e-10, gtol: float = 1e-10, time_budget: float | None = None) -> dict:
+                    xtol: float = 1e-10, gtol: float = 1e-10, time_budget: float | None = None,
+                    space: str = "theta", method: str = "trf") -> dict:
     """Fit the problem of the transcription ``ms`` by single-shooting least squares.
 
     ``jac``: "exact" (chained interval sensitivities) or "2-point" (finite differences).
+    ``space``: the variables the trust region works in — "theta" (the NLP's θ̃, log for the
+    positive kinds) or "natural" (every parameter as p/s, linear; the bounds of a log
+    parameter are its floor and its upper bound). Near a solution the natural space is the
+    better one where an effect is linear in a parameter close to zero (a small threshold or
+    gain: r ∝ p, so one Gauss–Newton step, where log space shrinks p by a factor e per step);
+    it is the end game's (``MultipleShooting._polish``).
     Returns {"params", "theta", "cost", "status", "simulations", "history": [(t, params)] at every
     improvement, "history_cost" (the objective there), "wall_s"}."""
     t0 = time.perf_counter()
     par = ms.par
-    th0 = par.theta({**dict(zip(ms.model.param_names, ms.p_base)), **start})
-    lo, hi = par.theta_lower, par.theta_upper
+    th_start = par.theta({**dict(zip(ms.model.param_names, ms.p_base)), **start})
+    if method not in ("trf", "lm", "dogbox"):
+        raise ValueError(f"single_shooting: method must be 'trf', 'lm' or 'dogbox', got {method!r}")
+    if space not in ("theta", "natural"):
+        raise ValueError(f"single_shooting: space must be 'theta' or 'natural', got {space!r}")
+    lg = par.log if space == "natural" else np.zeros(par.n, bool)
+
+    def to_theta(z):  # the optimiser's variables -> θ̃ (projected into the bounds)
+        z = np.clip(np.asarray(z, float), lo, hi)
+        return np.where(lg, np.log(np.maximum(z, 1e-300)), z)
+
+    def from_theta(th):
+        th = np.asarray(th, float)
+        return np.where(lg, np.exp(np.minimum(th, 700.0)), th)
+
+    th0 = from_theta(th_start)
+    lo, hi = from_theta(par.theta_lower), from_theta(par.theta_upper)
+    th0 = np.clip(th0, lo, hi)
     n_res = len(ms.obj.d)
     best = {"f": np.inf}
     history, history_cost = [], []
@@ -48,7 +71,8 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
             history.append((round(time.perf_counter() - t0, 4), ms.fitted_values(th)))
             history_cost.append(f)
 
-    def fun(th):
+    def fun(z):
+        th = to_theta(z)
         nsim["n"] += 1
         if time_budget is not None and time.perf_counter() - t0 > time_budget:
             raise TimeoutError
@@ -61,21 +85,26 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
         record(th, r)
         return r
 
-    def jacf(th):
+    def jacf(z):
+        th = to_theta(z)
         nsim["n"] += 1
         r, J = ms.residual_jacobian(th, unscaled=False)
         record(th, r)
-        return J
+        return J / np.where(lg, np.clip(np.asarray(z, float), lo, hi), 1.0)  # dθ̃/dz = 1/z for a log parameter
 
     status = "completed"
     try:
-        sol = least_squares(fun, th0, jac=jacf if jac == "exact" else "2-point", bounds=(lo, hi), method="trf",
-                            x_scale="jac", max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
+        if method == "lm":  # MINPACK: unbounded; the residual is taken at the point projected into the bounds
+            sol = least_squares(fun, th0, jac=jacf if jac == "exact" else "2-point", method="lm",
+                                x_scale="jac", max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
+        else:
+            sol = least_squares(fun, th0, jac=jacf if jac == "exact" else "2-point", bounds=(lo, hi), method=method,
+                                x_scale="jac", max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
         status = sol.message
-        th = sol.x
+        th = to_theta(sol.x)
     except TimeoutError:
         status = "time budget exhausted"
-        th = best.get("th", th0)
+        th = best.get("th", th_start)
     th = best.get("th", th)
     return {"params": ms.fitted_values(th), "theta": th, "cost": best["f"], "status": status,
             "simulations": nsim["n"], "history": history, "history_cost": history_cost,

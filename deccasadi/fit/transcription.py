@@ -66,8 +66,9 @@ class MultipleShooting:
         iterations) triggers the stationarity test; a stationary point ends the solve
     polish : the end game (default on): a solve that stalls at a point that is not
         stationary, or that IPOPT ends unconverged, is finished by single-shooting
-        trust-region Gauss–Newton from its parameters (``peers.single_shooting``, exact
-        sensitivities, at most ``polish_nfev`` evaluations); docs/model.md, "Convergence"
+        Gauss–Newton from its parameters (``peers.single_shooting``, exact sensitivities:
+        Levenberg–Marquardt, then trust-region in natural variables, at most ``polish_nfev``
+        evaluations each; :attr:`POLISH_STAGES`); docs/model.md, "Convergence"
     formulation : "auto" (default), "lifted" or "condensed" (Gauss–Newton only)
     log : which fitted parameters live in log space ("auto": the positive gains,
         thresholds, delays, time constants; see ``parametrization.py``)
@@ -76,7 +77,7 @@ class MultipleShooting:
     def __init__(self, simulator, objective, base, fitted=None, cycles=8, skip=1, interval=None, weights=None,
                  relative=True, hessian="gauss-newton", threads=2, damping=1e-8, damping_rel=1e-1,
                  sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5, formulation="auto",
-                 log="auto", polish=True, polish_nfev=60):
+                 log="auto", polish=True, polish_nfev=150):
         from ..model.parameters import FITTED
 
         if not isinstance(objective, Objective):
@@ -320,39 +321,57 @@ class MultipleShooting:
         sol.wall_s = time.perf_counter() - t0
         return sol
 
+    #: the end game's stages, tried in turn until the point is stationary: MINPACK's
+    #: Levenberg–Marquardt in θ̃ (log space; unbounded, the residual at the point projected into
+    #: the bounds), then trust-region reflective in the natural variables (bounded). Measured on
+    #: the recovery truths that did not converge (docs/model.md, "Convergence"): LM follows the
+    #: sloppy valleys that trf in θ̃ crawled along (1 − VAF 1.7e-10 → 1e-15, an exact fit;
+    #: 1.1e-7 → a stationary local minimum in 125 evaluations where trf ended 0.3 % short after 100);
+    #: trf in natural variables puts a parameter whose effect is linear near zero on its bound
+    #: in one step where log-space steps shrink it by a factor e each (6 evaluations).
+    POLISH_STAGES = (("lm", "theta"), ("trf", "natural"))
+
     def _polish(self, sol):
-        """The end game of an unconverged solve: single-shooting trust-region Gauss–Newton
-        (exact sensitivities) from its parameters. Kept if it lowers the simulated objective;
-        the solution is then judged again as a simulation (no gaps)."""
+        """The end game of an unconverged solve: single-shooting Gauss–Newton (exact
+        sensitivities) from its parameters, in the stages of :attr:`POLISH_STAGES` until the
+        point is stationary, each at most ``polish_nfev`` evaluations. A stage's result is kept
+        if it lowers the simulated objective; the solution is then judged again as a simulation
+        (no gaps)."""
         from .peers import single_shooting
 
         rec = self._recorder
-        t_off = time.perf_counter() - (rec.t_start or time.perf_counter())
         try:
-            f_ipopt = float(np.sum(self.residual(sol.theta) ** 2))
+            f_best = float(np.sum(self.residual(sol.theta) ** 2))
         except Exception:  # noqa: BLE001 - its simulation fails (a fall): the polish starts from nothing usable
             return
-        try:
-            out = single_shooting(self, sol.params, jac="exact", max_nfev=self.polish_nfev)
-        except Exception as e:  # noqa: BLE001 - the polish is optional: the IPOPT result stands
-            sol.reason += f"; polish failed ({type(e).__name__})"
-            return
-        if not np.isfinite(out["cost"]) or out["cost"] >= f_ipopt:
-            return
-        th = self.par.clip(np.asarray(out["theta"], float))
         base = dict(zip(self.model.param_names, self.p_base))
-        for (t, params), f in zip(out["history"], out["history_cost"]):
-            if f < f_ipopt:
-                sol.history.append((t_off + t, self.theta_from_params({**base, **params}), f))
-        sol.theta, sol.params, sol.objective = th, self.fitted_values(th), float(out["cost"])
-        sol.status = f"{sol.status} + polished"
-        sol.iterations += int(out["simulations"])
-        sol.max_gap = sol.max_gap_rel = 0.0  # a forward simulation: no gaps
-        sol.inf_pr = 0.0
-        sol.reason = ""
-        self._recorder.stationary = None
-        self._judge(sol, False)
-        sol.polished = True
+        for method, space in self.POLISH_STAGES:
+            t_stage = time.perf_counter() - (rec.t_start or time.perf_counter())
+            try:
+                out = single_shooting(self, sol.params, jac="exact", max_nfev=self.polish_nfev, method=method,
+                                      space=space)
+            except Exception as e:  # noqa: BLE001 - the polish is optional: what stands, stands
+                sol.reason += f"; polish ({method}) failed ({type(e).__name__})"
+                continue
+            sol.iterations += int(out["simulations"])
+            if not np.isfinite(out["cost"]) or out["cost"] >= f_best:
+                continue
+            for (t, params), f in zip(out["history"], out["history_cost"]):
+                if f < f_best:
+                    sol.history.append((t_stage + t, self.theta_from_params({**base, **params}), f))
+            th = self.par.clip(np.asarray(out["theta"], float))
+            f_best = float(out["cost"])
+            sol.theta, sol.params, sol.objective = th, self.fitted_values(th), f_best
+            if not sol.polished:
+                sol.status = f"{sol.status} + polished"
+            sol.max_gap = sol.max_gap_rel = 0.0  # a forward simulation: no gaps
+            sol.inf_pr = 0.0
+            sol.reason = ""
+            self._recorder.stationary = None
+            sol.polished = True
+            self._judge(sol, False)
+            if sol.converged:
+                break
 
     def _judge(self, sol, ipopt_solved: bool):
         """Set ``converged``/``success`` and ``reason`` of a solution (``solver.py``)."""
