@@ -1,12 +1,13 @@
 """Recovery from where a user starts: random truths far from the start preset.
 
-    python problems/recovery.py [--quick] [--truths 8] [--starts 4] [--seed 0] [--workers N] [--resume] --out RUN_DIR
+    python problems/recovery.py [--quick] [--truths 8] [--starts 4] [--seed 0] [--method ipopt] [--workers N] [--resume] --out RUN_DIR
 
 Each truth draws every fitted parameter log-uniformly between 0.5× the smallest and 2× the
 largest of the six Table IIa subjects' values (clipped to the bounds; a truth that falls in
 any condition is redrawn). Its noise-free BalRoom-like data (three 16-s conditions, 8 cycles)
-are fitted from the ``start`` preset with ``--starts`` IPOPT starts (each parameter in ±30 %
-of its start value). Per truth: whether the best start converged (``solver.py``), its lowest
+are fitted from the ``start`` preset with ``--starts`` starts (each parameter in ±30 %
+of its start value) by ``--method`` (the package's default ``ipopt``, or a peer such as
+``lsq_exact``: the same truths, starts and convergence test, for comparing formulations). Per truth: whether the best start converged (``solver.py``), its lowest
 VAF, the parameters within 1 % and 5 % of the truth, and whether every parameter the
 identifiability report calls identifiable is within 1 %. ``--quick``: 2 truths, 2 starts,
 8-s cycles, 4 cycles, two conditions (for the tests).
@@ -24,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.errors import FallError  # noqa: E402
+from deccasadi.fit.identify import METHODS  # noqa: E402
 from deccasadi.model.parameters import FITTED, PRESETS, REGISTRY, ParameterSet  # noqa: E402
 
 
@@ -46,6 +48,7 @@ def main(argv=None):
     ap.add_argument("--starts", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--method", default="ipopt", choices=METHODS, help="fitting method")
     ap.add_argument("--resume", action="store_true",
                     help="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")
     ap.add_argument("--out", required=True)
@@ -76,7 +79,7 @@ def main(argv=None):
                 continue
         prob = problem(conds, start, cycles=st["cycles"])  # fitted from the start preset
         pts = prob.starts(n_starts, a.seed + k)
-        res = prob.fit("ipopt", start_points=pts, workers=a.workers, run_dir=out / f"truth{k}", progress=False,
+        res = prob.fit(a.method, start_points=pts, workers=a.workers, run_dir=out / f"truth{k}", progress=False,
                        resume=a.resume)
         best = res["starts"][res["best_index"]] if res.get("params") else {}
         rec = {"truth": tv, "draws": attempt + 1, "converged": bool(best.get("converged")),
@@ -115,7 +118,7 @@ def main(argv=None):
                "wall_s": time.perf_counter() - t0}
     fig = save(recovery_truths(results, FITTED), out / "recovery.png")
     write_result(out, {"summary": summary, "truths": results}, options=vars(a), seed=a.seed)
-    write_report(out, "Recovery from the start preset to random truths", [
+    write_report(out, f"Recovery from the start preset to random truths ({a.method})", [
         ("Summary", f"{summary['converged_with_vaf_9999']} of {n_truths} truths: the best start converged with VAF ≥ "
          f"99.99 %; for {summary['identifiable_within_1pct']} every parameter the identifiability report calls "
          f"identifiable is within 1 %. Median parameters within 1 % / 5 %: {summary['median_within_1pct']:.0f} / "

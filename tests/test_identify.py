@@ -329,3 +329,15 @@ def test_a_fit_that_misses_an_effect_reports_lack_of_fit_and_wider_intervals(tru
         idm.LACK_OF_FIT = old
     assert naive.lack_of_fit is None
     assert np.all(ident.std_errors >= naive.std_errors * 2)
+
+
+def test_a_parameter_on_its_bound_is_exactly_the_bound_and_passes_validation(make_small_problem, truth):
+    """θ̃ on a log parameter's bound maps back to the bound itself, not to exp(log(bound)) a few
+    ulps outside (a zoo case's base fit once failed validation with G_p,a = 5 + 1 ulp > 5)."""
+    prob = make_small_problem(("g_pa", "g_fs", "t_fs"), truth)
+    ms = prob.transcription()
+    par = ms.par
+    for th in (par.theta_upper, par.theta_lower):
+        v = par.values(th)
+        assert np.all(v <= par.upper) and np.all(v >= par.lower)
+        prob.base.replace(**ms.fitted_values(th))  # validated against the registry's bounds: no error

@@ -87,9 +87,11 @@ class Parametrization:
         return self._to_theta(np.clip(np.array([float(values[n]) for n in self.names]), self.lower, self.upper))
 
     def values(self, theta) -> np.ndarray:
-        """Physical values of θ̃ (fitted order)."""
+        """Physical values of θ̃ (fitted order), inside the bounds (θ̃ on its bound maps to the
+        bound exactly, not to a rounding of exp(log(bound)) a few ulps outside it)."""
         th = np.asarray(theta, float)
-        return np.where(self.log, self.scale * np.exp(np.minimum(th, 700.0)), self.scale * th)
+        v = np.where(self.log, self.scale * np.exp(np.minimum(th, 700.0)), self.scale * th)
+        return np.clip(v, self.lower, self.upper)
 
     def dvalues(self, theta) -> np.ndarray:
         """dp/dθ̃ (diagonal), for turning sensitivities to θ̃ into sensitivities to p."""

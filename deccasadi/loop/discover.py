@@ -524,8 +524,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
         verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "
-                   f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), "
-                   f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
+                   + (f"residual sits mostly off every stimulus's lines ({100 * top_in[1]:.0f} %), " if top_in[0] == "none"
+                      else f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), ")
+                   + f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
     resid_after = resid
     if after_effect is not None:
         ea = EFFECTS[after_effect]
