@@ -209,7 +209,8 @@ class CondensedGN:
             th, _, starts, _ = self._unpack(V)
             (outs,) = self._phi({0: starts, 2: th})
             r, g, _ = self._values(V, outs)
-            self._key, self._fg = key, (float(r @ r), g)
+            with np.errstate(over="ignore"):  # a trial point far off: f = inf, IPOPT backtracks
+                self._key, self._fg = key, (float(r @ r), g)
         return self._fg
 
     def derivatives(self, V):
