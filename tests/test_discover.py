@@ -131,3 +131,15 @@ def test_refit_start_backtracks_along_the_score_step():
     assert s["g_fs"] == 2.0  # the base parameters stay where the base fit left them
     # an effect whose score test moved nothing keeps its start
     assert _backtrack(Fake(), full, e, {}) is full
+
+
+def test_heldout_gain_when_the_base_or_the_candidate_falls():
+    """A zoo case was lost when the base fitted without the held-out condition fell on it: the
+    gain is then 1 for a candidate that stays up and 0 for one that falls too."""
+    from deccasadi.loop.discover import heldout_gain
+
+    assert heldout_gain(2.0, 0.5) == pytest.approx(0.75)
+    assert heldout_gain(np.inf, 3.0) == 1.0
+    assert heldout_gain(np.inf, np.inf) == 0.0
+    assert heldout_gain(2.0, np.inf) == -np.inf
+    assert heldout_gain(0.0, 1.0) == 0.0

@@ -292,6 +292,17 @@ def _describe_augmentation(name: str, params: dict) -> dict:
     return {"entry_point": entry, "where": words, "stage": stage, "signal": sig, "shape": shape, "curve": curve}
 
 
+def heldout_gain(before: float, after: float) -> float:
+    """Relative reduction of a held-out error, (before − after) / before. A model that falls
+    (error ∞) where the base also falls gains nothing; one that stays up where the base falls
+    gains 1 (the fall removed); a zero error before leaves nothing to gain."""
+    if not np.isfinite(before):
+        return 1.0 if np.isfinite(after) else 0.0
+    if not before > 0:
+        return 0.0
+    return float((before - after) / before) if np.isfinite(after) else -np.inf
+
+
 def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
              n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
              dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None) -> dict:
@@ -385,7 +396,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             rb = by.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
             probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc)
-            ssrC0 = _ssr_against(probC, pC, [condsAll[ic]])[0]
+            try:
+                ssrC0 = _ssr_against(probC, pC, [condsAll[ic]])[0]
+            except FallError:  # the base fitted without it predicts a fall there: its error is unbounded
+                ssrC0 = np.inf
         out = []
         for name in names:
             e = EFFECTS[name]
@@ -420,7 +434,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                         ssrC = _ssr_against(probCe, rc["params"], [condsAll[ic]])[0]
                     except FallError:
                         ssrC = np.inf
-                    gainC = (ssrC0 - ssrC) / ssrC0 if ssrC0 else 0.0
+                    gainC = heldout_gain(ssrC0, ssrC)
                     c.update(ssr_heldout_condition=float(ssrC), heldout_condition_gain=float(gainC),
                              heldout_condition=condsAll[ic].name)
                     passes = passes and gainC > HELDOUT_GAIN
