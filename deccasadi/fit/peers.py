@@ -37,6 +37,8 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
     better one where an effect is linear in a parameter close to zero (a small threshold or
     gain: r ∝ p, so one Gauss–Newton step, where log space shrinks p by a factor e per step);
     it is the end game's (``MultipleShooting._polish``).
+    ``method``: scipy's "trf" (default; bounded), "dogbox", or "lm" (MINPACK
+    Levenberg–Marquardt; unbounded, the residual taken at the point projected into the bounds).
     Returns {"params", "theta", "cost", "status", "simulations", "history": [(t, params)] at every
     improvement, "history_cost" (the objective there), "wall_s"}."""
     t0 = time.perf_counter()
