@@ -282,7 +282,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
             ok_status = True
         elif method in ("lsq_exact", "lsq_fd"):
             from .peers import single_shooting
-            from .solver import EXACT_FIT, STATIONARY_TOL
+            from .solver import stationary_or_exact
 
             ms = prob.transcription(threads=options.get("threads", 2))
             off = time.perf_counter() - t0
@@ -290,8 +290,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
                                   max_nfev=options.get("max_nfev", 100))
             params = out["params"]
             dec = ms.stationarity(out["theta"])
-            exact = out["cost"] <= EXACT_FIT * float(np.sum(np.asarray(ms.obj.d) ** 2))
-            ok_status = bool(exact or (np.isfinite(dec) and dec < STATIONARY_TOL))
+            ok_status = stationary_or_exact(out["cost"], float(np.sum(np.asarray(ms.obj.d) ** 2)), dec)
             rec.update(status=out["status"], iterations=out["simulations"], n_simulations=out["simulations"],
                        converged=ok_status, predicted_decrease=dec,
                        history=[(round(t + off, 4), p) for t, p in out["history"]])

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .solver import EXACT_FIT, STATIONARY_TOL, IterationRecorder, NumericFunction, predicted_decrease
+from .solver import STATIONARY_TOL, IterationRecorder, NumericFunction, predicted_decrease, stationary_or_exact
 
 __all__ = ["LeastSquaresResult", "ipopt_least_squares"]
 
@@ -108,6 +108,6 @@ def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping:
     status = "Stationary" if rec.stationary is not None else str(st.get("return_status"))
     cost = float(r @ r)
     cost0 = float(np.sum(cache(theta0, jac=False)[0] ** 2))
-    exact = cost <= EXACT_FIT * cost0  # at rounding level of where it started: an exact fit
-    return LeastSquaresResult(th, cost, bool(dec < tol or exact), status, int(st.get("iter_count", -1)),
+    # exact: at rounding level of where it started
+    return LeastSquaresResult(th, cost, stationary_or_exact(cost, cost0, dec, tol), status, int(st.get("iter_count", -1)),
                               cache.n, time.perf_counter() - t0, float(dec), rec.history)

@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["NLPSolution", "IterationRecorder", "NumericFunction", "ipopt_options", "predicted_decrease", "GAP_TOL", "STATIONARY_TOL",
-           "EXACT_FIT"]
+           "EXACT_FIT", "stationary_or_exact"]
 
 #: largest relative continuity gap of a converged solution
 GAP_TOL = 1e-6
@@ -71,6 +71,13 @@ def ipopt_options(verbose=False) -> dict:
             "ipopt.acceptable_tol": 1e-7, "ipopt.acceptable_iter": 5, "ipopt.max_iter": 100,
             "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-6,
             "ipopt.bound_frac": 1e-6}
+
+
+def stationary_or_exact(cost: float, reference: float, dec: float, tol: float = STATIONARY_TOL) -> bool:
+    """The package's convergence test (module docstring): an exact fit (``cost`` at most
+    ``EXACT_FIT`` of ``reference``) or a Gauss–Newton model promising less than ``tol``
+    relative decrease (``dec``, nan where it could not be computed: not stationary)."""
+    return bool(cost <= EXACT_FIT * reference or (np.isfinite(dec) and dec < tol))
 
 
 def predicted_decrease(r, J, lower, upper, theta) -> float:

@@ -44,8 +44,8 @@ from .layout import NLPLayout, dm_sparse
 from .lifted import LiftedMaps
 from .objective import BalRoomObjective, Objective
 from .parametrization import Parametrization
-from .solver import (EXACT_FIT, GAP_TOL, IPOPT_SOLVED, STATIONARY_TOL, IterationRecorder, NLPSolution, ipopt_options,
-                     predicted_decrease)
+from .solver import (GAP_TOL, IPOPT_SOLVED, IterationRecorder, NLPSolution, ipopt_options, predicted_decrease,
+                     stationary_or_exact)
 
 __all__ = ["FitCondition", "MultipleShooting", "NLPSolution", "Objective", "BalRoomObjective"]
 
@@ -380,10 +380,10 @@ class MultipleShooting:
         else:
             sol.predicted_decrease = self.stationarity(sol.theta)
         dec = sol.predicted_decrease
-        exact = sol.objective <= EXACT_FIT * float(np.sum(np.asarray(self.obj.d) ** 2))
+        d2 = float(np.sum(np.asarray(self.obj.d) ** 2))
         if sol.max_gap_rel > GAP_TOL:
             sol.reason = f"continuity gaps open (largest {sol.max_gap_rel:.2g} relative)"
-        elif exact or (np.isfinite(dec) and dec < STATIONARY_TOL) or (ipopt_solved and not np.isfinite(dec)):
+        elif stationary_or_exact(sol.objective, d2, dec) or (ipopt_solved and not np.isfinite(dec)):
             sol.converged = True
         else:
             sol.reason = (f"{sol.status}: not a stationary point (a Gauss-Newton step would still lower the "
