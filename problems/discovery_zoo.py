@@ -167,7 +167,8 @@ def main(argv=None):
     if a.report_only:
         from deccasadi.fit.runner import read_journal
 
-        have = {r.get("index") for r in read_journal(out / "cases.jsonl")} if (out / "cases.jsonl").exists() else set()
+        last = {r.get("index"): r for r in read_journal(out / "cases.jsonl")}  # a later line wins
+        have = {i for i, r in last.items() if not r.get("crashed")}  # a crashed case would be rerun: left out
         tasks, cases = [t for t in tasks if t[0] in have], [c for i, c in enumerate(cases) if i in have]
         a.resume = True
     t0 = time.perf_counter()

@@ -70,6 +70,27 @@ def test_resume_skips_finished_tasks(tmp_path):
     assert after.startswith(before) and len(after.splitlines()) == 3  # only task 2 was run and appended
 
 
+def test_resume_retries_crashed_tasks_but_keeps_ones_that_ran_and_failed(tmp_path):
+    """A raise or a dead worker is a crash (tried again on resume); a task that returned
+    success False (a start that did not converge) is a result and is kept."""
+    def failed(shared, i, p):
+        return {"index": i, "success": False, "reason": "not converged"}
+
+    recs = run_tasks(_work, "x", [(0, "ok"), (1, "kill"), (2, "raise")], workers=1, run_dir=tmp_path)
+    assert all(r.get("crashed") for r in recs if r["index"] in (1, 2)) and not recs[0].get("crashed")
+    run_tasks(_work, "x", [(3, "ok")], workers=1, run_dir=tmp_path / "b")
+    (tmp_path / "b" / "starts.jsonl").write_text(json.dumps(failed(None, 3, None)) + "\n")
+    # the second run's tasks now succeed: 1 and 2 are rerun, 0 is not
+    recs = run_tasks(_work, "x", [(0, "ok"), (1, "ok"), (2, "ok")], workers=1, run_dir=tmp_path, resume=True)
+    assert sorted((r["index"], r["success"]) for r in recs) == [(0, True), (1, True), (2, True)]
+    lines = [json.loads(x) for x in (tmp_path / "starts.jsonl").read_text().splitlines()]
+    assert [r["index"] for r in lines] == [0, 1, 2, 1, 2]
+    assert [r["index"] for r in read_journal(tmp_path / "starts.jsonl")] == [0, 1, 2, 1, 2]
+    # a task that ran and failed stays failed on resume
+    recs = run_tasks(_work, "x", [(3, "ok")], workers=1, run_dir=tmp_path / "b", resume=True)
+    assert recs == [failed(None, 3, None)]
+
+
 def test_a_journal_cut_mid_write_is_repaired_and_its_task_redone(tmp_path):
     run_tasks(_work, "x", [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path)
     j = tmp_path / "starts.jsonl"

@@ -5,7 +5,9 @@ Each task runs in its own worker process, so a start that crashes its process
 reason and the run goes on. Every finished task is appended at once to a journal
 (one JSON line each, flushed and synced) in the run directory; ``resume=True``
 skips the tasks already in the journal, so an interrupted run (even by SIGKILL)
-continues where it stopped and ends with the same result. With
+continues where it stopped and ends with the same result; a task whose process crashed or
+raised (marked ``crashed`` in its record, unlike a start that ran and did not converge) is
+tried again on resume, since the crash may have been the machine's or a bug since fixed. With
 ``executor="dask"`` the same tasks go to a Dask distributed cluster through its
 futures interface (``Client.submit`` / ``as_completed``); the journal works the same.
 """
@@ -81,9 +83,14 @@ def _child(conn, fn, shared, index, payload, args):
     try:
         rec = fn(shared, index, payload, *args)
     except BaseException as e:  # pragma: no cover - fn records its own failures
-        rec = {"index": index, "success": False, "reason": f"{type(e).__name__}: {e}"}
+        rec = _crashed(index, f"{type(e).__name__}: {e}")
     conn.send(rec)
     conn.close()
+
+
+def _crashed(index, reason, **extra):
+    """The record of a task that did not run to its end (an exception, a dead worker)."""
+    return {"index": index, "success": False, "crashed": True, "reason": reason, **extra}
 
 
 def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, progress=False, executor="local",
@@ -105,8 +112,11 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
         jpath = Path(run_dir) / journal
         if resume:
             repair_journal(jpath)
-            for r in read_journal(jpath):
-                done[r.get("index")] = r
+            for r in read_journal(jpath):  # a later line of the same task wins
+                if r.get("crashed"):
+                    done.pop(r.get("index"), None)  # crashed: try it again
+                else:
+                    done[r.get("index")] = r
         elif jpath.exists():
             jpath.unlink()
     todo = [(i, p) for i, p in tasks if i not in done]
@@ -207,8 +217,8 @@ def _run_local_(fn, shared, todo, args, workers, finish):
                     continue
                 proc.join(timeout=5)
                 if rec is None:
-                    rec = {"index": i, "success": False, "wall_s": time.perf_counter() - t0,
-                           "reason": f"worker process died (exit code {proc.exitcode})"}
+                    rec = _crashed(i, f"worker process died (exit code {proc.exitcode})",
+                                   wall_s=time.perf_counter() - t0)
                 conn.close()
                 del active[conn]
                 finish(rec)
@@ -227,7 +237,7 @@ def _pool_worker(conn, fn, shared, args):
         try:
             rec = fn(shared, index, payload, *args)
         except BaseException as e:  # pragma: no cover - fn records its own failures
-            rec = {"index": index, "success": False, "reason": f"{type(e).__name__}: {e}"}
+            rec = _crashed(index, f"{type(e).__name__}: {e}")
         conn.send(rec)
 
 
@@ -271,8 +281,8 @@ def _run_pool_(fn, shared, todo, args, workers, finish):
                 del busy[conn]
                 if rec is None:  # the worker died with this task: record it, replace the worker
                     proc.join(timeout=5)
-                    rec = {"index": i, "success": False, "wall_s": time.perf_counter() - t0,
-                           "reason": f"worker process died (exit code {proc.exitcode})"}
+                    rec = _crashed(i, f"worker process died (exit code {proc.exitcode})",
+                                   wall_s=time.perf_counter() - t0)
                     conn.close()
                 else:
                     idle.append((conn, proc))
@@ -301,7 +311,7 @@ def _run_dask(fn, shared, todo, args, scheduler, finish):
             try:
                 rec = fut.result()
             except Exception as e:  # a killed worker, a lost connection
-                rec = {"index": i, "success": False, "reason": f"dask: {type(e).__name__}: {e}"[:300]}
+                rec = _crashed(i, f"dask: {type(e).__name__}: {e}"[:300])
             finish(rec)
     finally:
         client.close()  # closes our connection; a cluster given by address keeps running
