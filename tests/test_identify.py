@@ -14,17 +14,32 @@ def truth():
     return ParameterSet.from_preset("subject3")
 
 
-def test_structured_sensitivities_equal_plain_ad(make_small_problem, truth):
+@pytest.mark.parametrize("block", [2, 3])  # nx + 6 columns: a remainder block with 3, none with 2
+def test_structured_sensitivities_equal_plain_ad(make_small_problem, truth, block, monkeypatch):
+    """Both the multiple-shooting sensitivities (state and θ̃ columns) and the single-shooting
+    ones (θ̃ only, chained from S0) against AD of the whole interval."""
+    import deccasadi.fit.intervals as intervals
+
+    monkeypatch.setattr(intervals, "SENS_BLOCK", block)
     prob = make_small_problem(FIT6, truth)
     out = {}
+    rng = np.random.default_rng(0)
     for mode in ("ad", "structured"):
         ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6, sensitivities=mode)
         th = ms.theta_from_params({**prob.base.values, **{k: truth[k] for k in FIT6}})
         x = np.random.default_rng(0).normal(0, 0.01, ms.model.nx)
         o, J = ms.phi_jac(x, ms.U_all[:, :ms.L], th)
         out[mode] = (np.asarray(o), np.asarray(J))
+    nx = ms.model.nx
+    assert (nx + len(FIT6)) % 3 and not (nx + len(FIT6)) % 2
     np.testing.assert_allclose(out["structured"][0], out["ad"][0], rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(out["structured"][1], out["ad"][1], rtol=1e-8, atol=1e-9 * np.abs(out["ad"][1]).max())
+    tol = 1e-9 * np.abs(out["ad"][1]).max()
+    np.testing.assert_allclose(out["structured"][1], out["ad"][1], rtol=1e-8, atol=tol)
+    Jx, Jth = out["ad"][1][:, :nx], out["ad"][1][:, nx:]
+    for S0 in (np.zeros((nx, len(FIT6))), rng.normal(0, 1, (nx, len(FIT6)))):
+        o, J = ms.intervals.phi_sens(x, S0, ms.U_all[:, :ms.L], th)
+        np.testing.assert_allclose(np.asarray(o), out["ad"][0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(J), Jx @ S0 + Jth, rtol=1e-8, atol=tol * (1 + np.abs(S0).max()))
 
 
 def _transcription(prob, formulation):

@@ -62,7 +62,8 @@ class IntervalFunctions:
             else:
                 jac = structured_jacobian(model, par, self.L)
             # everything the Function is built from (base values and scales are its inputs)
-            key = repr(("ms_phi_jac", self._sensitivities, self.L, par.key(), dataclasses.astuple(model.spec)))
+            block = SENS_BLOCK if self._sensitivities == "structured" else None
+            key = repr(("ms_phi_jac", self._sensitivities, block, self.L, par.key(), dataclasses.astuple(model.spec)))
             self._phi_jac_core = compiled(jac, key=key) if self._compile else jac
         return self._phi_jac_core
 
@@ -82,7 +83,7 @@ class IntervalFunctions:
             import dataclasses as _dc
 
             f = structured_jacobian(self.model, self.par, self.L, state_columns=False)
-            key = repr(("ss_phi_sens", self.L, self.par.key(), _dc.astuple(self.model.spec)))
+            key = repr(("ss_phi_sens", SENS_BLOCK, self.L, self.par.key(), _dc.astuple(self.model.spec)))
             core = compiled(f, key=key) if self._compile else f
             x = ca.MX.sym("x", self.model.nx)
             S0 = ca.MX.sym("S0", self.model.nx, self.par.n)
@@ -120,57 +121,27 @@ def structured_jacobian(model, par, L: int, state_columns: bool = True) -> ca.Fu
     with dT = wᵀ S_line + lineᵀ ∂w/∂θ̃. Same numbers as AD of the whole interval
     (``sensitivities="ad"``; the tests compare them), a third of the work.
 
+    The columns of S propagate independently given the core's Jacobians, so one step is
+    the core's Jacobian (a small SX function) and then a loop over blocks of
+    :data:`SENS_BLOCK` columns, each unrolled with the sparsity of G_xc and G_T: the
+    generated C is a tenth of the fully unrolled step's and compiles in seconds instead of
+    ≈ 20 s, at the same run time (measured, docs/model.md "Compiled code").
+
     ``state_columns=False``: the sensitivities to θ̃ only, propagated from an initial
     sensitivity ``S0`` (an input: nx × nθ, zero at a trial's start) — single shooting needs
     nθ columns where multiple shooting needs nx + nθ. Signature then (x, S0, U, th, pb, sc)
     -> (out, J) with J's rows x_end, then the outputs of every step.
     """
     m, nth = model, par.n
-    nx, nc_core, D, nw = m.nx, m.n_core, m.D, m.nw
+    nx, nw = m.nx, m.nw
     ncx = nx if state_columns else 0  # the state columns of S
     ncol = ncx + nth
-    xs = ca.SX.sym("x", nx)
-    S = ca.SX.sym("S", nx, ncol)
-    us = ca.SX.sym("u", len(INPUTS))
-    ths = ca.SX.sym("th", nth)
-    ws = ca.SX.sym("w", nw)
-    dws = ca.SX.sym("dw", nw, nth)
-    pbs, scs = ca.SX.sym("pb", m.np), ca.SX.sym("sc", nth)
-    p = par.full(ths, pbs, scs)
-    xc = xs[:nc_core]
-    rows = {"h": slice(nc_core, nc_core + D), "a": slice(nc_core + D, nx)}
-    lines = {k: xs[r] for k, r in rows.items()}
-    # the delayed torques the core reads (a weighted sum of a line each) and their sensitivities
-    T, dT = [], []
-    for i, (ln, _) in enumerate(m.reads):
-        wi, dwi = ws[i * D:(i + 1) * D], dws[i * D:(i + 1) * D, :]
-        T.append(ca.dot(wi, lines[ln]))
-        dT.append(ca.mtimes(wi.T, S[rows[ln], :]) + ca.horzcat(ca.SX.zeros(1, ncx), ca.mtimes(lines[ln].T, dwi)))
-    T, dT = ca.vertcat(*T), ca.vertcat(*dT)
-    # the core and its Jacobian w.r.t. its state, the delayed torques and θ̃
-    xcs, Ts = ca.SX.sym("xc", nc_core), ca.SX.sym("T", len(m.reads))
-    c_out = m.core(xcs, Ts, us, p)
-    oc = ca.vertcat(c_out[0], c_out[2], c_out[3])
-    G = ca.Function("ms_core_jac", [xcs, Ts, us, ths, pbs, scs],
-                    [*c_out, ca.jacobian(oc, xcs), ca.jacobian(oc, Ts), ca.jacobian(oc, ths)])
-    xcn, y, uh, ua, Gx, GT, Gth = G(xc, T, us, ths, pbs, scs)
-    outc = ca.vertcat(xcn, uh, ua)
-    dout = ca.mtimes(Gx, S[:nc_core, :]) + ca.mtimes(GT, dT)
-    dout = dout + ca.horzcat(ca.SX.zeros(outc.shape[0], ncx), Gth)
-    dxcn, duh, dua = dout[:nc_core, :], dout[nc_core, :], dout[nc_core + 1, :]
-    bh, ba = lines["h"], lines["a"]
-    xn = ca.vertcat(xcn, uh, bh[:-1], ua, ba[:-1])
-    Sn = ca.vertcat(dxcn, duh, S[nc_core:nc_core + D - 1, :], dua, S[nc_core + D:nx - 1, :])
-    acc = ca.vertcat(xs, ca.vec(S))
-    acc_next = ca.vertcat(xn, ca.vec(Sn))
-    # y = [LS, TS] is the first two states: its sensitivity is the first two rows of S
-    ystep = ca.vertcat(y, ca.vec(S[0:2, :]))
-    sens_step = ca.Function("ms_sens_step", [acc, us, ths, ws, dws, pbs, scs], [acc_next, ystep])
+    sens_step = _sensitivity_step(m, par, ncx)
     # two levels so that the per-step history of the accumulator stays small
     B = max(b for b in range(1, 65) if L % b == 0)
-    accm = ca.MX.sym("acc", acc.shape[0])
+    accm = ca.MX.sym("acc", sens_step.size1_in(0))
     Ub = ca.MX.sym("Ub", len(INPUTS), B)
-    thm, wm, dwm = ca.MX.sym("th", nth), ca.MX.sym("w", nw), ca.MX.sym("dw", nw, nth)
+    thm, wm, dwm = ca.MX.sym("th", nth), ca.MX.sym("w", nw), ca.MX.sym("dw", nw, ncol)
     pbm, scm = ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
     A, Yb = sens_step.mapaccum("ms_sens_block_acc", B)(accm, Ub, thm, wm, dwm, pbm, scm)
     block = ca.Function("ms_sens_block", [accm, Ub, thm, wm, dwm, pbm, scm], [A[:, -1], Yb])
@@ -180,14 +151,15 @@ def structured_jacobian(model, par, L: int, state_columns: bool = True) -> ca.Fu
     pb, sc = ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
     pfull = par.full(th, pb, sc)
     w = m.weights(pfull)
-    dw = ca.jacobian(w, th)
-    if state_columns:
+    dw = ca.densify(ca.jacobian(w, th))
+    if state_columns:  # the state columns' ∂w/∂θ̃ are zero
         S0 = None
+        dw = ca.horzcat(ca.MX.zeros(nw, ncx), dw)
         acc0 = ca.vertcat(x, ca.vec(ca.horzcat(ca.MX.eye(nx), ca.MX.zeros(nx, nth))))
     else:
         S0 = ca.MX.sym("S0", nx, nth)
         acc0 = ca.vertcat(x, ca.vec(S0))
-    Aend, Yall = block.mapaccum("ms_sens_acc", L // B)(acc0, U, th, w, ca.densify(dw), pb, sc)
+    Aend, Yall = block.mapaccum("ms_sens_acc", L // B)(acc0, U, th, w, dw, pb, sc)
     a_end = Aend[:, -1]
     x_end = a_end[:nx]
     S_end = ca.reshape(a_end[nx:], nx, ncol)
@@ -197,6 +169,69 @@ def structured_jacobian(model, par, L: int, state_columns: bool = True) -> ca.Fu
     if state_columns:
         return ca.Function("ms_phi_jac", [x, U, th, pb, sc], [out, J])
     return ca.Function("ss_phi_sens", [x, S0, U, th, pb, sc], [out, J])
+
+
+SENS_BLOCK = 3
+"""Columns of the sensitivity propagated by one unrolled call. Measured (subject 1, 22 fitted,
+L = 100): 1 column is 1.4× slower per interval than the fully unrolled step, 3–10 within
+≈ 15 % of it; the generated code and its compile time grow with it (3: 0.56 MB, ≈ 2 s; the
+fully unrolled step: 1.8 MB, ≈ 20 s at -O1)."""
+
+
+def _sensitivity_step(m, par, ncx) -> ca.Function:
+    """(acc = [x; vec S], u, th, w, dw, pb, sc) -> (acc_next, [y; vec S[0:2, :]]): one model
+    step and its sensitivities (nx × (ncx + nθ); ``dw`` = ∂w/∂θ̃ with ncx zero columns first)."""
+    nth = par.n
+    nx, nc_core, D, nw = m.nx, m.n_core, m.D, m.nw
+    ncol = ncx + nth
+    rows = {"h": slice(nc_core, nc_core + D), "a": slice(nc_core + D, nx)}
+    # the core and its Jacobians w.r.t. its state, the delayed torques and θ̃ (SX, small)
+    xcs, Ts = ca.SX.sym("xc", nc_core), ca.SX.sym("T", len(m.reads))
+    us, ths = ca.SX.sym("u", len(INPUTS)), ca.SX.sym("th", nth)
+    pbs, scs = ca.SX.sym("pb", m.np), ca.SX.sym("sc", nth)
+    c_out = m.core(xcs, Ts, us, par.full(ths, pbs, scs))
+    oc = ca.vertcat(c_out[0], c_out[2], c_out[3])
+    G = ca.Function("ms_core_jac", [xcs, Ts, us, ths, pbs, scs],
+                    [*c_out, ca.jacobian(oc, xcs), ca.jacobian(oc, Ts), ca.jacobian(oc, ths)])
+
+    def columns(k):
+        """k columns of S one step on, unrolled with the sparsity of G_xc and G_T."""
+        Sc, dwc = ca.SX.sym("S", nx, k), ca.SX.sym("dw", nw, k)
+        gth = ca.SX.sym("G_th", nc_core + 2, k)
+        Gx, GT = ca.SX.sym("G_x", G.sparsity_out(4)), ca.SX.sym("G_T", G.sparsity_out(5))
+        wv, xv = ca.SX.sym("w", nw), ca.SX.sym("x", nx)
+        dT = ca.vertcat(*[ca.mtimes(wv[i * D:(i + 1) * D].T, Sc[rows[ln], :])
+                          + ca.mtimes(xv[rows[ln]].T, dwc[i * D:(i + 1) * D, :]) for i, (ln, _) in enumerate(m.reads)])
+        dout = ca.mtimes(Gx, Sc[:nc_core, :]) + ca.mtimes(GT, dT) + gth
+        Sn = ca.vertcat(dout[:nc_core, :], dout[nc_core, :], Sc[nc_core:nc_core + D - 1, :],
+                        dout[nc_core + 1, :], Sc[nc_core + D:nx - 1, :])
+        return ca.Function(f"ms_sens_columns{k}", [Sc, dwc, gth, Gx, GT, wv, xv], [Sn])
+
+    acc = ca.MX.sym("acc", nx + nx * ncol)
+    u, th = ca.MX.sym("u", len(INPUTS)), ca.MX.sym("th", nth)
+    w, dw = ca.MX.sym("w", nw), ca.MX.sym("dw", nw, ncol)
+    pb, sc = ca.MX.sym("pb", m.np), ca.MX.sym("sc", nth)
+    xs, S = acc[:nx], ca.reshape(acc[nx:], nx, ncol)
+    T = ca.vertcat(*[ca.dot(w[i * D:(i + 1) * D], xs[rows[ln]]) for i, (ln, _) in enumerate(m.reads)])
+    xcn, y, uh, ua, Gx, GT, Gth = G(xs[:nc_core], T, u, th, pb, sc)
+    if ncx:
+        Gth = ca.horzcat(ca.MX.zeros(nc_core + 2, ncx), Gth)
+    k = min(SENS_BLOCK, ncol)
+    nb, rem = divmod(ncol, k)
+    # the columns in nb blocks of k (a loop in the generated code), then the rest; whole
+    # matrices when k divides ncol (a slice, even a whole one, is a copy in the generated code)
+    blocks = columns(k).map("ms_sens_blocks", "serial", nb, [3, 4, 5, 6], [])
+    if rem:
+        head = [M[:, :nb * k] for M in (S, dw, Gth)]
+        tail = [M[:, nb * k:] for M in (S, dw, Gth)]
+        Sn = ca.horzcat(blocks(*head, Gx, GT, w, xs), columns(rem)(*tail, Gx, GT, w, xs))
+    else:
+        Sn = blocks(S, dw, Gth, Gx, GT, w, xs)
+    bh, ba = xs[rows["h"]], xs[rows["a"]]
+    xn = ca.vertcat(xcn, uh, bh[:-1], ua, ba[:-1])
+    # y = [LS, TS] is the first two states: its sensitivity is the first two rows of S
+    return ca.Function("ms_sens_step", [acc, u, th, w, dw, pb, sc],
+                       [ca.vertcat(xn, ca.vec(Sn)), ca.vertcat(y, ca.vec(S[0:2, :]))])
 
 
 def _stack_blocks(SY, L, ncol):
