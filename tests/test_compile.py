@@ -39,3 +39,29 @@ def test_an_explicit_key_names_the_library(tmp_path, monkeypatch):
     compiled(_fn(2.0), key="probe-v1")
     compiled(_fn(2.0), key="probe-v2")
     assert len(list(tmp_path.rglob("*.so"))) == 2
+
+
+def test_a_prefetched_build_is_the_one_compiled_waits_for(tmp_path, monkeypatch):
+    """prefetch starts gcc in the background; compiled() of the same Function and key takes
+    that build (no second process), and a build that fails leaves the interpreted Function."""
+    import deccasadi.sim.compile as comp
+
+    monkeypatch.setenv("DECCASADI_CACHE", str(tmp_path))
+    started = []
+    real = comp._start_build
+    monkeypatch.setattr(comp, "_start_build", lambda *a: started.append(a[1]) or real(*a))
+    f = _fn(4.0)
+    comp.prefetch(f, key="probe-bg")
+    assert len(started) == 1 and len(comp._PENDING) == 1
+    comp.prefetch(f, key="probe-bg")  # already pending: nothing new
+    g = comp.compiled(f, key="probe-bg")
+    assert len(started) == 1 and not comp._PENDING and g.class_name() == "External"
+    x = np.array([0.3, -1.2, 2.5])
+    np.testing.assert_allclose(np.asarray(g(x)), np.asarray(f(x)), rtol=1e-14)
+    comp.prefetch(f, key="probe-bg")  # cached: nothing new
+    assert len(started) == 1
+    # a compiler that fails: the interpreted Function comes back, nothing is left in the cache
+    bad = _fn(5.0)
+    comp.prefetch(bad, flags=("-this-flag-does-not-exist",), key="probe-bad")
+    h = comp.compiled(bad, flags=("-this-flag-does-not-exist",), key="probe-bad")
+    assert h is bad and len(list(tmp_path.rglob("*.so"))) == 1 and not list(tmp_path.rglob("*.c"))

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..model.dec import INPUTS
-from ..sim.compile import compiled
+from ..sim.compile import compiled, prefetch
 
 __all__ = ["IntervalFunctions", "structured_jacobian"]
 
@@ -46,12 +46,9 @@ class IntervalFunctions:
         self._jacobian, self._sensitivities = jacobian, sensitivities
         self._phi_jac_core = self._phi_jac = None
 
-    @property
-    def phi_jac_core(self):
-        """``(x, U, th, pb, sc) -> (out, J)`` with J w.r.t. (x, θ̃): the multiple-shooting
-        sensitivities, compiled on first use (single shooting and the score tests never need
-        them: ``phi_sens``)."""
-        if self._phi_jac_core is None and self._jacobian:
+    def _jac_function(self):
+        """(Function, cache key) of the multiple-shooting sensitivities (built once)."""
+        if getattr(self, "_jac_fn", None) is None:
             model, par = self.model, self.par
             if self._sensitivities == "ad":
                 phi = self.symbolic()
@@ -64,7 +61,39 @@ class IntervalFunctions:
             # everything the Function is built from (base values and scales are its inputs)
             block = SENS_BLOCK if self._sensitivities == "structured" else None
             key = repr(("ms_phi_jac", self._sensitivities, block, self.L, par.key(), dataclasses.astuple(model.spec)))
+            self._jac_fn = (jac, key)
+        return self._jac_fn
+
+    def _sens_function(self):
+        """(Function, cache key) of the single-shooting (θ̃-only) sensitivities (built once)."""
+        if getattr(self, "_sens_fn", None) is None:
+            f = structured_jacobian(self.model, self.par, self.L, state_columns=False)
+            key = repr(("ss_phi_sens", SENS_BLOCK, self.L, self.par.key(), dataclasses.astuple(self.model.spec)))
+            self._sens_fn = (f, key)
+        return self._sens_fn
+
+    def prefetch(self):
+        """Start compiling the sensitivity Functions a fit will ask for (``phi_jac`` for the NLP,
+        ``phi_sens`` for the convergence test), side by side in the background; their first use
+        waits for its own build only."""
+        if not self._compile:
+            return
+        if self._jacobian and self._phi_jac_core is None:
+            jac, key = self._jac_function()
+            prefetch(jac, key=key)
+        if self._phi_sens is None:
+            f, key = self._sens_function()
+            prefetch(f, key=key)
+
+    @property
+    def phi_jac_core(self):
+        """``(x, U, th, pb, sc) -> (out, J)`` with J w.r.t. (x, θ̃): the multiple-shooting
+        sensitivities, compiled on first use (single shooting and the score tests never need
+        them: ``phi_sens``)."""
+        if self._phi_jac_core is None and self._jacobian:
+            jac, key = self._jac_function()
             self._phi_jac_core = compiled(jac, key=key) if self._compile else jac
+            self._jac_fn = None
         return self._phi_jac_core
 
     @property
@@ -80,11 +109,9 @@ class IntervalFunctions:
         from the initial sensitivity S0 (single shooting: chained along a trial from S0 = 0),
         compiled on first use."""
         if self._phi_sens is None:
-            import dataclasses as _dc
-
-            f = structured_jacobian(self.model, self.par, self.L, state_columns=False)
-            key = repr(("ss_phi_sens", SENS_BLOCK, self.L, self.par.key(), _dc.astuple(self.model.spec)))
+            f, key = self._sens_function()
             core = compiled(f, key=key) if self._compile else f
+            self._sens_fn = None
             x = ca.MX.sym("x", self.model.nx)
             S0 = ca.MX.sym("S0", self.model.nx, self.par.n)
             U = ca.MX.sym("U", len(INPUTS), self.L)

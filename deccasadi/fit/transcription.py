@@ -279,6 +279,7 @@ class MultipleShooting:
               verbose=False, V0=None) -> NLPSolution:
         """Solve from a start (scaled ``theta_start`` or a {name: value} mapping); the result
         says whether the start converged (``solver.py``)."""
+        self.intervals.prefetch()  # a cold cache: both sensitivity libraries compile side by side
         lay, nth = self.layout, self.par.n
         if theta_start is None:
             src = params_start if params_start is not None else dict(zip(self.model.param_names, self.p_base))

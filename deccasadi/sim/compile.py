@@ -5,10 +5,13 @@ source code) is hashed; the shared library is built once per Function
 (gcc ``-O1``, which compiles fastest and ran as fast as ``-O2`` here) and reused
 by later calls and worker processes. Without a C compiler, or with
 ``DECCASADI_NO_COMPILE=1``, the Function is returned unchanged (CasADi's virtual
-machine: about 4x slower, same results).
+machine: about 4x slower, same results). ``prefetch`` starts a build in the background
+(a gcc process) for a later ``compiled`` of the same Function to take, so independent
+pieces of a problem compile side by side.
 """
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
 import shutil
@@ -19,7 +22,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "cache_dir", "have_compiler", "BufferedFunction"]
+__all__ = ["compiled", "prefetch", "cache_dir", "have_compiler", "BufferedFunction"]
 
 
 def cache_dir() -> Path:
@@ -51,6 +54,74 @@ def source_digest() -> str:
     return _SOURCE_DIGEST
 
 
+_PENDING = {}  # library path -> (gcc process, C file, temporary library): builds started by prefetch()
+
+
+@atexit.register
+def _finish_pending():
+    """Builds started and never asked for are finished into the cache (not left half-done)."""
+    while _PENDING:
+        so, build = _PENDING.popitem()
+        _finish_build(build, so)
+
+
+def _library(fn, flags, key):
+    name = fn.name()
+    ident = (f"{key}\0{source_digest()}".encode() if key is not None else fn.serialize().encode())
+    digest = hashlib.sha256(ident + " ".join(flags).encode()).hexdigest()[:20]
+    return cache_dir() / f"{name}_{digest}.so"
+
+
+def _start_build(fn, so, flags, cc):
+    """Write the C of ``fn`` and start gcc on it (a process: it runs while Python goes on)."""
+    name = fn.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(fn)
+        cg.generate(tmp + os.sep)
+        src = Path(tmp, f"{name}.c").read_bytes()
+    stem = so.with_suffix("")
+    c_file, tmp_so = Path(f"{stem}.{os.getpid()}.c"), Path(f"{stem}.{os.getpid()}.so")
+    c_file.write_bytes(src)
+    try:
+        proc = subprocess.Popen([cc, *flags, "-shared", "-fPIC", str(c_file), "-o", str(tmp_so), "-lm"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    except OSError:
+        c_file.unlink(missing_ok=True)
+        return None
+    return proc, c_file, tmp_so
+
+
+def _finish_build(build, so) -> bool:
+    proc, c_file, tmp_so = build
+    try:
+        proc.communicate()
+        if proc.returncode == 0:
+            os.replace(tmp_so, so)  # atomic: concurrent workers never see a half-written library
+        return proc.returncode == 0
+    except OSError:
+        return False
+    finally:
+        c_file.unlink(missing_ok=True)
+        tmp_so.unlink(missing_ok=True)
+
+
+def prefetch(fn: ca.Function, flags=("-O1",), key: str | None = None) -> None:
+    """Start compiling ``fn`` in the background (no-op if cached, pending or no compiler);
+    a later :func:`compiled` of the same Function and key waits for that build instead of
+    starting its own. Compiling the pieces of a problem side by side uses both cores of a
+    cold first fit."""
+    cc = have_compiler()
+    if cc is None:
+        return
+    so = _library(fn, flags, key)
+    if so.exists() or so in _PENDING:
+        return
+    build = _start_build(fn, so, flags, cc)
+    if build is not None:
+        _PENDING[so] = build
+
+
 def compiled(fn: ca.Function, flags=("-O1",), key: str | None = None) -> ca.Function:
     """``fn`` compiled to a shared library (cached), or ``fn`` itself if no compiler.
 
@@ -61,30 +132,12 @@ def compiled(fn: ca.Function, flags=("-O1",), key: str | None = None) -> ca.Func
     cc = have_compiler()
     if cc is None:
         return fn
-    name = fn.name()
-    ident = (f"{key}\0{source_digest()}".encode() if key is not None else fn.serialize().encode())
-    key = hashlib.sha256(ident + " ".join(flags).encode()).hexdigest()[:20]
-    d = cache_dir()
-    so = d / f"{name}_{key}.so"
+    so = _library(fn, flags, key)
     if not so.exists():
-        with tempfile.TemporaryDirectory() as tmp:
-            cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            cg.add(fn)
-            cg.generate(tmp + os.sep)
-            src = Path(tmp, f"{name}.c").read_bytes()
-        c_file = d / f"{name}_{key}.{os.getpid()}.c"
-        c_file.write_bytes(src)
-        tmp_so = d / f"{name}_{key}.{os.getpid()}.so"
-        try:
-            subprocess.run([cc, *flags, "-shared", "-fPIC", str(c_file), "-o", str(tmp_so), "-lm"],
-                           check=True, capture_output=True)
-            os.replace(tmp_so, so)  # atomic: concurrent workers never see a half-written library
-        except (subprocess.CalledProcessError, OSError):
+        build = _PENDING.pop(so, None) or _start_build(fn, so, flags, cc)
+        if build is None or not _finish_build(build, so):
             return fn
-        finally:
-            c_file.unlink(missing_ok=True)
-            tmp_so.unlink(missing_ok=True)
-    return ca.external(name, str(so))
+    return ca.external(fn.name(), str(so))
 
 
 class BufferedFunction:
