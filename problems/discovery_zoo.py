@@ -104,6 +104,7 @@ def run_case(shared, index, payload) -> dict:
     if res["selected"]:
         c = next(c for c in res["candidates"] if c["effect"] == res["selected"])
         rec["estimates"] = c["params"]
+        rec["intervals"] = c.get("intervals")  # the 95 % intervals the discovery reports for the effect
         if res["selected"] == effect:
             rec["param_errors"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None for pn in EFFECTS[effect].score}
         rec["heldout_after"] = c["ssr_heldout"]
@@ -131,7 +132,14 @@ def judge(rec) -> dict:
     errs = rec.get("param_errors") or {}
     named = rec["selected"] == t or (t in rec["indistinguishable"] and rec["selected"] is not None)
     within = named and rec["selected"] == t and all(e is not None and abs(e) < 0.10 for e in errs.values())
-    return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within}
+    # does the interval the user is shown contain the truth (None: not named, or no interval recorded)
+    iv = rec.get("intervals") if rec["selected"] == t else None
+    covered = None
+    if isinstance(iv, dict) and all(pn in iv for pn in errs):
+        tv = rec["truth_values"]
+        covered = all(iv[pn][0] <= tv[pn] <= iv[pn][1] for pn in errs)
+    return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within,
+            "truth_in_interval": covered}
 
 
 def main(argv=None):
@@ -189,6 +197,8 @@ def main(argv=None):
                "outside_no_library_claim": frac(outs, "no_library_claim"),
                "outside_augmentation_right_entry": frac(outs, "augmentation_right"),
                "outside_heldout_halved": frac(outs, "heldout_halved"),
+               "library_truth_in_interval": frac([r for r in lib if r["judged"]["truth_in_interval"] is not None],
+                                                 "truth_in_interval"),
                "median_case_s": float(np.median([r["wall_s"] for r in ok])) if ok else None}
     fig = save(confusion_matrix(ok), out / "confusion.png")
     write_result(out, {"summary": summary, "cases": recs}, options=vars(a), seed=a.seed)
@@ -197,14 +207,22 @@ def main(argv=None):
                                            if v is not None), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
     write_report(out, "Discovery zoo", [
         ("Summary", f"{len(ok)} of {len(cases)} cases ran. Library effects named right with their parameters within "
-         f"10 %: {summary['library_named_right']}; clean, nothing claimed: {summary['clean_nothing_claimed']}; "
-         f"outside the library, no library claim: {summary['outside_no_library_claim']}, augmentation at the right "
-         f"entry point: {summary['outside_augmentation_right_entry']}, held-out error halved: "
-         f"{summary['outside_heldout_halved']}.", [fig.name]),
+         f"10 %: {_share(lib, 'right')}; clean, nothing claimed: {_share(clean, 'right')}; outside the library, no "
+         f"library claim: {_share(outs, 'no_library_claim')}, augmentation at the right entry point: "
+         f"{_share(outs, 'augmentation_right')}, held-out error halved: {_share(outs, 'heldout_halved')}. "
+         f"Named with their effect's 95 % interval recorded, the interval contains the truth: "
+         f"{_share([r for r in lib if r['judged']['truth_in_interval'] is not None], 'truth_in_interval')}.",
+         [fig.name]),
         ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error", "noise", "s"]), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0
+
+
+def _share(recs, key) -> str:
+    """"k of n (p %)" of the judged cases with ``key`` true."""
+    k = sum(bool(r["judged"][key]) for r in recs)
+    return f"{k} of {len(recs)} ({100 * k / len(recs):.0f} %)" if recs else "no cases"
 
 
 if __name__ == "__main__":

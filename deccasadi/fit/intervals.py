@@ -151,8 +151,8 @@ def structured_jacobian(model, par, L: int, state_columns: bool = True) -> ca.Fu
     The columns of S propagate independently given the core's Jacobians, so one step is
     the core's Jacobian (a small SX function) and then a loop over blocks of
     :data:`SENS_BLOCK` columns, each unrolled with the sparsity of G_xc and G_T: the
-    generated C is a tenth of the fully unrolled step's and compiles in seconds instead of
-    ≈ 20 s, at the same run time (measured, docs/model.md "Compiled code").
+    generated C is a third of the fully unrolled step's and compiles in 1.5 s instead of
+    ≈ 11 s, for 12 % more run time (measured, docs/model.md "Compiled code").
 
     ``state_columns=False``: the sensitivities to θ̃ only, propagated from an initial
     sensitivity ``S0`` (an input: nx × nθ, zero at a trial's start) — single shooting needs
@@ -200,9 +200,9 @@ def structured_jacobian(model, par, L: int, state_columns: bool = True) -> ca.Fu
 
 SENS_BLOCK = 3
 """Columns of the sensitivity propagated by one unrolled call. Measured (subject 1, 22 fitted,
-L = 100): 1 column is 1.4× slower per interval than the fully unrolled step, 3–10 within
-≈ 15 % of it; the generated code and its compile time grow with it (3: 0.56 MB, ≈ 2 s; the
-fully unrolled step: 1.8 MB, ≈ 20 s at -O1)."""
+L = 100, gcc -O1, median of 200 calls, one run): the fully unrolled step 3.46 ms per interval and
+1.8 MB of C (≈ 11 s to compile idle); blocks of 3: 3.86 ms, 0.56 MB, 1.5 s; of 6: 3.77 ms, 2.5 s;
+of 10: 4.84 ms (register pressure); 1 column per call is 1.4× slower (an earlier, loaded run)."""
 
 
 def _sensitivity_step(m, par, ncx) -> ca.Function:
