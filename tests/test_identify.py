@@ -356,3 +356,21 @@ def test_a_parameter_on_its_bound_is_exactly_the_bound_and_passes_validation(mak
         v = par.values(th)
         assert np.all(v <= par.upper) and np.all(v >= par.lower)
         prob.base.replace(**ms.fitted_values(th))  # validated against the registry's bounds: no error
+
+
+def test_natural_variables_invert_and_their_derivative_is_right(make_small_problem, truth):
+    """Parametrization's natural view z = p/s: θ̃ -> z -> θ̃ is the identity inside the bounds,
+    z is p/s, and dθ̃/dz against central differences."""
+    prob = make_small_problem(FIT6, truth)
+    ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6)
+    par = ms.par
+    assert par.log.any()  # the log branch is exercised
+    th = par.theta({**prob.base.values, **{k: truth[k] * 1.1 for k in FIT6}})
+    z = par.natural(th)
+    np.testing.assert_allclose(z, par.values(th) / par.scale, rtol=1e-15)
+    np.testing.assert_allclose(par.theta_of_natural(z), th, rtol=1e-12, atol=1e-14)
+    h = 1e-6 * np.abs(z)
+    fd = (par.theta_of_natural(z + h) - par.theta_of_natural(z - h)) / (2 * h)
+    np.testing.assert_allclose(par.dtheta_dnatural(z), fd, rtol=1e-6)
+    # outside the bounds: projected
+    assert np.all(par.theta_of_natural(par.natural_upper * 2 + 1) <= par.theta_upper + 1e-12)

@@ -120,6 +120,31 @@ class Parametrization:
         span = np.maximum(self.theta_upper - self.theta_lower, 1e-12)
         return (th - self.theta_lower < rel * span) | (self.theta_upper - th < rel * span)
 
+    # --- natural variables z = p / s (linear in every parameter) ----------------------------
+    @property
+    def natural_lower(self) -> np.ndarray:
+        return self.lower / self.scale
+
+    @property
+    def natural_upper(self) -> np.ndarray:
+        return self.upper / self.scale
+
+    def natural(self, theta) -> np.ndarray:
+        """z = p / s of θ̃: e^θ̃ for a log parameter, θ̃ itself for a linear one (inside the bounds).
+        Where an effect is linear in a parameter near zero (a small gain or threshold) the
+        residual is linear in z, so Gauss–Newton takes one step where log space shrinks it by
+        a factor e per step (the end game's second stage, ``peers.single_shooting``)."""
+        return self.values(theta) / self.scale
+
+    def theta_of_natural(self, z) -> np.ndarray:
+        """θ̃ of z, projected into the bounds first."""
+        return self._to_theta(self.scale * np.clip(np.asarray(z, float), self.natural_lower, self.natural_upper))
+
+    def dtheta_dnatural(self, z) -> np.ndarray:
+        """dθ̃/dz (diagonal): 1/z for a log parameter, 1 for a linear one (z projected)."""
+        zc = np.clip(np.asarray(z, float), self.natural_lower, self.natural_upper)
+        return np.where(self.log, 1.0 / np.maximum(zc, 1e-300), 1.0)
+
     # --- symbolic -------------------------------------------------------------------------
     def full(self, th, pb=None, sc=None):
         """The model's full parameter vector from θ̃ (symbolic). With ``pb`` and ``sc`` symbolic,

@@ -48,19 +48,18 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
         raise ValueError(f"single_shooting: method must be 'trf', 'lm' or 'dogbox', got {method!r}")
     if space not in ("theta", "natural"):
         raise ValueError(f"single_shooting: space must be 'theta' or 'natural', got {space!r}")
-    lg = par.log if space == "natural" else np.zeros(par.n, bool)
+    if space == "natural":  # z = p / s (Parametrization.natural)
+        to_theta, lo, hi = par.theta_of_natural, par.natural_lower, par.natural_upper
+        z0, dth = par.natural(th_start), par.dtheta_dnatural
+    else:  # θ̃ itself, projected into its bounds
+        lo, hi = par.theta_lower, par.theta_upper
+        z0 = np.clip(th_start, lo, hi)
 
-    def to_theta(z):  # the optimiser's variables -> θ̃ (projected into the bounds)
-        z = np.clip(np.asarray(z, float), lo, hi)
-        return np.where(lg, np.log(np.maximum(z, 1e-300)), z)
+        def to_theta(z):
+            return np.clip(np.asarray(z, float), lo, hi)
 
-    def from_theta(th):
-        th = np.asarray(th, float)
-        return np.where(lg, np.exp(np.minimum(th, 700.0)), th)
-
-    th0 = from_theta(th_start)
-    lo, hi = from_theta(par.theta_lower), from_theta(par.theta_upper)
-    th0 = np.clip(th0, lo, hi)
+        def dth(z):
+            return 1.0
     n_res = len(ms.obj.d)
     best = {"f": np.inf}
     history, history_cost = [], []
@@ -92,15 +91,15 @@ def single_shooting(ms, start: dict, jac: str = "exact", max_nfev: int = 100, ft
         nsim["n"] += 1
         r, J = ms.residual_jacobian(th, unscaled=False)
         record(th, r)
-        return J / np.where(lg, np.clip(np.asarray(z, float), lo, hi), 1.0)  # dθ̃/dz = 1/z for a log parameter
+        return J * dth(z)  # chain rule: dr/dz = dr/dθ̃ · dθ̃/dz (diagonal)
 
     status = "completed"
     try:
         if method == "lm":  # MINPACK: unbounded; the residual is taken at the point projected into the bounds
-            sol = least_squares(fun, th0, jac=jacf if jac == "exact" else "2-point", method="lm",
+            sol = least_squares(fun, z0, jac=jacf if jac == "exact" else "2-point", method="lm",
                                 x_scale="jac", max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
         else:
-            sol = least_squares(fun, th0, jac=jacf if jac == "exact" else "2-point", bounds=(lo, hi), method=method,
+            sol = least_squares(fun, z0, jac=jacf if jac == "exact" else "2-point", bounds=(lo, hi), method=method,
                                 x_scale="jac", max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
         status = sol.message
         th = to_theta(sol.x)
