@@ -85,7 +85,7 @@ def _start_build(fn, so, flags, cc):
     c_file.write_bytes(src)
     try:
         proc = subprocess.Popen([cc, *flags, "-shared", "-fPIC", str(c_file), "-o", str(tmp_so), "-lm"],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     except OSError:
         c_file.unlink(missing_ok=True)
         return None
