@@ -65,3 +65,22 @@ def test_a_prefetched_build_is_the_one_compiled_waits_for(tmp_path, monkeypatch)
     comp.prefetch(bad, flags=("-this-flag-does-not-exist",), key="probe-bad")
     h = comp.compiled(bad, flags=("-this-flag-does-not-exist",), key="probe-bad")
     assert h is bad and len(list(tmp_path.rglob("*.so"))) == 1 and not list(tmp_path.rglob("*.c"))
+
+
+def test_a_cache_that_cannot_be_written_falls_back_to_the_interpreted_function(tmp_path, monkeypatch):
+    """A full disk while writing the C source: same numbers, no library, no exception."""
+    import errno
+    from pathlib import Path
+
+    monkeypatch.setenv("DECCASADI_CACHE", str(tmp_path))
+    real = Path.write_bytes
+
+    def full(self, data):
+        if self.suffix == ".c":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    f = _fn(6.0)
+    g = compiled(f, key="probe-full")
+    assert g is f and not list(tmp_path.rglob("*.so"))

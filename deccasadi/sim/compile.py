@@ -82,12 +82,15 @@ def _start_build(fn, so, flags, cc):
         src = Path(tmp, f"{name}.c").read_bytes()
     stem = so.with_suffix("")
     c_file, tmp_so = Path(f"{stem}.{os.getpid()}.c"), Path(f"{stem}.{os.getpid()}.so")
-    c_file.write_bytes(src)
-    try:
+    try:  # a cache that cannot be written (full, read-only): the interpreted Function is used
+        c_file.write_bytes(src)
         proc = subprocess.Popen([cc, *flags, "-shared", "-fPIC", str(c_file), "-o", str(tmp_so), "-lm"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     except OSError:
-        c_file.unlink(missing_ok=True)
+        try:
+            c_file.unlink(missing_ok=True)
+        except OSError:
+            pass
         return None
     return proc, c_file, tmp_so
 
