@@ -70,3 +70,17 @@ def test_effect_arguments():
         parse_effect_arg("nonsense")
     with pytest.raises(InputError, match="must be a number"):
         parse_effect_arg("force_lag:tau_f=abc")
+
+
+def test_threshold_augmentation_is_the_models_dead_zone_at_its_entry_point(reference, get_sim):
+    """The generic threshold at the vestibular sensor against the out-of-library vestibular
+    dead zone written separately (same dead zone, smoothing widths 5e-6 apart), and a small
+    threshold moves the sway (the family is not flat at its null, so a score test can see it)."""
+    P, st, base = reference
+    T = 0.004
+    a = get_sim(dt=0.01, effects=("aug_threshold_vestibular_sensor",)).run(P.replace(t_vestibular_sensor=T), st, 3)
+    b = get_sim(dt=0.01, effects=("vestibular_dead_zone",)).run(P.replace(t_vdz=T), st, 3)
+    assert min(vaf(a.average()[k], b.average()[k]) for k in ("LS", "TS")) > 0.9999
+    assert min(vaf(a.average()[k], base.average()[k]) for k in ("LS", "TS")) < 0.9995
+    small = get_sim(dt=0.01, effects=("aug_threshold_vestibular_sensor",)).run(P.replace(t_vestibular_sensor=1e-4), st, 3)
+    assert np.max(np.abs(small.TS - base.TS)) > 1e-7

@@ -261,6 +261,8 @@ _E = [
 
 # --- generic augmentations: beyond the library ----------------------------------------------
 #: Where a generic augmentation can enter the loop: (stage, signal, typical magnitude X, words).
+#: A "threshold" augmentation is the model's own dead zone with its threshold fitted (gain 0
+#: for signals inside it — what the static shape, gain 1 at small signals, cannot carry).
 #: A "static" augmentation shapes the signal by a monotone odd map x → x·(1 + c(x/X)²)^(∓1/2)
 #: (c > 0: the gain falls at large |x|, saturation-like; c < 0: it grows); a "dynamic" one
 #: blends in a first-order lag,
@@ -333,9 +335,41 @@ def _aug_dynamic(entry):
     return hook, update
 
 
+def _aug_threshold(entry):
+    """The model's own dead zone (``blocks.dead_zone_smooth``, smoothing width κT + 1e-4·X)
+    on the signal at ``entry``, its threshold T fitted: the identity at T = 0, with derivative
+    −x/√(x² + w²) ≈ −sign(x) there (a score test sees it)."""
+    stage, sig, X, _ = ENTRY_POINTS[entry]
+    pn = f"t_{entry}"
+
+    def hook(ctx, e):
+        from .blocks import SMOOTH_KAPPA, dead_zone_smooth
+
+        s, p = ctx.sig, ctx.p
+        T = p[pn]
+        w = SMOOTH_KAPPA * T + 1e-4 * X
+        if stage == "passive":  # the passive stiffness acts on the thresholded joint angle
+            ankle = sig == "lf"
+            x = s["LS"] - ctx.u["FS"] if ankle else s["TS"] - s["LS"]
+            k = p["kpas_a"] if ankle else p["kpas_h"]
+            key = "T_pas_a" if ankle else "T_pas_h"
+            s[key] = s[key] + k * x - k * dead_zone_smooth(x, T, w)
+        else:
+            s[sig] = dead_zone_smooth(s[sig], T, w)
+
+    return hook
+
+
 def _augmentations():
     out = []
     for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
+        unit = "N*m" if stage in ("actuator", "command") else "rad"
+        out.append(Effect(
+            f"aug_threshold_{entry}", f"dead zone (threshold) on the {words}",
+            (_par(f"aug_threshold_{entry}", f"t_{entry}", f"T_{{{entry}}}", unit, 0.0, 0.0, X,
+                  f"threshold of a dead zone on the {words}", "threshold"),),
+            moderate={f"t_{entry}": 0.1 * X}, score=(f"t_{entry}",), hooks={stage: _aug_threshold(entry)},
+            library=False, augmentation=entry))
         out.append(Effect(
             f"aug_static_{entry}", f"static odd nonlinearity on the {words}",
             (_par(f"aug_static_{entry}", f"c3_{entry}", f"c_{{3,{entry}}}", "1", 0.0, -5.0, 5.0,
