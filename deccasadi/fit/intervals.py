@@ -45,10 +45,11 @@ class IntervalFunctions:
         self.phi = self.bind(self.phi_core, "ms_phi_bound")
         self._jacobian, self._sensitivities = jacobian, sensitivities
         self._phi_jac_core = self._phi_jac = None
+        self._jac_fn = self._sens_fn = None  # (Function, cache key), built before compiling
 
     def _jac_function(self):
         """(Function, cache key) of the multiple-shooting sensitivities (built once)."""
-        if getattr(self, "_jac_fn", None) is None:
+        if self._jac_fn is None:
             model, par = self.model, self.par
             if self._sensitivities == "ad":
                 phi = self.symbolic()
@@ -66,7 +67,7 @@ class IntervalFunctions:
 
     def _sens_function(self):
         """(Function, cache key) of the single-shooting (θ̃-only) sensitivities (built once)."""
-        if getattr(self, "_sens_fn", None) is None:
+        if self._sens_fn is None:
             f = structured_jacobian(self.model, self.par, self.L, state_columns=False)
             key = repr(("ss_phi_sens", SENS_BLOCK, self.L, self.par.key(), dataclasses.astuple(self.model.spec)))
             self._sens_fn = (f, key)

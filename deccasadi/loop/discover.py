@@ -274,10 +274,10 @@ def _describe_augmentation(name: str, params: dict) -> dict:
         T = params[f"t_{entry}"]
         shape = (f"dead zone: signals within ±{T:.3g} pass as zero, larger ones reduced by {T:.3g} "
                  f"(a threshold, {100 * T / X:.2g} % of the entry's typical size {X:g})")
-        from ..model.blocks import SMOOTH_KAPPA, dead_zone_smooth
+        from ..model.effects import threshold_shape
 
         x = np.linspace(-2.5 * max(T, 0.1 * X), 2.5 * max(T, 0.1 * X), 101)
-        curve = {"x": x, "y": dead_zone_smooth(x, T, SMOOTH_KAPPA * T + 1e-4 * X), "kind": "static"}
+        curve = {"x": x, "y": threshold_shape(x, T, X), "kind": "static"}
     elif name.startswith("aug_static"):
         c = params[f"c3_{entry}"]
         if c > 0:

@@ -289,21 +289,26 @@ def _odd_shape(x, c, X):
     return ca.if_else(c >= 0, x / ca.sqrt(1 + c * r2), x * ca.sqrt(1 - c * r2))
 
 
+def _shape_signal(ctx, stage, sig, shape):
+    """Apply a static map ``shape`` (x -> y) at an entry point: on the signal itself, or, at a
+    passive entry, on the joint angle the passive stiffness acts on."""
+    s, p = ctx.sig, ctx.p
+    if stage == "passive":
+        ankle = sig == "lf"
+        x = s["LS"] - ctx.u["FS"] if ankle else s["TS"] - s["LS"]
+        k = p["kpas_a"] if ankle else p["kpas_h"]
+        key = "T_pas_a" if ankle else "T_pas_h"
+        s[key] = s[key] + k * x - k * shape(x)
+    else:
+        s[sig] = shape(s[sig])
+
+
 def _aug_static(entry):
     stage, sig, X, _ = ENTRY_POINTS[entry]
     pn = f"c3_{entry}"
 
     def hook(ctx, e):
-        s, p = ctx.sig, ctx.p
-        if stage == "passive":
-            # the passive stiffness acts on the shaped joint angle
-            ankle = sig == "lf"
-            x = s["LS"] - ctx.u["FS"] if ankle else s["TS"] - s["LS"]
-            k = p["kpas_a"] if ankle else p["kpas_h"]
-            key = "T_pas_a" if ankle else "T_pas_h"
-            s[key] = s[key] + k * x - k * _odd_shape(x, p[pn], X)
-        else:
-            s[sig] = _odd_shape(s[sig], p[pn], X)
+        _shape_signal(ctx, stage, sig, lambda x: _odd_shape(x, ctx.p[pn], X))
 
     return hook
 
@@ -335,27 +340,21 @@ def _aug_dynamic(entry):
     return hook, update
 
 
+def threshold_shape(x, T, X):
+    """The threshold augmentation's map: the model's own smooth dead zone with threshold T and
+    smoothing width κT + 1e-4·X (``blocks.smoothing_width``); the identity at T = 0, with
+    derivative −x/√(x² + w²) ≈ −sign(x) there (a score test sees it)."""
+    from .blocks import dead_zone_smooth, smoothing_width
+
+    return dead_zone_smooth(x, T, smoothing_width(T, 1e-4 * X))
+
+
 def _aug_threshold(entry):
-    """The model's own dead zone (``blocks.dead_zone_smooth``, smoothing width κT + 1e-4·X)
-    on the signal at ``entry``, its threshold T fitted: the identity at T = 0, with derivative
-    −x/√(x² + w²) ≈ −sign(x) there (a score test sees it)."""
     stage, sig, X, _ = ENTRY_POINTS[entry]
     pn = f"t_{entry}"
 
     def hook(ctx, e):
-        from .blocks import SMOOTH_KAPPA, dead_zone_smooth
-
-        s, p = ctx.sig, ctx.p
-        T = p[pn]
-        w = SMOOTH_KAPPA * T + 1e-4 * X
-        if stage == "passive":  # the passive stiffness acts on the thresholded joint angle
-            ankle = sig == "lf"
-            x = s["LS"] - ctx.u["FS"] if ankle else s["TS"] - s["LS"]
-            k = p["kpas_a"] if ankle else p["kpas_h"]
-            key = "T_pas_a" if ankle else "T_pas_h"
-            s[key] = s[key] + k * x - k * dead_zone_smooth(x, T, w)
-        else:
-            s[sig] = dead_zone_smooth(s[sig], T, w)
+        _shape_signal(ctx, stage, sig, lambda x: threshold_shape(x, ctx.p[pn], X))
 
     return hook
 
