@@ -332,7 +332,15 @@ def augmentation_shape(aug: dict, title=None):
     """The fitted augmentation: its input-output map (static) or its frequency response (dynamic)."""
     plt = _plt()
     c = aug["curve"]
-    if c["kind"] == "static":
+    if c["kind"] == "cross":
+        fig, ax = plt.subplots(figsize=(5.6, 4.4))
+        ax.axhline(0, color="k", lw=0.8, ls=":", label="nothing added (the base model)")
+        ax.plot(c["x"], c["y"], "tab:red", label="fitted")
+        ax.set_xlabel(c["x_label"])
+        ax.set_ylabel(c["y_label"])
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    elif c["kind"] == "static":
         fig, ax = plt.subplots(figsize=(5.6, 4.4))
         x, y = np.asarray(c["x"]), np.asarray(c["y"])
         ax.plot(x, x, "k:", lw=0.8, label="identity (the base model)")

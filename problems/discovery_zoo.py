@@ -9,7 +9,8 @@ SD in 1e-4–5e-4 rad, three BalRoom-like conditions, 8 cycles:
 * every visible library effect at 3 random magnitudes (0.3–2.5× its documented moderate
   magnitude; a nuisance parameter such as τ_tf also random), 18 cases;
 * effects outside the library, 2 each: torque saturation, an ankle–hip passive coupling, a
-  dead zone on the vestibular signal;
+  dead zone on the vestibular signal, an extra transport delay of the proprioceptive ankle
+  angle (four cascaded lags: no augmentation has that form; added last, cases 27–28);
 * 3 clean cases.
 
 A case whose truth falls is redrawn. Discovery fits the 22 base parameters from the
@@ -38,12 +39,16 @@ from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
 VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
-OUTSIDE = ("torque_saturation", "hip_ankle_coupling", "vestibular_dead_zone")
+OUTSIDE = ("torque_saturation", "hip_ankle_coupling", "vestibular_dead_zone", "proprioceptive_delay")
+#: the outside effects of the first zoo (each at 2 cases, interleaved); the ones added later come
+#: last, so that the earlier cases keep their seeds (and a journal of them stays valid)
+OUTSIDE_FIRST = 3
 #: the entry points at which an augmentation counts as right for each effect outside the library
 #: (the ankle command reaches the actuator through a pure delay: the two are the same place here)
 RIGHT_ENTRY = {"torque_saturation": {"ankle_actuator", "ankle_command"},
-               "hip_ankle_coupling": {"ankle_passive", "hip_passive"},
-               "vestibular_dead_zone": {"vestibular_sensor"}}
+               "hip_ankle_coupling": {"ankle_passive", "hip_passive", "ankle_hip_passive"},
+               "vestibular_dead_zone": {"vestibular_sensor"},
+               "proprioceptive_delay": {"ankle_proprioception"}}
 QUICK_FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
 
@@ -167,8 +172,9 @@ def main(argv=None):
     else:
         # kinds interleaved (each round: every library effect, every outside effect, a clean case), so that
         # the cases finished first are a fair sample if a run is stopped and read with --resume
-        rounds = [list(VISIBLE) + list(OUTSIDE) + [None], list(VISIBLE) + list(OUTSIDE) + [None],
-                  list(VISIBLE) + [None]]
+        first, later = list(OUTSIDE[:OUTSIDE_FIRST]), list(OUTSIDE[OUTSIDE_FIRST:])
+        rounds = [list(VISIBLE) + first + [None], list(VISIBLE) + first + [None], list(VISIBLE) + [None],
+                  later + later]
         cases = [c for r in rounds for c in r]
         shared = {"fitted": FITTED, "period": a.period, "n_refit": 3}
     tasks = [(i, (c, a.seed * 1000 + i)) for i, c in enumerate(cases)]

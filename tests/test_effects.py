@@ -84,3 +84,36 @@ def test_threshold_augmentation_is_the_models_dead_zone_at_its_entry_point(refer
     assert min(vaf(a.average()[k], base.average()[k]) for k in ("LS", "TS")) < 0.9995
     small = get_sim(dt=0.01, effects=("aug_threshold_vestibular_sensor",)).run(P.replace(t_vestibular_sensor=1e-4), st, 3)
     assert np.max(np.abs(small.TS - base.TS)) > 1e-7
+
+
+def test_cross_joint_augmentations_carry_a_passive_coupling(reference, get_sim):
+    """Three transcriptions of one ankle–hip stiffness coupling k (the out-of-library
+    effect, written separately): the symmetric coupling augmentation at g = k/√(k_a k_h), and
+    the two one-directional passive cross terms together at g = k/k_a and k/k_h. Each
+    one-directional term alone is a different model (the coupling is not one-sided)."""
+    P, st, base = reference
+    k = 60.0
+    ka, kh = P["kpas_a"], P["kpas_h"]
+    ref = get_sim(dt=0.01, effects=("hip_ankle_coupling",)).run(P.replace(k_ah=k), st, 3)
+    sym = get_sim(dt=0.01, effects=("aug_cross_ankle_hip_passive",)).run(
+        P.replace(x_ankle_hip_passive=k / np.sqrt(ka * kh)), st, 3)
+    both = get_sim(dt=0.01, effects=("aug_cross_ankle_passive", "aug_cross_hip_passive")).run(
+        P.replace(x_ankle_passive=k / ka, x_hip_passive=k / kh), st, 3)
+    one = get_sim(dt=0.01, effects=("aug_cross_ankle_passive",)).run(P.replace(x_ankle_passive=k / ka), st, 3)
+    for r in (sym, both):
+        np.testing.assert_allclose(r.LS, ref.LS, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.TS, ref.TS, rtol=0, atol=1e-12)
+    assert np.max(np.abs(ref.TS - base.TS)) > 1e-4
+    assert np.max(np.abs(one.TS - ref.TS)) > 0.05 * np.max(np.abs(ref.TS - base.TS))
+
+
+@pytest.mark.parametrize("entry", ["ankle_actuator", "hip_command"])
+def test_cross_joint_augmentation_moves_the_sway(entry, reference, get_sim):
+    """The actuator/command cross terms are not flat at their null (a score test sees them)
+    and grow with their gain."""
+    P, st, base = reference
+    name, pn = f"aug_cross_{entry}", f"x_{entry}"
+    sim = get_sim(dt=0.01, effects=(name,))
+    d1 = np.max(np.abs(sim.run(P.replace(**{pn: 0.002}), st, 3).TS - base.TS))
+    d2 = np.max(np.abs(sim.run(P.replace(**{pn: 0.02}), st, 3).TS - base.TS))
+    assert 1e-7 < d1 < d2

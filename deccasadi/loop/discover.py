@@ -44,7 +44,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
-from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY
+from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
 __all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates"]
 
@@ -269,6 +269,8 @@ def _describe_augmentation(name: str, params: dict) -> dict:
     """The fitted augmentation in words and as a curve."""
     e = EFFECTS[name]
     entry = e.augmentation
+    if name.startswith("aug_cross"):
+        return _describe_cross(entry, params)
     stage, sig, X, words = ENTRY_POINTS[entry]
     if name.startswith("aug_threshold"):
         T = params[f"t_{entry}"]
@@ -298,6 +300,35 @@ def _describe_augmentation(name: str, params: dict) -> dict:
         H = 1 + g * (1 / (1 + 2j * np.pi * f * tau) - 1)
         curve = {"f": f, "gain": np.abs(H), "phase_deg": np.degrees(np.angle(H)), "kind": "dynamic"}
     return {"entry_point": entry, "where": words, "stage": stage, "signal": sig, "shape": shape, "curve": curve}
+
+
+def _describe_cross(entry: str, params: dict) -> dict:
+    """A cross-joint augmentation in words and as a line: the added term against the other
+    joint's signal that drives it."""
+    from ..model.effects import COUPLING_ENTRY, CROSS_PARTNER, entry_words
+
+    g = params[f"x_{entry}"]
+    if entry == COUPLING_ENTRY:
+        stage, sig, X = "passive", "T_pas", ENTRY_POINTS["ankle_passive"][2]
+        shape = (f"coupling: each joint's passive torque also depends on the other joint's angle, "
+                 f"off-diagonal stiffness {g:.2g} × √(K_pas,a K_pas,h) ({'opposing' if g > 0 else 'aiding'} "
+                 f"the other joint's deflection)")
+        xl, yl = "other joint's angle (rad)", "added passive torque per unit stiffness (rad)"
+        slope = -g
+    else:
+        stage, sig, X, words = ENTRY_POINTS[entry]
+        o_stage, o_sig, Xo, owords = ENTRY_POINTS[CROSS_PARTNER[entry]]
+        if stage == "passive":
+            shape = (f"coupling: the {'hip' if sig == 'lf' else 'ankle'} angle drives the joint's passive stiffness "
+                     f"with {g:.2g} of the weight of the joint's own angle")
+            xl, yl, slope = "other joint's angle (rad)", "added passive torque per unit stiffness (rad)", -g
+        else:
+            shape = f"coupling: {g * X / Xo:.2g} × the {owords} is added to it"
+            xl, yl, slope = f"{o_sig} (other joint)", f"added to {sig}", g * X / Xo
+        X = Xo
+    x = np.linspace(-2.5 * X, 2.5 * X, 51)
+    return {"entry_point": entry, "where": entry_words(entry), "stage": stage, "signal": sig, "shape": shape,
+            "curve": {"x": x, "y": slope * x, "kind": "cross", "x_label": xl, "y_label": yl}}
 
 
 def heldout_gain(before: float, after: float) -> float:
@@ -542,7 +573,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 f"{desc['shape']}; held-out error {ssrB0:.3g} → {a['ssr_heldout']:.3g}"
                 + (f", resembling {near}" if augmentation["resembles"] else "")
                 + (" (indistinguishable on these data from the same shape at: "
-                   + ", ".join(ENTRY_POINTS[x["entry_point"]][3] for x in alternatives) + ")" if alternatives else ""))
+                   + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
     if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
         verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "

@@ -31,7 +31,8 @@ import casadi as ca
 from ..errors import InputError
 from .parameters import Parameter, register_effect_parameter
 
-__all__ = ["Effect", "EFFECTS", "LIBRARY", "AUGMENTATIONS", "ENTRY_POINTS", "parse_effect_arg", "null_values",
+__all__ = ["Effect", "EFFECTS", "LIBRARY", "AUGMENTATIONS", "ENTRY_POINTS", "CROSS_PARTNER", "COUPLING_ENTRY", "entry_words",
+           "parse_effect_arg", "null_values",
            "moderate_values"]
 
 
@@ -162,6 +163,27 @@ def _vdz_sensed(ctx, e):
     ctx.sig["ts_ves"] = dead_zone_smooth(ctx.sig["ts_ves"], T, 0.1 * T + 1e-6)
 
 
+# --- proprioceptive_delay (not in the library: a test of discovery) ---------------------------
+#: stages of the cascade that stands in for a transport delay: 1/(1 + sτ/4)⁴ ≈ e^(−sτ), dt-free
+#: and smooth in τ (no fractional delay line), and not the first-order lag of any augmentation
+PD_STAGES = 4
+
+
+def _pdelay_sensed(ctx, e):
+    s, p = ctx.sig, ctx.p
+    tau = p["tau_pd"] / PD_STAGES
+    v = s["lf"]
+    for i in range(PD_STAGES):
+        v = _implicit_lag(ctx.x[f"{e.name}.z{i}"], v, tau, ctx.dt)
+        s[f"_pd_z{i}"] = v
+    s["lf"] = v
+
+
+def _pdelay_update(ctx, e):
+    for i in range(PD_STAGES):
+        ctx.nxt[f"{e.name}.z{i}"] = ctx.sig[f"_pd_z{i}"]
+
+
 _E = [
     Effect(
         "activation_lag",
@@ -244,6 +266,18 @@ _E = [
         moderate={"k_ah": 60.0},
         score=("k_ah",),
         hooks={"passive": _coupling_passive},
+        library=False,
+    ),
+    Effect(
+        "proprioceptive_delay",
+        "an extra transport delay of the proprioceptive ankle-angle signal (four cascaded lags of τ/4); "
+        "not in the discovery library",
+        (_par("proprioceptive_delay", "tau_pd", r"\tau_{pd}", "s", 0.0, 0.0, 0.2,
+              "extra delay of the proprioceptive ankle-angle signal"),),
+        moderate={"tau_pd": 0.04},
+        score=("tau_pd",),
+        states=tuple((f"z{i}", 1) for i in range(PD_STAGES)),
+        hooks={"sensed": _pdelay_sensed, "update": _pdelay_update},
         library=False,
     ),
     Effect(
@@ -359,6 +393,81 @@ def _aug_threshold(entry):
     return hook
 
 
+#: Cross-joint augmentations: the other joint's signal leaks into an entry point (a term the
+#: one-signal shapes above cannot carry). ``aug_cross_<entry>`` adds g·(X/X')·x' at ``entry``
+#: (x' the same signal of the other joint, X, X' their typical sizes; at a passive entry the
+#: other joint's angle drives the joint's own stiffness: T_pas −= g·k_pas·θ'); the symmetric
+#: passive coupling adds −g·√(k_pas,a k_pas,h) to both off-diagonals of the passive stiffness
+#: matrix (a passive elastic structure spanning both joints has a symmetric stiffness matrix:
+#: the torques derive from one potential). All are linear, nested at g = 0, with one score
+#: parameter.
+CROSS_PARTNER = {"ankle_actuator": "hip_actuator", "hip_actuator": "ankle_actuator",
+                 "ankle_command": "hip_command", "hip_command": "ankle_command",
+                 "ankle_passive": "hip_passive", "hip_passive": "ankle_passive"}
+#: the symmetric coupling's pseudo entry point (it enters at both passive torques)
+COUPLING_ENTRY = "ankle_hip_passive"
+
+
+def entry_words(entry: str) -> str:
+    """The words for an entry point (the pseudo entry of the symmetric coupling included)."""
+    if entry == COUPLING_ENTRY:
+        return "passive ankle and hip torques (a symmetric ankle–hip stiffness coupling)"
+    return ENTRY_POINTS[entry][3]
+
+
+def _joint_angles(ctx):
+    s, u = ctx.sig, ctx.u
+    return s["LS"] - u["FS"], s["TS"] - s["LS"]
+
+
+def _aug_cross(entry):
+    stage, sig, X, _ = ENTRY_POINTS[entry]
+    o_stage, o_sig, Xo, _ = ENTRY_POINTS[CROSS_PARTNER[entry]]
+    pn = f"x_{entry}"
+
+    def hook(ctx, e):
+        s, p = ctx.sig, ctx.p
+        if stage == "passive":
+            lf, tl = _joint_angles(ctx)
+            if sig == "lf":
+                s["T_pas_a"] = s["T_pas_a"] - p[pn] * p["kpas_a"] * tl
+            else:
+                s["T_pas_h"] = s["T_pas_h"] - p[pn] * p["kpas_h"] * lf
+        else:
+            s[sig] = s[sig] + p[pn] * (X / Xo) * s[o_sig]
+
+    return hook
+
+
+def _aug_coupling(ctx, e):
+    s, p = ctx.sig, ctx.p
+    lf, tl = _joint_angles(ctx)
+    k = p[f"x_{COUPLING_ENTRY}"] * ca.sqrt(p["kpas_a"] * p["kpas_h"])
+    s["T_pas_a"] = s["T_pas_a"] - k * tl
+    s["T_pas_h"] = s["T_pas_h"] - k * lf
+
+
+def _cross_augmentations():
+    out = []
+    for entry, other in CROSS_PARTNER.items():
+        words, owords = ENTRY_POINTS[entry][3], ENTRY_POINTS[other][3]
+        stage = ENTRY_POINTS[entry][0]
+        out.append(Effect(
+            f"aug_cross_{entry}", f"the {owords} leaks into the {words}",
+            (_par(f"aug_cross_{entry}", f"x_{entry}", f"x_{{{entry}}}", "1", 0.0, -10.0, 10.0,
+                  f"gain of the {owords} added to the {words} (relative to their typical sizes)"),),
+            moderate={f"x_{entry}": 0.3}, score=(f"x_{entry}",), hooks={stage: _aug_cross(entry)},
+            library=False, augmentation=entry))
+    pn = f"x_{COUPLING_ENTRY}"
+    out.append(Effect(
+        f"aug_cross_{COUPLING_ENTRY}", "a symmetric passive stiffness coupling of ankle and hip",
+        (_par(f"aug_cross_{COUPLING_ENTRY}", pn, f"x_{{{COUPLING_ENTRY}}}", "1", 0.0, -2.0, 2.0,
+              "off-diagonal passive stiffness relative to the geometric mean of the joints' stiffnesses"),),
+        moderate={pn: 0.3}, score=(pn,), hooks={"passive": _aug_coupling}, library=False,
+        augmentation=COUPLING_ENTRY))
+    return out
+
+
 def _augmentations():
     out = []
     for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
@@ -384,7 +493,7 @@ def _augmentations():
                   f"time constant of the lag blended into the {words}", "time_constant")),
             moderate={f"g_{entry}": 0.5, f"tau_{entry}": 0.1}, score=(f"g_{entry}",),
             states=(("z", 1),), hooks={stage: hook, "update": update}, library=False, augmentation=entry))
-    return out
+    return out + _cross_augmentations()
 
 
 for _e in _augmentations():
