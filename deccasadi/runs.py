@@ -137,6 +137,16 @@ def discovery_report_sections(res: dict, figs) -> list:
                                                   for q in res.get("equivalences") or []))
     sections = [("Verdict", res["verdict"] + ("\n\n" + amb if amb else ""), []),
                 ("Error before and after", err, [f.name for f in figs[1:2]])]
+    fin = res.get("final")
+    if fin and fin.get("params"):
+        iv = fin.get("intervals") or {}
+        prow = [[pn, v, fin["params_start"].get(pn), *(iv[pn] if isinstance(iv.get(pn), list) else (None, None))]
+                for pn, v in fin["params"].items()]
+        sections.append(("Final estimate", (
+            f"{fin['effect']} refitted on {fin['data']} (the splits above were for choosing): E_tot "
+            f"{fin['objective_start']:.4g} at the fitting cycles' estimate → {fin['objective']:.4g}"
+            + (f". {fin['note']}" if fin.get("note") else "") + ".\n\n"
+            + table(prow, ["parameter", "value (all data)", "fitting cycles' value", "95 % lower", "95 % upper"])), []))
     a = res.get("augmentation")
     if a:
         sections.append(("Beyond the library", (

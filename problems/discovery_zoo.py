@@ -108,10 +108,16 @@ def run_case(shared, index, payload) -> dict:
            "ranking_top": [r["effect"] for r in res["ranking"][:5]]}
     if res["selected"]:
         c = next(c for c in res["candidates"] if c["effect"] == res["selected"])
-        rec["estimates"] = c["params"]
-        rec["intervals"] = c.get("intervals")  # the 95 % intervals the discovery reports for the effect
+        fin = res.get("final") or {}
+        # the reported values: the final fit on all the data (the fit on the fitting cycles if there is none)
+        est = fin.get("params") or c["params"]
+        rec["estimates"], rec["estimates_fit_cycles"] = est, c["params"]
+        iv = fin.get("intervals") if fin.get("params") else c.get("intervals")
+        rec["intervals"] = iv  # the 95 % intervals the discovery reports for the effect
         if res["selected"] == effect:
-            rec["param_errors"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None for pn in EFFECTS[effect].score}
+            rec["param_errors"] = {pn: est[pn] / eff[pn] - 1 if eff[pn] else None for pn in EFFECTS[effect].score}
+            rec["param_errors_fit_cycles"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None
+                                              for pn in EFFECTS[effect].score}
         rec["heldout_after"] = c["ssr_heldout"]
     a = res.get("augmentation")
     if a:

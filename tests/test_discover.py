@@ -95,6 +95,14 @@ def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path)
     assert res["after"]["objective"] < 0.2 * res["baseline"]["objective"]
     lo, hi = chosen["intervals"]["tau_f"]
     assert lo < tau < hi and hi < 2 * tau
+    # the final estimate on all the cycles: a fit of that error from the fitting cycles' estimate
+    fin = res["final"]
+    assert fin["effect"] == "force_lag" and fin["params_start"]["tau_f"] == chosen["params"]["tau_f"]
+    assert fin["objective"] <= fin["objective_start"] * (1 + 1e-9)
+    assert abs(fin["params"]["tau_f"] / tau - 1) < 0.1 and res["params"]["tau_f"] == fin["params"]["tau_f"]
+    lo, hi = fin["intervals"]["tau_f"]
+    assert lo < tau < hi
+    assert "Final estimate" in (tmp_path / "run" / "report.md").read_text()
     assert (tmp_path / "run" / "residual_spectrum.png").exists() and (tmp_path / "run" / "fit_before_after.png").exists()
     assert "held-out condition" in (tmp_path / "run" / "report.md").read_text()
 
@@ -143,3 +151,23 @@ def test_heldout_gain_when_the_base_or_the_candidate_falls():
     assert heldout_gain(np.inf, np.inf) == 0.0
     assert heldout_gain(2.0, np.inf) == -np.inf
     assert heldout_gain(0.0, 1.0) == 0.0
+
+
+def test_score_test_points_a_passive_coupling_to_the_cross_joint_family():
+    """Data with an ankle–hip passive coupling (outside the library): among the augmentations
+    the score test ranks a passive cross-joint term first, and the library effects below it
+    (the one-signal shapes could not carry it: the zoo's misses before the family existed)."""
+    from deccasadi.fit.identify import fit
+    from deccasadi.loop import discover as D
+    from deccasadi.model.effects import AUGMENTATIONS, LIBRARY
+
+    trials, base = _trials("hip_ankle_coupling", {"k_ah": 80.0}, seed=5)
+    condsA = D._conditions(trials, 0.01, D.CYCLES_A)
+    probA = D._problem(condsA, base, FIT, (), 8)
+    bf = fit(probA, "ipopt", starts=1, seed=0, workers=1)
+    ranking, _ = D.score_candidates(condsA, probA.params(bf["params"]), FIT, list(LIBRARY) + list(AUGMENTATIONS), 8)
+    augs = [d for d in ranking if d["augmentation"]]
+    assert augs[0]["effect"] in ("aug_cross_ankle_hip_passive", "aug_cross_ankle_passive", "aug_cross_hip_passive"), \
+        [d["effect"] for d in augs[:5]]
+    assert augs[0]["p_value"] < 1e-6
+    assert ranking[0]["augmentation"], [d["effect"] for d in ranking[:5]]

@@ -33,6 +33,9 @@ Procedure (``discover``; docs/model.md, "Discovery")
    are refitted and judged by the same three tests; one that passes is reported as
    ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
    the held-out errors before and after, and the library effect its correction resembles.
+8. **Final estimate**: a selected library effect is refitted (from its fit on A) on every
+   cycle, 2–8, of every condition; its values and 95 % intervals are reported as ``final``
+   (the splits were for choosing; the estimate uses all the data, about √(7/4) tighter).
 """
 from __future__ import annotations
 
@@ -344,13 +347,15 @@ def heldout_gain(before: float, after: float) -> float:
 
 def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
              n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
-             dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None) -> dict:
+             dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None, final_refit: bool = True) -> dict:
     """Run the procedure of the module docstring on trial objects; returns the result dict.
 
     ``fitted``: the base parameters fitted (default the 22 of Table AI); ``base``: the
     ParameterSet of every other value (default the start preset with the trials' body);
     ``effects``: the library candidates (default the library); ``augment``: try the generic
-    augmentations when no library effect is selected.
+    augmentations when no library effect is selected; ``final_refit``: refit the chosen model
+    on every cycle of every condition for the reported values (``final``; the choice itself
+    uses the splits only).
     """
     from ..fit.identify import fit
     from ..fit.runner import run_tasks
@@ -574,6 +579,19 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 + (f", resembling {near}" if augmentation["resembles"] else "")
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
+    # 8. the selected library effect's final estimate, on every cycle (2-8) of every condition: the
+    # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
+    final = None
+    if final_refit and selected is not None:
+        final = _final_fit(condsAll, base_params, FITTED, after_effect, after_params, cyc, run_dir, resume, progress)
+        if final.get("all_params"):
+            after_params = final.pop("all_params")
+            probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
+                             FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
+            e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
+            after = {"objective": e1, "vaf": v1}
+        else:
+            final.pop("all_params", None)
     if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
         verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "
@@ -602,6 +620,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "confidence": confidence,
         "augmentation": augmentation,
         "verdict": verdict,
+        "final": final,
         "after": after,
         "params": after_params,
         "noise_floor": floor,
@@ -613,6 +632,40 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "_conds": condsAll,
         "_fits": (fit_before, fit_after),
     }
+
+
+def _final_fit(condsAll, base_params, fitted, name, start, cycles, run_dir, resume, progress) -> dict:
+    """The chosen model refitted on every cycle (2-8) of every condition, from its fit on the
+    fitting cycles; its values and 95 % intervals. A refit that ends above its start's error
+    (a poorer local minimum) keeps the start."""
+    from ..fit.identifiability import analyze
+    from ..fit.runner import run_tasks
+
+    e = EFFECTS[name]
+    prob = _problem(condsAll, base_params.replace(**e.null()), tuple(fitted) + e.param_names, (name,), cycles)
+    x0 = {k: start[k] for k in prob.fitted}
+    recs = run_tasks(_refit_task, {"labels": [("final", name)], "threads": 2}, [(0, (prob.to_spec(), x0))], workers=1,
+                     run_dir=run_dir, resume=resume, progress=progress, label="final fit", journal="final.jsonl")
+    rec = recs[0] if recs else {}
+    e0 = _ssr_against(prob, x0, condsAll)[0]
+    out = {"effect": name, "data": "cycles 2-8 of every condition", "converged": bool(rec.get("converged")),
+           "status": rec.get("status"), "objective_start": e0, "params_start": {pn: x0[pn] for pn in e.param_names}}
+    if not rec.get("params"):
+        out.update(note=f"the final fit failed ({rec.get('reason')}); the values are the fitting cycles' estimate",
+                   params={pn: x0[pn] for pn in e.param_names}, objective=e0)
+        return out
+    params = rec["params"]
+    e1 = _ssr_against(prob, params, condsAll)[0]
+    if e1 > e0:
+        params, e1 = x0, e0
+        out["note"] = "the final fit ended above its start's error; the values are the fitting cycles' estimate"
+    out.update(params={pn: params[pn] for pn in e.param_names}, objective=e1, all_params=dict(params))
+    try:
+        ident = analyze(prob, params, converged=bool(rec.get("converged")), reason=rec.get("reason") or "")
+        out["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
+    except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
+        out["intervals"] = {"error": str(ex)}
+    return out
 
 
 def _band_of(correction, conds, attribute, stimulus_lines) -> dict:
