@@ -117,3 +117,20 @@ def test_cross_joint_augmentation_moves_the_sway(entry, reference, get_sim):
     d1 = np.max(np.abs(sim.run(P.replace(**{pn: 0.002}), st, 3).TS - base.TS))
     d2 = np.max(np.abs(sim.run(P.replace(**{pn: 0.02}), st, 3).TS - base.TS))
     assert 1e-7 < d1 < d2
+
+
+@pytest.mark.parametrize("c", [0.7, 0.0, -0.4])
+def test_static_shape_curve_is_the_models_map(c):
+    """The report's curve (numbers) and the model's map (CasADi) are one function: equal on
+    both branches, odd, the identity at c = 0."""
+    import casadi as ca
+
+    from deccasadi.model.effects import odd_shape
+
+    x = np.linspace(-0.12, 0.12, 25)
+    cs = ca.SX.sym("c")
+    f = ca.Function("f", [cs], [odd_shape(ca.DM(x), cs, 0.05)])
+    np.testing.assert_allclose(odd_shape(x, c, 0.05), np.asarray(f(c)).ravel(), rtol=1e-14, atol=0)
+    np.testing.assert_allclose(odd_shape(-x, c, 0.05), -odd_shape(x, c, 0.05), atol=1e-15)
+    if c == 0.0:
+        np.testing.assert_allclose(odd_shape(x, c, 0.05), x)

@@ -291,10 +291,10 @@ def _describe_augmentation(name: str, params: dict) -> dict:
         else:
             x10 = X * np.sqrt((1.21 - 1) / max(-c, 1e-12))
             shape = f"gain grows with the signal's size: 10 % higher at |x| ≈ {x10:.3g} (a stiffening or dead-zone-like shape)"
+        from ..model.effects import odd_shape
+
         x = np.linspace(-2.5 * X, 2.5 * X, 101)
-        r2 = (x / X) ** 2
-        y = x / np.sqrt(1 + c * r2) if c >= 0 else x * np.sqrt(1 - c * r2)
-        curve = {"x": x, "y": y, "kind": "static"}
+        curve = {"x": x, "y": odd_shape(x, float(c), X), "kind": "static"}
     else:
         g, tau = params[f"g_{entry}"], params[f"tau_{entry}"]
         shape = (f"{'lags' if g > 0 else 'leads'}: {abs(g):.2g} of the signal passes a first-order lag of τ = {tau:.3g} s "

@@ -315,11 +315,15 @@ ENTRY_POINTS = {
 }
 
 
-def _odd_shape(x, c, X):
+def odd_shape(x, c, X):
     """x·(1 + c (x/X)²)^(−1/2) for c ≥ 0 (the gain falls at large |x|: saturation-like) and
     x·(1 − c (x/X)²)^(1/2) for c < 0 (it grows); monotone for every c, the identity at c = 0,
     and the same first-order term −c·x³/(2X²) on both sides (C¹ in c)."""
     r2 = (x / X) ** 2
+    if isinstance(c, (int, float)):  # a number (the report's curve): numpy, no symbolic branch
+        import numpy as np
+
+        return x / np.sqrt(1 + c * r2) if c >= 0 else x * np.sqrt(1 - c * r2)
     return ca.if_else(c >= 0, x / ca.sqrt(1 + c * r2), x * ca.sqrt(1 - c * r2))
 
 
@@ -342,7 +346,7 @@ def _aug_static(entry):
     pn = f"c3_{entry}"
 
     def hook(ctx, e):
-        _shape_signal(ctx, stage, sig, lambda x: _odd_shape(x, ctx.p[pn], X))
+        _shape_signal(ctx, stage, sig, lambda x: odd_shape(x, ctx.p[pn], X))
 
     return hook
 
