@@ -225,10 +225,22 @@ def main(argv=None):
          f"Named with their effect's 95 % interval recorded, the interval contains the truth: "
          f"{_share([r for r in lib if r['judged']['truth_in_interval'] is not None], 'truth_in_interval')}.",
          [fig.name]),
+        ("By effect", table(_by_effect(ok), ["truth", "cases", "right", "named / right entry"]), []),
         ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error", "noise", "s"]), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0
+
+
+def _by_effect(recs) -> list:
+    """Per effect in the data: cases, right, and named (library) or at the right entry (outside)."""
+    rows = []
+    for t in sorted({r["truth_effect"] or "clean" for r in recs}):
+        rs = [r for r in recs if (r["truth_effect"] or "clean") == t]
+        j = [r["judged"] for r in rs]
+        key = {"library": "named", "outside": "augmentation_right"}.get(j[0]["kind"])
+        rows.append([t, len(rs), sum(x["right"] for x in j), sum(x[key] for x in j) if key else "-"])
+    return rows
 
 
 def _share(recs, key) -> str:

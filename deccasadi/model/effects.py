@@ -451,24 +451,31 @@ def _aug_coupling(ctx, e):
     s["T_pas_h"] = s["T_pas_h"] - k * lf
 
 
+def _augmentation(family, entry, meaning, pn, symbol, unit, lower, upper, pmeaning, moderate, hooks, kind="effect",
+                 extra=(), states=()):
+    """A generic augmentation ``aug_<family>_<entry>``: score parameter ``pn`` (null 0), and
+    ``extra`` further parameters (nuisances of the score test)."""
+    name = f"aug_{family}_{entry}"
+    par = _par(name, pn, symbol, unit, 0.0, lower, upper, pmeaning, kind)
+    return Effect(name, meaning, (par, *[_par(name, *a) for a in extra]), moderate=moderate, score=(pn,),
+                  states=states, hooks=hooks, library=False, augmentation=entry)
+
+
 def _cross_augmentations():
     out = []
     for entry, other in CROSS_PARTNER.items():
         words, owords = ENTRY_POINTS[entry][3], ENTRY_POINTS[other][3]
-        stage = ENTRY_POINTS[entry][0]
-        out.append(Effect(
-            f"aug_cross_{entry}", f"the {owords} leaks into the {words}",
-            (_par(f"aug_cross_{entry}", f"x_{entry}", f"x_{{{entry}}}", "1", 0.0, -10.0, 10.0,
-                  f"gain of the {owords} added to the {words} (relative to their typical sizes)"),),
-            moderate={f"x_{entry}": 0.3}, score=(f"x_{entry}",), hooks={stage: _aug_cross(entry)},
-            library=False, augmentation=entry))
+        pn = f"x_{entry}"
+        out.append(_augmentation(
+            "cross", entry, f"the {owords} leaks into the {words}", pn, f"x_{{{entry}}}", "1", -10.0, 10.0,
+            f"gain of the {owords} added to the {words} (relative to their typical sizes)", {pn: 0.3},
+            {ENTRY_POINTS[entry][0]: _aug_cross(entry)}))
     pn = f"x_{COUPLING_ENTRY}"
-    out.append(Effect(
-        f"aug_cross_{COUPLING_ENTRY}", "a symmetric passive stiffness coupling of ankle and hip",
-        (_par(f"aug_cross_{COUPLING_ENTRY}", pn, f"x_{{{COUPLING_ENTRY}}}", "1", 0.0, -2.0, 2.0,
-              "off-diagonal passive stiffness relative to the geometric mean of the joints' stiffnesses"),),
-        moderate={pn: 0.3}, score=(pn,), hooks={"passive": _aug_coupling}, library=False,
-        augmentation=COUPLING_ENTRY))
+    out.append(_augmentation(
+        "cross", COUPLING_ENTRY, "a symmetric passive stiffness coupling of ankle and hip", pn,
+        f"x_{{{COUPLING_ENTRY}}}", "1", -2.0, 2.0,
+        "off-diagonal passive stiffness relative to the geometric mean of the joints' stiffnesses", {pn: 0.3},
+        {"passive": _aug_coupling}))
     return out
 
 
@@ -476,27 +483,20 @@ def _augmentations():
     out = []
     for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
         unit = "N*m" if stage in ("actuator", "command") else "rad"
-        out.append(Effect(
-            f"aug_threshold_{entry}", f"dead zone (threshold) on the {words}",
-            (_par(f"aug_threshold_{entry}", f"t_{entry}", f"T_{{{entry}}}", unit, 0.0, 0.0, X,
-                  f"threshold of a dead zone on the {words}", "threshold"),),
-            moderate={f"t_{entry}": 0.1 * X}, score=(f"t_{entry}",), hooks={stage: _aug_threshold(entry)},
-            library=False, augmentation=entry))
-        out.append(Effect(
-            f"aug_static_{entry}", f"static odd nonlinearity on the {words}",
-            (_par(f"aug_static_{entry}", f"c3_{entry}", f"c_{{3,{entry}}}", "1", 0.0, -5.0, 5.0,
-                  f"shape coefficient on the {words} (> 0 saturating, < 0 growing; at |x| = {X:g})"),),
-            moderate={f"c3_{entry}": 0.5}, score=(f"c3_{entry}",), hooks={stage: _aug_static(entry)},
-            library=False, augmentation=entry))
+        pt, pc, pg, pk = f"t_{entry}", f"c3_{entry}", f"g_{entry}", f"tau_{entry}"
+        out.append(_augmentation(
+            "threshold", entry, f"dead zone (threshold) on the {words}", pt, f"T_{{{entry}}}", unit, 0.0, X,
+            f"threshold of a dead zone on the {words}", {pt: 0.1 * X}, {stage: _aug_threshold(entry)}, "threshold"))
+        out.append(_augmentation(
+            "static", entry, f"static odd nonlinearity on the {words}", pc, f"c_{{3,{entry}}}", "1", -5.0, 5.0,
+            f"shape coefficient on the {words} (> 0 saturating, < 0 growing; at |x| = {X:g})", {pc: 0.5},
+            {stage: _aug_static(entry)}))
         hook, update = _aug_dynamic(entry)
-        out.append(Effect(
-            f"aug_dynamic_{entry}", f"first-order lag blended into the {words}",
-            (_par(f"aug_dynamic_{entry}", f"g_{entry}", f"g_{{{entry}}}", "1", 0.0, -0.9, 2.0,
-                  f"gain of the lag blended into the {words}"),
-             _par(f"aug_dynamic_{entry}", f"tau_{entry}", fr"\tau_{{{entry}}}", "s", 0.1, 0.005, 5.0,
-                  f"time constant of the lag blended into the {words}", "time_constant")),
-            moderate={f"g_{entry}": 0.5, f"tau_{entry}": 0.1}, score=(f"g_{entry}",),
-            states=(("z", 1),), hooks={stage: hook, "update": update}, library=False, augmentation=entry))
+        out.append(_augmentation(
+            "dynamic", entry, f"first-order lag blended into the {words}", pg, f"g_{{{entry}}}", "1", -0.9, 2.0,
+            f"gain of the lag blended into the {words}", {pg: 0.5, pk: 0.1}, {stage: hook, "update": update},
+            extra=((pk, fr"\tau_{{{entry}}}", "s", 0.1, 0.005, 5.0, f"time constant of the lag blended into the {words}",
+                    "time_constant"),), states=(("z", 1),)))
     return out + _cross_augmentations()
 
 
