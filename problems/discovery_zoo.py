@@ -74,19 +74,18 @@ def draw_case(rng, effect, fitted, td_min):
     return subj, nominal, vals, eff, float(np.exp(rng.uniform(np.log(1e-4), np.log(5e-4))))
 
 
-def run_case(shared, index, payload) -> dict:
-    """One case (runs in a worker)."""
+def make_case(shared, payload):
+    """The generated trials of a case and its truth: (trials, subject, nominal, truth, effect
+    values, noise SD). A truth that falls is redrawn."""
     from deccasadi.data.io import Trial
-    from deccasadi.loop.discover import discover
     from deccasadi.model.body import Body
     from deccasadi.sim.synthetic import simulate_trial
 
     effect, seed = payload
     rng = np.random.default_rng(seed)
-    fitted = shared["fitted"]
     body = Body.winter()
     for _ in range(30):
-        subj, nominal, vals, eff, noise = draw_case(rng, effect, fitted, 0.025)
+        subj, nominal, vals, eff, noise = draw_case(rng, effect, shared["fitted"], 0.025)
         truth = nominal.replace(**vals)
         try:
             trials = []
@@ -94,9 +93,46 @@ def run_case(shared, index, payload) -> dict:
                 t, d, m = simulate_trial(truth, body, c, 8, noise, seed * 10 + i, (effect,) if effect else (), eff,
                                          period=shared["period"])
                 trials.append(Trial(f"<{effect}:{c}>", t, d, m))
-            break
+            return trials, subj, nominal, truth, eff, noise
         except FallError:
             continue
+    raise FallError(f"case {payload}: every truth drawn falls")
+
+
+def resolution_at_truth(shared, payload) -> dict | None:
+    """What the data can tell about a library case's effect, at its truth: the Cramér–Rao
+    relative SD of each score parameter (the base parameters free, on every cycle 2–8 of every
+    condition, as the final estimate is fitted; σ² from the residual at the truth, i.e. the
+    noise), and whether the data resolve every one to 10 % (twice the SD within 10 %). An
+    estimator can do no better on average: a case the data do not resolve cannot be judged
+    on "within 10 %" alone."""
+    from deccasadi.fit.identifiability import output_sensitivity
+    from deccasadi.loop.discover import _conditions, _problem
+
+    effect = payload[0]
+    if effect is None or effect not in VISIBLE:
+        return None
+    trials, _, _, truth, eff, _ = make_case(shared, payload)
+    e = EFFECTS[effect]
+    conds = _conditions(trials, 0.01, None)
+    prob = _problem(conds, truth.replace(**eff), tuple(shared["fitted"]) + e.param_names, (effect,), 8)
+    r, J = output_sensitivity(prob, {k: prob.base[k] for k in prob.fitted})
+    sigma2 = float(r @ r) / max(len(r) - J.shape[1], 1)
+    cs = np.linalg.norm(J, axis=0)
+    cs = np.where(cs > 0, cs, 1.0)
+    cov = sigma2 * np.linalg.pinv((J / cs).T @ (J / cs)) / np.outer(cs, cs)
+    sd = {pn: float(np.sqrt(max(cov[prob.fitted.index(pn), prob.fitted.index(pn)], 0.0)) / abs(eff[pn]))
+          for pn in e.score}
+    return {"relative_sd": sd, "resolved_to_10pct": all(2 * v < 0.10 for v in sd.values())}
+
+
+def run_case(shared, index, payload) -> dict:
+    """One case (runs in a worker)."""
+    from deccasadi.loop.discover import discover
+
+    effect, seed = payload
+    fitted = shared["fitted"]
+    trials, subj, nominal, truth, eff, noise = make_case(shared, payload)
     t0 = time.perf_counter()
     res = discover(trials, fitted=fitted, base=nominal, n_refit=shared["n_refit"], workers=1, augment=True)
     rec = {"index": index, "success": True, "truth_effect": effect, "truth_values": eff, "subject": subj,
@@ -119,6 +155,7 @@ def run_case(shared, index, payload) -> dict:
             rec["param_errors_fit_cycles"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None
                                               for pn in EFFECTS[effect].score}
         rec["heldout_after"] = c["ssr_heldout"]
+    rec["resolution"] = resolution_at_truth(shared, payload)
     a = res.get("augmentation")
     if a:
         rec["augmentation"] = {"effect": a["effect"], "entry_point": a["entry_point"], "shape": a["shape"],
@@ -149,8 +186,9 @@ def judge(rec) -> dict:
     if isinstance(iv, dict) and all(pn in iv for pn in errs):
         tv = rec["truth_values"]
         covered = all(iv[pn][0] <= tv[pn] <= iv[pn][1] for pn in errs)
+    res = rec.get("resolution") or {}
     return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within,
-            "truth_in_interval": covered}
+            "truth_in_interval": covered, "resolved": res.get("resolved_to_10pct")}
 
 
 def main(argv=None):
@@ -211,22 +249,30 @@ def main(argv=None):
                "outside_heldout_halved": frac(outs, "heldout_halved"),
                "library_truth_in_interval": frac([r for r in lib if r["judged"]["truth_in_interval"] is not None],
                                                  "truth_in_interval"),
+               "library_resolved": frac([r for r in lib if r["judged"]["resolved"] is not None], "resolved"),
+               "library_resolved_named_right": frac([r for r in lib if r["judged"]["resolved"]], "right"),
                "median_case_s": float(np.median([r["wall_s"] for r in ok])) if ok else None}
     fig = save(confusion_matrix(ok), out / "confusion.png")
     write_result(out, {"summary": summary, "cases": recs}, options=vars(a), seed=a.seed)
     rows = [[r["truth_effect"] or "clean", r["selected"] or "-", (r["augmentation"] or {}).get("entry_point", "-"),
              r["judged"]["right"], ", ".join(f"{k} {100 * v:+.1f} %" for k, v in (r.get("param_errors") or {}).items()
-                                           if v is not None), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
+                                           if v is not None),
+             ", ".join(f"{k} {100 * v:.1f} %" for k, v in ((r.get("resolution") or {}).get("relative_sd") or {}).items()),
+             f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
     write_report(out, "Discovery zoo", [
         ("Summary", f"{len(ok)} of {len(cases)} cases ran. Library effects named right with their parameters within "
          f"10 %: {_share(lib, 'right')}; clean, nothing claimed: {_share(clean, 'right')}; outside the library, no "
          f"library claim: {_share(outs, 'no_library_claim')}, augmentation at the right entry point: "
          f"{_share(outs, 'augmentation_right')}, held-out error halved: {_share(outs, 'heldout_halved')}. "
          f"Named with their effect's 95 % interval recorded, the interval contains the truth: "
-         f"{_share([r for r in lib if r['judged']['truth_in_interval'] is not None], 'truth_in_interval')}.",
+         f"{_share([r for r in lib if r['judged']['truth_in_interval'] is not None], 'truth_in_interval')}. "
+         f"Library cases whose data resolve the effect's parameters to 10 % (Cramér–Rao at the truth, twice the SD "
+         f"within 10 %): {_share([r for r in lib if r['judged']['resolved'] is not None], 'resolved')}; of those, "
+         f"named right: {_share([r for r in lib if r['judged']['resolved']], 'right')}.",
          [fig.name]),
         ("By effect", table(_by_effect(ok), ["truth", "cases", "right", "named / right entry"]), []),
-        ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error", "noise", "s"]), []),
+        ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error",
+                                "Cramér–Rao SD at the truth", "noise", "s"]), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0
