@@ -98,7 +98,10 @@ def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path)
     # the final estimate on all the cycles: a fit of that error from the fitting cycles' estimate
     fin = res["final"]
     assert fin["effect"] == "force_lag" and fin["params_start"]["tau_f"] == chosen["params"]["tau_f"]
-    assert fin["objective"] <= fin["objective_start"] * (1 + 1e-9)
+    # the lower of the two final fits' ends (no more than 0.1 % above the start point: the same point)
+    assert len(fin["starts"]) == 2 and fin["start"] is not None
+    assert fin["objective"] == min(x["objective"] for x in fin["starts"])
+    assert fin["objective"] <= fin["objective_start"] * (1 + 1e-3)
     assert abs(fin["params"]["tau_f"] / tau - 1) < 0.1 and res["params"]["tau_f"] == fin["params"]["tau_f"]
     lo, hi = fin["intervals"]["tau_f"]
     assert lo < tau < hi

@@ -33,9 +33,10 @@ Procedure (``discover``; docs/model.md, "Discovery")
    are refitted and judged by the same three tests; one that passes is reported as
    ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
    the held-out errors before and after, and the library effect its correction resembles.
-8. **Final estimate**: a selected library effect is refitted (from its fit on A) on every
-   cycle, 2–8, of every condition; its values and 95 % intervals are reported as ``final``
-   (the splits were for choosing; the estimate uses all the data, about √(7/4) tighter).
+8. **Final estimate**: a selected library effect is refitted on every cycle, 2–8, of every
+   condition, from its fit on A and from the start set with the effect at that fit's values
+   (side by side; the lower error wins); its values and 95 % intervals are reported as
+   ``final`` (the splits were for choosing; the estimate uses all the data).
 """
 from __future__ import annotations
 
@@ -584,7 +585,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
     final = None
     if final_refit and selected is not None:
-        final = _final_fit(condsAll, base_params, FITTED, after_effect, after_params, cyc, run_dir, resume, progress)
+        final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
+                           progress, workers)
         if final.get("all_params"):
             after_params = final.pop("all_params")
             probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
@@ -635,34 +637,49 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     }
 
 
-def _final_fit(condsAll, base_params, fitted, name, start, cycles, run_dir, resume, progress) -> dict:
-    """The chosen model refitted on every cycle (2-8) of every condition, from its fit on the
-    fitting cycles; its values and 95 % intervals. A refit that ends above its start's error
-    (a poorer local minimum) keeps the start."""
+def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
+               workers=None) -> dict:
+    """The chosen model refitted on every cycle (2-8) of every condition from two starts, side
+    by side: its fit on the fitting cycles, and the start set the base fit began from with the
+    effect at that fit's values (the base parameters then start free of the compensation for
+    the missing effect they learnt in the base fit — on a zoo case this second start reached
+    the truth's error where the first stayed 13× above it). The lower error wins; its values
+    and 95 % intervals are reported."""
     from ..fit.identifiability import analyze
     from ..fit.runner import run_tasks
 
     e = EFFECTS[name]
     prob = _problem(condsAll, base_params.replace(**e.null()), tuple(fitted) + e.param_names, (name,), cycles)
     x0 = {k: start[k] for k in prob.fitted}
-    recs = run_tasks(_refit_task, {"labels": [("final", name)], "threads": 2}, [(0, (prob.to_spec(), x0))], workers=1,
-                     run_dir=run_dir, resume=resume, progress=progress, label="final fit", journal="final.jsonl")
-    rec = recs[0] if recs else {}
+    x1 = {**{k: float(start_set[k]) for k in fitted}, **{pn: start[pn] for pn in e.param_names}}
+    labels = [("final", "fitting cycles' estimate"), ("final", "start set with the effect's estimate")]
+    w = workers or 2
+    recs = run_tasks(_refit_task, {"labels": labels, "threads": max(1, 2 // w)},
+                     [(0, (prob.to_spec(), x0)), (1, (prob.to_spec(), x1))], workers=w, run_dir=run_dir,
+                     resume=resume, progress=progress, label="final fit", journal="final.jsonl")
     e0 = _ssr_against(prob, x0, condsAll)[0]
-    out = {"effect": name, "data": "cycles 2-8 of every condition", "converged": bool(rec.get("converged")),
-           "status": rec.get("status"), "objective_start": e0, "params_start": {pn: x0[pn] for pn in e.param_names}}
-    if not rec.get("params"):
-        out.update(note=f"the final fit failed ({rec.get('reason')}); the values are the fitting cycles' estimate",
-                   params={pn: x0[pn] for pn in e.param_names}, objective=e0)
-        return out
-    params = rec["params"]
-    e1 = _ssr_against(prob, params, condsAll)[0]
-    if e1 > e0:
-        params, e1 = x0, e0
-        out["note"] = "the final fit ended above its start's error; the values are the fitting cycles' estimate"
-    out.update(params={pn: params[pn] for pn in e.param_names}, objective=e1, all_params=dict(params))
+    out = {"effect": name, "data": "cycles 2-8 of every condition", "objective_start": e0,
+           "params_start": {pn: x0[pn] for pn in e.param_names}, "starts": []}
+    best, best_e = None, e0
+    for r in sorted(recs, key=lambda r: r["index"]):
+        ei = _ssr_against(prob, r["params"], condsAll)[0] if r.get("params") else None
+        out["starts"].append({"start": labels[r["index"]][1], "objective": ei, "status": r.get("status"),
+                              "converged": bool(r.get("converged")), "reason": r.get("reason")})
+        # a converged end a hair above its start is the same point (the multiple-shooting optimum and
+        # the simulated error differ by the gaps): within 0.1 % it is taken, and is stationary
+        if ei is not None and ei <= best_e * (1 + 1e-3) and (best is None or ei < best_e):
+            best, best_e = r, ei
+    if best is None:
+        params, conv = x0, False
+        out.update(note="no final start ended below the fitting cycles' estimate; the values are that estimate",
+                   start=None)
+    else:
+        params, conv = best["params"], bool(best.get("converged"))
+        out.update(status=best.get("status"), start=labels[best["index"]][1])
+    out.update(params={pn: params[pn] for pn in e.param_names}, objective=best_e, all_params=dict(params),
+               converged=conv)
     try:
-        ident = analyze(prob, params, converged=bool(rec.get("converged")), reason=rec.get("reason") or "")
+        ident = analyze(prob, params, converged=conv, reason="" if conv else "the final fits did not improve on it")
         out["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
     except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
         out["intervals"] = {"error": str(ex)}
