@@ -34,9 +34,10 @@ Procedure (``discover``; docs/model.md, "Discovery")
    ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
    the held-out errors before and after, and the library effect its correction resembles.
 8. **Final estimate**: a selected library effect is refitted on every cycle, 2–8, of every
-   condition, from its fit on A and from the start set with the effect at that fit's values
-   (side by side; the lower error wins); its values and 95 % intervals are reported as
-   ``final`` (the splits were for choosing; the estimate uses all the data).
+   condition from its fit on A, and, if that leaves more than 1.5× the noise floor, also from
+   the start set with the effect at A's values (the lower error wins); its values and 95 %
+   intervals are reported as ``final`` (the splits were for choosing; the estimate uses all
+   the data).
 """
 from __future__ import annotations
 
@@ -586,7 +587,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     final = None
     if final_refit and selected is not None:
         final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                           progress, workers)
+                           progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)))
         if final.get("all_params"):
             after_params = final.pop("all_params")
             probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
@@ -637,14 +638,19 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     }
 
 
+#: a final fit leaving more than this multiple of the noise floor is retried from a second start
+FINAL_RETRY_FLOOR = 1.5
+
+
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
-               workers=None) -> dict:
-    """The chosen model refitted on every cycle (2-8) of every condition from two starts, side
-    by side: its fit on the fitting cycles, and the start set the base fit began from with the
-    effect at that fit's values (the base parameters then start free of the compensation for
-    the missing effect they learnt in the base fit — on a zoo case this second start reached
-    the truth's error where the first stayed 13× above it). The lower error wins; its values
-    and 95 % intervals are reported."""
+               floor_all=None) -> dict:
+    """The chosen model refitted on every cycle (2-8) of every condition from its fit on the
+    fitting cycles; if that leaves more than ``FINAL_RETRY_FLOOR`` × the noise floor of the
+    all-cycle averages (``floor_all``), also from the start set the base fit began from with
+    the effect at that fit's values (the base parameters then start free of the compensation
+    for the missing effect they learnt in the base fit — on a zoo case this second start
+    reached the truth's error where the first stayed 13× above it). The lower error wins; its
+    values and 95 % intervals are reported."""
     from ..fit.identifiability import analyze
     from ..fit.runner import run_tasks
 
@@ -653,13 +659,21 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     x0 = {k: start[k] for k in prob.fitted}
     x1 = {**{k: float(start_set[k]) for k in fitted}, **{pn: start[pn] for pn in e.param_names}}
     labels = [("final", "fitting cycles' estimate"), ("final", "start set with the effect's estimate")]
-    w = workers or 2
-    recs = run_tasks(_refit_task, {"labels": labels, "threads": max(1, 2 // w)},
-                     [(0, (prob.to_spec(), x0)), (1, (prob.to_spec(), x1))], workers=w, run_dir=run_dir,
-                     resume=resume, progress=progress, label="final fit", journal="final.jsonl")
+    tasks = [(0, (prob.to_spec(), x0)), (1, (prob.to_spec(), x1))]
+
+    def run(i):
+        return run_tasks(_refit_task, {"labels": labels, "threads": 2}, tasks[i:i + 1], workers=1, run_dir=run_dir,
+                         resume=resume, progress=progress, label="final fit", journal=f"final_{i}.jsonl")
+
+    recs = run(0)
+    first = _ssr_against(prob, recs[0]["params"], condsAll)[0] if recs and recs[0].get("params") else np.inf
+    retry = floor_all is None or not first <= FINAL_RETRY_FLOOR * floor_all
+    if retry:
+        recs = recs + run(1)
     e0 = _ssr_against(prob, x0, condsAll)[0]
     out = {"effect": name, "data": "cycles 2-8 of every condition", "objective_start": e0,
-           "params_start": {pn: x0[pn] for pn in e.param_names}, "starts": []}
+           "params_start": {pn: x0[pn] for pn in e.param_names}, "starts": [], "noise_floor": floor_all,
+           "second_start": bool(retry)}
     best, best_e = None, e0
     for r in sorted(recs, key=lambda r: r["index"]):
         ei = _ssr_against(prob, r["params"], condsAll)[0] if r.get("params") else None
