@@ -129,8 +129,7 @@ def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
         sc = lm_score(r, np.hstack([J[:, :nb], J[:, cols]]), nb, e, sigma2)
         out.append({"effect": c, "library": e.library, "augmentation": e.augmentation, "score": sc["score"],
                     "df": len(e.score), "p_value": sc["p_value"], "predicted_reduction_fraction":
-                    sc["reduction"] / ssr0 if ssr0 > 0 else 0.0, "step": sc["step"], "_correction": sc["correction"],
-                    "_base_step": dict(zip(fitted, sc["base_step"].tolist()))})
+                    sc["reduction"] / ssr0 if ssr0 > 0 else 0.0, "step": sc["step"], "_correction": sc["correction"]})
     return sorted(out, key=lambda d: -d["score"]), r
 
 
@@ -165,7 +164,7 @@ def lm_score(r, J, nb: int, effect, sigma2: float | None = None) -> dict:
     score = red / sigma2 if sigma2 > 0 else 0.0
     delta = full.x / cs
     return {"score": float(score), "p_value": float(chi2.sf(score, len(effect.score))), "reduction": red,
-            "step": {pn: float(delta[nb + j]) for j, pn in enumerate(effect.score)}, "base_step": delta[:nb].copy(),
+            "step": {pn: float(delta[nb + j]) for j, pn in enumerate(effect.score)},
             "correction": (J / cs) @ full.x}
 
 
@@ -311,7 +310,7 @@ def _describe_augmentation(name: str, params: dict) -> dict:
 def _describe_cross(entry: str, params: dict) -> dict:
     """A cross-joint augmentation in words and as a line: the added term against the other
     joint's signal that drives it."""
-    from ..model.effects import COUPLING_ENTRY, CROSS_PARTNER, entry_words
+    from ..model.effects import COUPLING_ENTRY, CROSS_PARTNER
 
     g = params[f"x_{entry}"]
     if entry == COUPLING_ENTRY:
