@@ -241,8 +241,9 @@ def _refit_task(shared, index, payload):
     """One candidate's refit (runs in a worker process)."""
     from ..fit.identify import run_start
 
-    ps, start = payload
-    rec = run_start(ps, index, start, "ipopt", {"threads": shared.get("threads", 1)})
+    ps, start, *method = payload  # method: "ipopt" (default) or a peer for a start at the optimum
+    m = method[0] if method else "ipopt"
+    rec = run_start(ps, index, start, m, {"threads": shared.get("threads", 1), "max_nfev": shared.get("max_nfev", 100)})
     rec["label"] = shared["labels"][index]
     return rec
 
@@ -658,10 +659,15 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     x0 = {k: start[k] for k in prob.fitted}
     x1 = {**{k: float(start_set[k]) for k in fitted}, **{pn: start[pn] for pn in e.param_names}}
     labels = [("final", "fitting cycles' estimate"), ("final", "start set with the effect's estimate")]
-    tasks = [(0, (prob.to_spec(), x0)), (1, (prob.to_spec(), x1))]
+    # the first start sits next to its optimum (more cycles of the same conditions): single-shooting
+    # Gauss-Newton with exact sensitivities finishes it in a few steps where the multiple-shooting
+    # NLP pays its set-up and end game (full-size bench: discovery 388 s with IPOPT here, 278 s
+    # without a final fit); the second start is a whole fit from afar: IPOPT
+    tasks = [(0, (prob.to_spec(), x0, "lsq_exact")), (1, (prob.to_spec(), x1, "ipopt"))]
 
     def run(i):
-        return run_tasks(_refit_task, {"labels": labels, "threads": 2}, tasks[i:i + 1], workers=1, run_dir=run_dir,
+        return run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": 30}, tasks[i:i + 1], workers=1,
+                         run_dir=run_dir,
                          resume=resume, progress=progress, label="final fit", journal=f"final_{i}.jsonl")
 
     recs = run(0)
