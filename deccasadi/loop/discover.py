@@ -489,6 +489,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                     c["heldout_condition_gain"] = None
                     passes = False
             c["passes"] = bool(passes)
+            if not passes:  # intervals only where a candidate can be reported (a selected one gets the final's)
+                c["intervals"] = None
+                out.append(c)
+                continue
             try:
                 from ..fit.identifiability import analyze
 
