@@ -99,7 +99,7 @@ def make_case(shared, payload):
     raise FallError(f"case {payload}: every truth drawn falls")
 
 
-def resolution_at_truth(shared, payload) -> dict | None:
+def resolution_at_truth(shared, payload, case=None) -> dict | None:
     """What the data can tell about a library case's effect, at its truth: the Cramér–Rao
     relative SD of each score parameter (the base parameters free, on every cycle 2–8 of every
     condition, as the final estimate is fitted; σ² from the residual at the truth, i.e. the
@@ -112,7 +112,7 @@ def resolution_at_truth(shared, payload) -> dict | None:
     effect = payload[0]
     if effect is None or effect not in VISIBLE:
         return None
-    trials, _, _, truth, eff, _ = make_case(shared, payload)
+    trials, _, _, truth, eff, _ = case or make_case(shared, payload)  # ``case``: make_case's, if made already
     e = EFFECTS[effect]
     conds = _conditions(trials, 0.01, None)
     prob = _problem(conds, truth.replace(**eff), tuple(shared["fitted"]) + e.param_names, (effect,), 8)
@@ -132,7 +132,8 @@ def run_case(shared, index, payload) -> dict:
 
     effect, seed = payload
     fitted = shared["fitted"]
-    trials, subj, nominal, truth, eff, noise = make_case(shared, payload)
+    case = make_case(shared, payload)
+    trials, subj, nominal, truth, eff, noise = case
     t0 = time.perf_counter()
     res = discover(trials, fitted=fitted, base=nominal, n_refit=shared["n_refit"], workers=1, augment=True)
     rec = {"index": index, "success": True, "truth_effect": effect, "truth_values": eff, "subject": subj,
@@ -155,7 +156,7 @@ def run_case(shared, index, payload) -> dict:
             rec["param_errors_fit_cycles"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None
                                               for pn in EFFECTS[effect].score}
         rec["heldout_after"] = c["ssr_heldout"]
-    rec["resolution"] = resolution_at_truth(shared, payload)
+    rec["resolution"] = resolution_at_truth(shared, payload, case)
     a = res.get("augmentation")
     if a:
         rec["augmentation"] = {"effect": a["effect"], "entry_point": a["entry_point"], "shape": a["shape"],

@@ -674,9 +674,16 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
                          run_dir=run_dir,
                          resume=resume, progress=progress, label="final fit", journal=f"final_{i}.jsonl")
 
+    ends = {}  # index -> simulated error of the start's end (each simulated once)
+
+    def end_error(r):
+        if r["index"] not in ends:
+            ends[r["index"]] = _ssr_against(prob, r["params"], condsAll)[0] if r.get("params") else None
+        return ends[r["index"]]
+
     recs = run(0)
-    first = _ssr_against(prob, recs[0]["params"], condsAll)[0] if recs and recs[0].get("params") else np.inf
-    retry = floor_all is None or not first <= FINAL_RETRY_FLOOR * floor_all
+    first = end_error(recs[0]) if recs else None
+    retry = floor_all is None or first is None or not first <= FINAL_RETRY_FLOOR * floor_all
     if retry:
         recs = recs + run(1)
     e0 = _ssr_against(prob, x0, condsAll)[0]
@@ -685,7 +692,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
            "second_start": bool(retry)}
     best, best_e = None, e0
     for r in sorted(recs, key=lambda r: r["index"]):
-        ei = _ssr_against(prob, r["params"], condsAll)[0] if r.get("params") else None
+        ei = end_error(r)
         out["starts"].append({"start": labels[r["index"]][1], "objective": ei, "status": r.get("status"),
                               "converged": bool(r.get("converged")), "reason": r.get("reason")})
         # a converged end a hair above its start is the same point (the multiple-shooting optimum and

@@ -147,10 +147,15 @@ def _sat_actuator(ctx, e):
 
 
 # --- hip_ankle_coupling, vestibular_dead_zone (not in the library: tests of discovery) -----------
+def _joint_angles(ctx):
+    """(ankle, hip) joint angles: leg to foot (support surface), trunk to leg."""
+    s, u = ctx.sig, ctx.u
+    return s["LS"] - u["FS"], s["TS"] - s["LS"]
+
+
 def _coupling_passive(ctx, e):
-    s, p, u = ctx.sig, ctx.p, ctx.u
-    lf = s["LS"] - u["FS"]
-    tl = s["TS"] - s["LS"]
+    s, p = ctx.sig, ctx.p
+    lf, tl = _joint_angles(ctx)
     k = p["k_ah"]  # a biarticular-like passive coupling: each joint's torque depends on the other's angle
     s["T_pas_a"] = s["T_pas_a"] - k * tl
     s["T_pas_h"] = s["T_pas_h"] - k * lf
@@ -333,7 +338,7 @@ def _shape_signal(ctx, stage, sig, shape):
     s, p = ctx.sig, ctx.p
     if stage == "passive":
         ankle = sig == "lf"
-        x = s["LS"] - ctx.u["FS"] if ankle else s["TS"] - s["LS"]
+        x = _joint_angles(ctx)[0 if ankle else 1]
         k = p["kpas_a"] if ankle else p["kpas_h"]
         key = "T_pas_a" if ankle else "T_pas_h"
         s[key] = s[key] + k * x - k * shape(x)
@@ -341,12 +346,13 @@ def _shape_signal(ctx, stage, sig, shape):
         s[sig] = shape(s[sig])
 
 
-def _aug_static(entry):
+def _aug_shaped(entry, pn, shape):
+    """The hook of a one-parameter static map ``shape(x, value of pn, X)`` at ``entry``
+    (the static and the threshold families)."""
     stage, sig, X, _ = ENTRY_POINTS[entry]
-    pn = f"c3_{entry}"
 
     def hook(ctx, e):
-        _shape_signal(ctx, stage, sig, lambda x: odd_shape(x, ctx.p[pn], X))
+        _shape_signal(ctx, stage, sig, lambda x: shape(x, ctx.p[pn], X))
 
     return hook
 
@@ -387,16 +393,6 @@ def threshold_shape(x, T, X):
     return dead_zone_smooth(x, T, smoothing_width(T, 1e-4 * X))
 
 
-def _aug_threshold(entry):
-    stage, sig, X, _ = ENTRY_POINTS[entry]
-    pn = f"t_{entry}"
-
-    def hook(ctx, e):
-        _shape_signal(ctx, stage, sig, lambda x: threshold_shape(x, ctx.p[pn], X))
-
-    return hook
-
-
 #: Cross-joint augmentations: the other joint's signal leaks into an entry point (a term the
 #: one-signal shapes above cannot carry). ``aug_cross_<entry>`` adds g·(X/X')·x' at ``entry``
 #: (x' the same signal of the other joint, X, X' their typical sizes; at a passive entry the
@@ -417,11 +413,6 @@ def entry_words(entry: str) -> str:
     if entry == COUPLING_ENTRY:
         return "passive ankle and hip torques (a symmetric ankle–hip stiffness coupling)"
     return ENTRY_POINTS[entry][3]
-
-
-def _joint_angles(ctx):
-    s, u = ctx.sig, ctx.u
-    return s["LS"] - u["FS"], s["TS"] - s["LS"]
 
 
 def _aug_cross(entry):
@@ -486,11 +477,11 @@ def _augmentations():
         pt, pc, pg, pk = f"t_{entry}", f"c3_{entry}", f"g_{entry}", f"tau_{entry}"
         out.append(_augmentation(
             "threshold", entry, f"dead zone (threshold) on the {words}", pt, f"T_{{{entry}}}", unit, 0.0, X,
-            f"threshold of a dead zone on the {words}", {pt: 0.1 * X}, {stage: _aug_threshold(entry)}, "threshold"))
+            f"threshold of a dead zone on the {words}", {pt: 0.1 * X}, {stage: _aug_shaped(entry, pt, threshold_shape)}, "threshold"))
         out.append(_augmentation(
             "static", entry, f"static odd nonlinearity on the {words}", pc, f"c_{{3,{entry}}}", "1", -5.0, 5.0,
             f"shape coefficient on the {words} (> 0 saturating, < 0 growing; at |x| = {X:g})", {pc: 0.5},
-            {stage: _aug_static(entry)}))
+            {stage: _aug_shaped(entry, pc, odd_shape)}))
         hook, update = _aug_dynamic(entry)
         out.append(_augmentation(
             "dynamic", entry, f"first-order lag blended into the {words}", pg, f"g_{{{entry}}}", "1", -0.9, 2.0,
