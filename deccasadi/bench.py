@@ -306,4 +306,4 @@ def bench_discover(quick: bool = False) -> dict:
         res = discover(trials, starts=1, seed=0, run_dir=tmp, n_refit=2 if quick else 3)
     return {"discover_s": round(time.perf_counter() - t0, 1), "discover_selected": res["selected"],
             "discover_truth": "force_lag", "discover_before": res["baseline"]["objective"],
-            "discover_after": res["after"]["objective"]}
+            "discover_after": res["after"]["objective"], "discover_stages_s": res.get("timing_s")}

@@ -121,7 +121,8 @@ def discovery_report_sections(res: dict, figs) -> list:
     rows = [[r["effect"], "library" if r["library"] else ("augmentation" if r["augmentation"] else "-"),
              f"{r['score']:.3g}", f"{r['p_value']:.2g}"] for r in res["ranking"][:12]]
     crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), c.get("heldout_condition_gain"),
-             c.get("explained_fraction"), c.get("passes")] for c in res["candidates"]]
+             c.get("explained_fraction"), ", ".join(c.get("on_bound") or []) or "-", c.get("passes")]
+            for c in res["candidates"]]
     band = lambda R: ", ".join(f"{k} {100 * v:.0f} %" for k, v in R["pooled"]["by_band"].items())  # noqa: E731
     b0, b1 = res["baseline"], res["after"]
     err = (f"E_tot (all cycles) before {b0['objective']:.4g}, after {b1['objective']:.4g}; on the held-out cycles "
@@ -163,8 +164,11 @@ def discovery_report_sections(res: dict, figs) -> list:
          ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
         ("Ranking (score test, best 12)", table(rows, ["candidate", "kind", "score", "p"]), []),
         ("Refitted candidates", table(crow, ["candidate", "ΔBIC", "held-out cycles gain", "held-out condition gain",
-                                              "explained", "passes"]), []),
+                                              "explained", "on its bound", "passes"]), []),
     ]
+    if res.get("timing_s"):
+        sections.append(("Wall time by stage", ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in res["timing_s"].items())
+                         + f"; total {res['wall_s']:.1f} s.", []))
     return sections
 
 

@@ -176,3 +176,29 @@ def test_score_test_points_a_passive_coupling_to_the_cross_joint_family():
         [d["effect"] for d in augs[:5]]
     assert augs[0]["p_value"] < 1e-6
     assert ranking[0]["augmentation"], [d["effect"] for d in ranking[:5]]
+
+
+def test_a_library_effect_on_the_bound_of_its_range_is_flagged():
+    """A parameter pushed to a bound other than its null is flagged (the zoo's proprioceptive
+    delay was claimed as torque feedback with τ_tf = 0.5 s, its floor); a null-valued bound, an
+    interior value and the truths the zoo draws at random magnitudes are not."""
+    import importlib.util
+    from pathlib import Path
+
+    from deccasadi.loop.discover import on_bound
+
+    tf = EFFECTS["torque_feedback"]
+    assert on_bound(tf, {"g_tf": 0.24, "tau_tf": 0.5 + 1e-12}) == ["tau_tf"]
+    assert on_bound(tf, {"g_tf": 1.0, "tau_tf": 3.0}) == ["g_tf"]
+    assert on_bound(tf, {"g_tf": 0.0, "tau_tf": 3.0}) == []  # g_tf = 0 is the null (the effect off)
+    assert on_bound(tf, {"g_tf": 0.3, "tau_tf": 0.6}) == []
+    assert on_bound(EFFECTS["tilt_scale"], {"s_fs": 3.0}) == ["s_fs"]
+    assert on_bound(EFFECTS["activation_lag"], {"tau_act_a": 0.0, "tau_act_h": 0.02}) == []
+    spec = importlib.util.spec_from_file_location("zoo", Path(__file__).parents[1] / "problems" / "discovery_zoo.py")
+    zoo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(zoo)
+    rng = np.random.default_rng(0)
+    for name in zoo.VISIBLE:
+        for _ in range(300):
+            eff = zoo.draw_case(rng, name, FIT, 0.0)[3]
+            assert on_bound(EFFECTS[name], eff) == [], (name, eff)

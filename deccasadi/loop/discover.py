@@ -337,6 +337,28 @@ def _describe_cross(entry: str, params: dict) -> dict:
             "curve": {"x": x, "y": slope * x, "kind": "cross", "x_label": xl, "y_label": yl}}
 
 
+#: a fitted effect parameter within this fraction of its range of a bound that is not its null
+#: value is "on its bound"
+ON_BOUND = 1e-4
+
+
+def on_bound(effect, params: dict) -> list:
+    """The parameters of ``effect`` that ``params`` put on a bound of their range other than the
+    null value. A library effect the fit pushes to the edge of its plausible range is not the
+    mechanism at the value it was fitted at: it is standing in for something the library lacks
+    (e.g. positive torque feedback with τ_tf at its 0.5-s floor standing in for an extra
+    proprioceptive delay); such a candidate is not claimed."""
+    out = []
+    for p in effect.params:
+        v, tol = params.get(p.name), ON_BOUND * (p.upper - p.lower)
+        if v is None:
+            continue
+        for b in (p.lower, p.upper):
+            if abs(v - b) <= tol and not (p.default is not None and abs(p.default - b) <= tol):
+                out.append(p.name)
+    return out
+
+
 def heldout_gain(before: float, after: float) -> float:
     """Relative reduction of a held-out error, (before − after) / before. A model that falls
     (error ∞) where the base also falls gains nothing; one that stays up where the base falls
@@ -367,6 +389,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from .residuals import attribute, residual_analysis, stimulus_lines
 
     t_start = time.perf_counter()
+    timing = {}  # wall time of each stage, s
+
+    def lap(stage, t0):
+        timing[stage] = round(time.perf_counter() - t0, 2)
+        return time.perf_counter()
     for tr in trials:
         if tr.cycles < 8:
             raise InputError(f"{tr.path}: discovery needs 8 cycles (fit on 2, 4, 6, 8; test on 3, 5, 7), "
@@ -382,6 +409,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     amp = [float(np.max(np.abs(c.stimulus.channels.get("FS", np.zeros(1))))) for c in condsAll]
     ic = int(np.argmax(amp)) if len(condsAll) >= 2 else None
     keepC = [i for i in range(len(condsAll)) if i != ic]
+    t = time.perf_counter()
     # 2. base fit on A
     probA = _problem(condsA, start_set, FITTED, (), cyc)
     pts = [base_start] if base_start else None
@@ -404,12 +432,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             d = a.measured[k] - b.measured[k]
             sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * (1 / 4) / (1 / 4 + 1 / 3) / float(np.mean(a.measured[k] ** 2) + 1e-300)
     resid = residual_analysis(probAll, base_fit["params"])
+    t = lap("base_fit", t)
     # 4. score tests: the library and the augmentations, one sensitivity pass
     lib = list(effects or LIBRARY)
     cands = lib + (list(AUGMENTATIONS) if augment else [])
     ranking, r_base = score_candidates(condsA, base_params, FITTED, cands, cyc)
     corr = {d["effect"]: d.pop("_correction") for d in ranking}
     N = sum(2 * c.stimulus.n for c in condsA)
+    t = lap("score_tests", t)
 
     def refit_round(names):
         """Refit the candidates ``names`` on A (all conditions) and on A without the held-out
@@ -488,6 +518,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 else:
                     c["heldout_condition_gain"] = None
                     passes = False
+            bound = on_bound(e, params) if e.library else []
+            if bound:
+                c["on_bound"] = bound
+                c["note"] = (", ".join(f"{pn} = {params[pn]:.4g}" for pn in bound)
+                             + " on the bound of its range: the effect stands in for something else; not claimed")
+                passes = False
             c["passes"] = bool(passes)
             if not passes:  # intervals only where a candidate can be reported (a selected one gets the final's)
                 c["intervals"] = None
@@ -524,6 +560,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
     candidates, ssrC0 = refit_round(top) if top else ([], None)
     passing = [c for c in candidates if c.get("passes")]
+    t = lap("library_refits", t)
     selected, confidence, verdict, ambiguous = None, None, "", []
     after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
     if passing:
@@ -548,6 +585,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         else:
             verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
                        f"{100 * confidence:.0f} % of the reducible error: not claimed")
+    bound_limited = [c for c in candidates if c.get("on_bound")]
+    if bound_limited and not passing:
+        verdict = "; ".join(f"{c['effect']} would explain {100 * c['explained_fraction']:.0f} % of the reducible error only with "
+                            + ", ".join(c["on_bound"]) + " on the bound of its range: not claimed" for c in bound_limited)
     equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
                     and any(a["effect"] in q["effects"] for a in ambiguous)]
     # 7. beyond the library
@@ -586,6 +627,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 + (f", resembling {near}" if augmentation["resembles"] else "")
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
+        t = lap("augmentation_refits", t)
     # 8. the selected library effect's final estimate, on every cycle (2-8) of every condition: the
     # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
     final = None
@@ -600,6 +642,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             after = {"objective": e1, "vaf": v1}
         else:
             final.pop("all_params", None)
+        t = lap("final_estimate", t)
     if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
         verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "
@@ -636,6 +679,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                       "heldout_condition": condsAll[ic].name if ic is not None else None,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT},
         "wall_s": time.perf_counter() - t_start,
+        "timing_s": timing,
         "_spectra": resid["spectra"],
         "_conds": condsAll,
         "_fits": (fit_before, fit_after),
@@ -708,6 +752,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
         out.update(status=best.get("status"), start=labels[best["index"]][1])
     out.update(params={pn: params[pn] for pn in e.param_names}, objective=best_e, all_params=dict(params),
                converged=conv)
+    out["on_bound"] = on_bound(e, params)
     try:
         ident = analyze(prob, params, converged=conv, reason="" if conv else "the final fits did not improve on it")
         out["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
