@@ -13,7 +13,9 @@ SD in 1e-4–5e-4 rad, three BalRoom-like conditions, 8 cycles:
   angle (four cascaded lags: no augmentation has that form; added last, cases 27–28);
 * 3 clean cases.
 
-A case whose truth falls is redrawn. Discovery fits the 22 base parameters from the
+A case whose truth falls is redrawn; one whose truth oscillates by itself is kept (a user's
+data can do that too), and each case records how far its cycles are from a periodic steady
+state (``loop.residuals.cycle_variation``: the cycle-to-cycle variation against white noise). Discovery fits the 22 base parameters from the
 subject's Table IIa values (within ±25 % of the truth: the base truth was drawn around
 them) and is told nothing about the effect. Per case: what was selected, the augmentation
 and its entry point, the parameters' errors, the held-out errors. Targets (issue 13):
@@ -35,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import FallError  # noqa: E402
 from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
+from deccasadi.loop.residuals import PERIODIC_RATIO  # noqa: E402
 from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
@@ -142,7 +145,8 @@ def run_case(shared, index, payload) -> dict:
            "augmentation": None, "verdict": res["verdict"], "wall_s": time.perf_counter() - t0,
            "heldout_before": res["baseline"]["objective_heldout"],
            "heldout_condition_before": res["baseline"]["objective_heldout_condition"],
-           "ranking_top": [r["effect"] for r in res["ranking"][:5]]}
+           "ranking_top": [r["effect"] for r in res["ranking"][:5]],
+           "periodicity": {k: res["periodicity"][k] for k in ("ratio", "peak_hz", "signal", "periodic")}}
     if res["selected"]:
         c = next(c for c in res["candidates"] if c["effect"] == res["selected"])
         fin = res.get("final") or {}
@@ -189,7 +193,8 @@ def judge(rec) -> dict:
         covered = all(iv[pn][0] <= tv[pn] <= iv[pn][1] for pn in errs)
     res = rec.get("resolution") or {}
     return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within,
-            "truth_in_interval": covered, "resolved": res.get("resolved_to_10pct")}
+            "truth_in_interval": covered, "resolved": res.get("resolved_to_10pct"),
+            "periodic": (rec.get("periodicity") or {}).get("periodic")}
 
 
 def main(argv=None):
@@ -252,6 +257,7 @@ def main(argv=None):
                                                  "truth_in_interval"),
                "library_resolved": frac([r for r in lib if r["judged"]["resolved"] is not None], "resolved"),
                "library_resolved_named_right": frac([r for r in lib if r["judged"]["resolved"]], "right"),
+               "library_periodic_named_right": frac([r for r in lib if r["judged"]["periodic"]], "right"),
                "median_case_s": float(np.median([r["wall_s"] for r in ok])) if ok else None}
     fig = save(confusion_matrix(ok), out / "confusion.png")
     write_result(out, {"summary": summary, "cases": recs}, options=vars(a), seed=a.seed)
@@ -259,7 +265,7 @@ def main(argv=None):
              r["judged"]["right"], ", ".join(f"{k} {100 * v:+.1f} %" for k, v in (r.get("param_errors") or {}).items()
                                            if v is not None),
              ", ".join(f"{k} {100 * v:.1f} %" for k, v in ((r.get("resolution") or {}).get("relative_sd") or {}).items()),
-             f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
+             _ratio(r), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
     write_report(out, "Discovery zoo", [
         ("Summary", f"{len(ok)} of {len(cases)} cases ran. Library effects named right with their parameters within "
          f"10 %: {_share(lib, 'right')}; clean, nothing claimed: {_share(clean, 'right')}; outside the library, no "
@@ -269,11 +275,13 @@ def main(argv=None):
          f"{_share([r for r in lib if r['judged']['truth_in_interval'] is not None], 'truth_in_interval')}. "
          f"Library cases whose data resolve the effect's parameters to 10 % (Cramér–Rao at the truth, twice the SD "
          f"within 10 %): {_share([r for r in lib if r['judged']['resolved'] is not None], 'resolved')}; of those, "
-         f"named right: {_share([r for r in lib if r['judged']['resolved']], 'right')}.",
+         f"named right: {_share([r for r in lib if r['judged']['resolved']], 'right')}. Library cases whose data are a "
+         f"periodic steady state (cycle-to-cycle variation at most {PERIODIC_RATIO:g}× white noise, "
+         f"`loop.residuals.cycle_variation`), named right: {_share([r for r in lib if r['judged']['periodic']], 'right')}.",
          [fig.name]),
         ("By effect", table(_by_effect(ok), ["truth", "cases", "right", "named / right entry"]), []),
         ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error",
-                                "Cramér–Rao SD at the truth", "noise", "s"]), []),
+                                "Cramér–Rao SD at the truth", "cycle variation / white noise", "noise", "s"]), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0
@@ -288,6 +296,12 @@ def _by_effect(recs) -> list:
         key = {"library": "named", "outside": "augmentation_right"}.get(j[0]["kind"])
         rows.append([t, len(rs), sum(x["right"] for x in j), sum(x[key] for x in j) if key else "-"])
     return rows
+
+
+def _ratio(rec) -> str:
+    """The case's cycle-to-cycle variation against white noise, and where it peaks."""
+    pv = rec.get("periodicity") or {}
+    return f"{pv['ratio']:.3g} (peak {pv['peak_hz']:.2g} Hz)" if pv.get("ratio") is not None else "-"
 
 
 def _share(recs, key) -> str:

@@ -202,3 +202,22 @@ def test_a_library_effect_on_the_bound_of_its_range_is_flagged():
         for _ in range(300):
             eff = zoo.draw_case(rng, name, FIT, 0.0)[3]
             assert on_bound(EFFECTS[name], eff) == [], (name, eff)
+
+
+def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscillation():
+    """Periodic sway plus white noise: the cycles vary as much as the noise (ratio ≈ 1). The
+    same trials with a 2.7-Hz oscillation whose phase drifts from cycle to cycle (not a
+    harmonic of the 4-s cycle; amplitude 5x the noise SD): not periodic, the peak found there."""
+    from deccasadi.loop.residuals import PERIODIC_RATIO, cycle_variation
+
+    trials, _ = _trials(seed=3)
+    cv = cycle_variation(trials)
+    assert cv["periodic"] and 0.8 < cv["ratio"] < 1.3, cv
+    osc = []
+    for tr in trials:
+        data = dict(tr.data)
+        data["TS"] = data["TS"] + 5 * 2e-4 * np.sin(2 * np.pi * 2.7 * tr.t)
+        osc.append(Trial(tr.path, tr.t, data, tr.meta))
+    cv = cycle_variation(osc)
+    assert not cv["periodic"] and cv["ratio"] > 3 * PERIODIC_RATIO, cv
+    assert abs(cv["peak_hz"] - 2.7) <= 0.25 and cv["signal"].endswith(":TS")

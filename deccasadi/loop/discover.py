@@ -386,7 +386,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from ..fit.runner import run_tasks
     from ..model.parameters import FITTED as FITTED_ALL
     from ..model.parameters import ParameterSet
-    from .residuals import attribute, residual_analysis, stimulus_lines
+    from .residuals import attribute, cycle_variation, residual_analysis, stimulus_lines
 
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
@@ -399,6 +399,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             raise InputError(f"{tr.path}: discovery needs 8 cycles (fit on 2, 4, 6, 8; test on 3, 5, 7), "
                              f"the trial has {tr.cycles}")
     cyc = min(tr.cycles for tr in trials)
+    periodicity = cycle_variation(trials)
     condsA = _conditions(trials, dt, CYCLES_A)
     condsB = _conditions(trials, dt, CYCLES_B)
     condsAll = _conditions(trials, dt, None)
@@ -586,9 +587,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
                        f"{100 * confidence:.0f} % of the reducible error: not claimed")
     bound_limited = [c for c in candidates if c.get("on_bound")]
-    if bound_limited and not passing:
-        verdict = "; ".join(f"{c['effect']} would explain {100 * c['explained_fraction']:.0f} % of the reducible error only with "
-                            + ", ".join(c["on_bound"]) + " on the bound of its range: not claimed" for c in bound_limited)
+    if bound_limited and selected is None:
+        words = [f"{c['effect']} would explain {100 * c['explained_fraction']:.0f} % of the reducible error only with "
+                 + ", ".join(c["on_bound"]) + " on the bound of its range: not claimed" for c in bound_limited]
+        verdict = "; ".join(([verdict] if verdict else []) + words)
     equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
                     and any(a["effect"] in q["effects"] for a in ambiguous)]
     # 7. beyond the library
@@ -649,6 +651,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                    + (f"residual sits mostly off every stimulus's lines ({100 * top_in[1]:.0f} %), " if top_in[0] == "none"
                       else f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), ")
                    + f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
+    if periodicity["periodic"] is False:
+        verdict += (f". Caveat: the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much "
+                    f"as white measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz: a "
+                    "self-sustained oscillation, spontaneous sway or a drift); cycle averages carry that as noise, which "
+                    "raises the noise floor and can hide an effect")
     resid_after = resid
     if after_effect is not None:
         ea = EFFECTS[after_effect]
@@ -675,6 +682,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "after": after,
         "params": after_params,
         "noise_floor": floor,
+        "periodicity": periodicity,
         "criterion": {"fit_on_cycles": [c + 1 for c in CYCLES_A], "heldout_cycles": [c + 1 for c in CYCLES_B],
                       "heldout_condition": condsAll[ic].name if ic is not None else None,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT},

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "INPUT_CHANNELS"]
+__all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
+           "INPUT_CHANNELS", "PERIODIC_RATIO"]
 
 INPUT_CHANNELS = {"FS": "FS", "VS": "VS", "F_h": "F_h", "F_s": "F_s", "a_b": "a_b"}
 
@@ -49,6 +50,38 @@ def attribute(residual, lines: dict, period: float, f_split: float = 0.5) -> dic
     by_band = {"low": float(P[(f > 0) & (f < f_split)].sum() / total) if total else 0.0,
                "high": float(P[f >= f_split].sum() / total) if total else 0.0}
     return {"power": total / n**2, "by_input": by_input, "by_band": by_band, "f_split_hz": f_split}
+
+
+#: cycles whose variation is at most this multiple of white measurement noise count as periodic
+PERIODIC_RATIO = 3.0
+
+
+def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
+    """Are the trials' cycles a periodic steady state? Per trial and sway signal, the deviation
+    of each cycle (after the first ``skip``) from their mean, its power against that of a white
+    measurement noise at the level of its power above ``f_noise`` Hz (where sway has next to
+    none): ``ratio`` ≈ 1 for a periodic response plus white noise, ≫ 1 when the sway changes
+    from cycle to cycle (a self-sustained oscillation, spontaneous sway, a drift); ``peak_hz``
+    is where the deviation's power peaks (of the worst signal). Cycle averaging (Eq. 7) and the
+    A/B noise floor assume the first case."""
+    worst, by = None, {}
+    for tr in trials:
+        n = tr.samples_per_cycle
+        f = np.fft.rfftfreq(n, tr.dt)
+        hi = f >= min(f_noise, 0.5 * f[-1])
+        for k in ("LS", "TS"):
+            x = np.asarray(tr.data[k][:tr.cycles * n], float).reshape(tr.cycles, n)[skip:]
+            P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)[1:]
+            level = float(np.mean(P[hi[1:]]))
+            ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
+            rec = {"ratio": ratio, "peak_hz": float(f[1:][np.argmax(P)])}
+            by[f"{tr.condition}:{k}"] = rec
+            if worst is None or ratio > worst[1]["ratio"]:
+                worst = (f"{tr.condition}:{k}", rec)
+    if worst is None:
+        return {"ratio": None, "peak_hz": None, "signal": None, "periodic": None, "by_signal": by}
+    return {"ratio": worst[1]["ratio"], "peak_hz": worst[1]["peak_hz"], "signal": worst[0],
+            "periodic": bool(worst[1]["ratio"] <= PERIODIC_RATIO), "by_signal": by}
 
 
 def whiteness(residual, max_lag: int | None = None) -> dict:
