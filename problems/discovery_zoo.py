@@ -145,7 +145,7 @@ def run_case(shared, index, payload) -> dict:
            "augmentation": None, "verdict": res["verdict"], "wall_s": time.perf_counter() - t0,
            "heldout_before": res["baseline"]["objective_heldout"],
            "heldout_condition_before": res["baseline"]["objective_heldout_condition"],
-           "ranking_top": [r["effect"] for r in res["ranking"][:5]],
+           "ranking_top": [r["effect"] for r in res["ranking"][:5]], "demoted": res.get("demoted"),
            "periodicity": {k: res["periodicity"][k] for k in ("ratio", "peak_hz", "signal", "periodic")}}
     if res["selected"]:
         c = next(c for c in res["candidates"] if c["effect"] == res["selected"])

@@ -221,3 +221,21 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
     cv = cycle_variation(osc)
     assert not cv["periodic"] and cv["ratio"] > 3 * PERIODIC_RATIO, cv
     assert abs(cv["peak_hz"] - 2.7) <= 0.25 and cv["signal"].endswith(":TS")
+
+
+def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeypatch):
+    """The wiring of the bound rule: with force_lag's τ_F declared on a bound, the force-lag
+    data that name it otherwise (the CLI test above) claim nothing, say why, record the
+    demoted effect with its estimate on all the data, and report the base model's error."""
+    import deccasadi.loop.discover as D
+
+    real = D.on_bound
+    monkeypatch.setattr(D, "on_bound", lambda e, p: ["tau_f"] if e.name == "force_lag" else real(e, p))
+    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
+    res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False)
+    assert res["selected"] is None and res["best_candidate"] == "force_lag"
+    assert res["demoted"]["effect"] == "force_lag" and res["demoted"]["on_bound"] == ["tau_f"]
+    assert res["demoted"]["params"] == res["final"]["params"]  # judged on the estimate on all the data
+    assert "on the bound of its range" in res["verdict"] and "not claimed" in res["verdict"]
+    assert res["after"]["objective"] == res["baseline"]["objective"]

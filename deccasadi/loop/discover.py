@@ -29,15 +29,17 @@ Procedure (``discover``; docs/model.md, "Discovery")
    equivalences between library effects are named (torque feedback with G → 1 is integral
    action with K_I = 1/τ). The **confidence** of the choice is the fraction of the
    reducible error on A it removes, clipped to [0, 1]; below 0.75 nothing is claimed.
-7. **Beyond the library**: when no library candidate is selected, the best augmentations
-   are refitted and judged by the same three tests; one that passes is reported as
-   ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
-   the held-out errors before and after, and the library effect its correction resembles.
-8. **Final estimate**: a selected library effect is refitted on every cycle, 2–8, of every
+7. **Final estimate**: a selected library effect is refitted on every cycle, 2–8, of every
    condition from its fit on A, and, if that leaves more than 1.5× the noise floor, also from
    the start set with the effect at A's values (the lower error wins); its values and 95 %
    intervals are reported as ``final`` (the splits were for choosing; the estimate uses all
-   the data).
+   the data). If that estimate (A's without a final fit) puts a parameter on a bound of its
+   range other than its null, the effect is not claimed (``demoted``): it stands in for
+   something the library lacks.
+8. **Beyond the library**: when no library candidate is selected, the best augmentations
+   are refitted and judged by the same three tests; one that passes is reported as
+   ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
+   the held-out errors before and after, and the library effect its correction resembles.
 """
 from __future__ import annotations
 
@@ -519,12 +521,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 else:
                     c["heldout_condition_gain"] = None
                     passes = False
-            bound = on_bound(e, params) if e.library else []
-            if bound:
-                c["on_bound"] = bound
-                c["note"] = (", ".join(f"{pn} = {params[pn]:.4g}" for pn in bound)
-                             + " on the bound of its range: the effect stands in for something else; not claimed")
-                passes = False
+            c["on_bound"] = on_bound(e, params)  # judged on the reported estimate, after the final fit
             c["passes"] = bool(passes)
             if not passes:  # intervals only where a candidate can be reported (a selected one gets the final's)
                 c["intervals"] = None
@@ -586,14 +583,37 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         else:
             verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
                        f"{100 * confidence:.0f} % of the reducible error: not claimed")
-    bound_limited = [c for c in candidates if c.get("on_bound")]
-    if bound_limited and selected is None:
-        words = [f"{c['effect']} would explain {100 * c['explained_fraction']:.0f} % of the reducible error only with "
-                 + ", ".join(c["on_bound"]) + " on the bound of its range: not claimed" for c in bound_limited]
-        verdict = "; ".join(([verdict] if verdict else []) + words)
     equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
                     and any(a["effect"] in q["effects"] for a in ambiguous)]
-    # 7. beyond the library
+    # 7. the selected library effect's final estimate, on every cycle (2-8) of every condition: the
+    # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
+    final = None
+    if final_refit and selected is not None:
+        final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
+                           progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)))
+        if final.get("all_params"):
+            after_params = final.pop("all_params")
+            probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
+                             FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
+            e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
+            after = {"objective": e1, "vaf": v1}
+        else:
+            final.pop("all_params", None)
+        t = lap("final_estimate", t)
+    # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
+    # parameter on a bound of its range other than its null is standing in for something else
+    reported = (final or {}).get("params") or (best or {}).get("params") or {}
+    bound = on_bound(EFFECTS[selected], reported) if selected is not None else []
+    demoted = None
+    if bound:
+        demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
+        verdict = (f"{selected} would explain {100 * confidence:.0f} % of the reducible error, but its estimate"
+                   + (" on all the data" if (final or {}).get("params") else "") + " puts "
+                   + ", ".join(f"{pn} = {reported[pn]:.4g}" for pn in bound)
+                   + " on the bound of its range: it stands in for something else; not claimed")
+        selected = None
+        after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
+    # 8. beyond the library
     augmentation = None
     if selected is None and augment:
         top_aug = [d["effect"] for d in ranking if d["augmentation"] and d["p_value"] < 0.05][:n_augment]
@@ -630,21 +650,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
         t = lap("augmentation_refits", t)
-    # 8. the selected library effect's final estimate, on every cycle (2-8) of every condition: the
-    # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
-    final = None
-    if final_refit and selected is not None:
-        final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                           progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)))
-        if final.get("all_params"):
-            after_params = final.pop("all_params")
-            probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
-                             FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
-            e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
-            after = {"objective": e1, "vaf": v1}
-        else:
-            final.pop("all_params", None)
-        t = lap("final_estimate", t)
     if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
         verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "
@@ -672,6 +677,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                                         "predicted_reduction_fraction", "step")} for d in ranking],
         "candidates": [{k: v for k, v in c.items() if k != "all_params"} for c in candidates],
         "selected": selected,
+        "demoted": demoted,
         "best_candidate": best["effect"] if best else None,
         "indistinguishable": ambiguous,
         "equivalences": equivalences,
