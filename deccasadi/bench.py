@@ -261,8 +261,10 @@ def markdown_table(b: dict) -> str:
     if "simulate_ms" in b:
         extra.append(f"One simulation of 3 conditions × 8 cycles: {b['simulate_ms']:.1f} ms (median of {b.get('repeats', '')}).")
     if "discover_s" in b:
+        st = b.get("discover_stages_s") or {}
         extra.append(f"Full-size discovery (3 conditions × 16-s cycles, 22 base parameters): {b['discover_s']:.0f} s, "
-                     f"selected {b.get('discover_selected')}.")
+                     f"selected {b.get('discover_selected')}"
+                     + (" (" + ", ".join(f"{k.replace('_', ' ')} {v:.0f} s" for k, v in st.items()) + ")" if st else "") + ".")
     if "freiburg_person_s" in b:
         extra.append(f"Freiburg FRFs: {b['freiburg_person_s']:.1f} s per person-eye (median of "
                      f"{b['freiburg_people_measured']}), all 98 projected {b['freiburg_all_s_projected']:.0f} s "
