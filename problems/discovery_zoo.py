@@ -15,9 +15,10 @@ SD in 1e-4–5e-4 rad, three BalRoom-like conditions, 8 cycles:
 
 A case whose truth falls is redrawn; one whose truth oscillates by itself is kept (a user's
 data can do that too), and each case records how far its cycles are from a periodic steady
-state (``loop.residuals.cycle_variation``: the cycle-to-cycle variation against white noise). Discovery fits the 22 base parameters from the
-subject's Table IIa values (within ±25 % of the truth: the base truth was drawn around
-them) and is told nothing about the effect. Per case: what was selected, the augmentation
+state (``loop.residuals.cycle_variation``: the cycle-to-cycle variation against white
+noise). Discovery fits the 22 base parameters from the subject's Table IIa values (within
+±25 % of the truth: the base truth was drawn around them) and is told nothing about the
+effect. Per case: what was selected, the augmentation
 and its entry point, the parameters' errors, the held-out errors. Targets (issue 13):
 library effects named right ≥ 90 % with their parameters within 10 %; clean: nothing in
 every case; outside the library: no library effect claimed ≥ 90 %, the augmentation at the
