@@ -239,3 +239,20 @@ def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeyp
     assert res["demoted"]["params"] == res["final"]["params"]  # judged on the estimate on all the data
     assert "on the bound of its range" in res["verdict"] and "not claimed" in res["verdict"]
     assert res["after"]["objective"] == res["baseline"]["objective"]
+
+
+def test_the_zoo_judges_an_interval_only_where_one_was_given():
+    """A named effect whose final fit did not converge has no interval ([None, None]): not
+    judged (the judge crashed on it); a given interval is judged either way."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("zoo", Path(__file__).parents[1] / "problems" / "discovery_zoo.py")
+    zoo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(zoo)
+    rec = {"truth_effect": "force_lag", "selected": "force_lag", "indistinguishable": [], "truth_values": {"tau_f": 0.1},
+           "param_errors": {"tau_f": 0.01}, "intervals": {"tau_f": [None, None]}}
+    j = zoo.judge(rec)
+    assert j["right"] and j["truth_in_interval"] is None
+    assert zoo.judge({**rec, "intervals": {"tau_f": [0.09, 0.11]}})["truth_in_interval"] is True
+    assert zoo.judge({**rec, "intervals": {"tau_f": [0.102, 0.11]}})["truth_in_interval"] is False
