@@ -178,13 +178,21 @@ def test_score_test_points_a_passive_coupling_to_the_cross_joint_family():
     assert ranking[0]["augmentation"], [d["effect"] for d in ranking[:5]]
 
 
+def _zoo():
+    """problems/discovery_zoo.py as a module (it is a script, not part of the package)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("zoo", Path(__file__).parents[1] / "problems" / "discovery_zoo.py")
+    zoo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(zoo)
+    return zoo
+
+
 def test_a_library_effect_on_the_bound_of_its_range_is_flagged():
     """A parameter pushed to a bound other than its null is flagged (the zoo's proprioceptive
     delay was claimed as torque feedback with τ_tf = 0.5 s, its floor); a null-valued bound, an
     interior value and the truths the zoo draws at random magnitudes are not."""
-    import importlib.util
-    from pathlib import Path
-
     from deccasadi.loop.discover import on_bound
 
     tf = EFFECTS["torque_feedback"]
@@ -194,9 +202,7 @@ def test_a_library_effect_on_the_bound_of_its_range_is_flagged():
     assert on_bound(tf, {"g_tf": 0.3, "tau_tf": 0.6}) == []
     assert on_bound(EFFECTS["tilt_scale"], {"s_fs": 3.0}) == ["s_fs"]
     assert on_bound(EFFECTS["activation_lag"], {"tau_act_a": 0.0, "tau_act_h": 0.02}) == []
-    spec = importlib.util.spec_from_file_location("zoo", Path(__file__).parents[1] / "problems" / "discovery_zoo.py")
-    zoo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(zoo)
+    zoo = _zoo()
     rng = np.random.default_rng(0)
     for name in zoo.VISIBLE:
         for _ in range(300):
@@ -244,12 +250,7 @@ def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeyp
 def test_the_zoo_judges_an_interval_only_where_one_was_given():
     """A named effect whose final fit did not converge has no interval ([None, None]): not
     judged (the judge crashed on it); a given interval is judged either way."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location("zoo", Path(__file__).parents[1] / "problems" / "discovery_zoo.py")
-    zoo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(zoo)
+    zoo = _zoo()
     rec = {"truth_effect": "force_lag", "selected": "force_lag", "indistinguishable": [], "truth_values": {"tau_f": 0.1},
            "param_errors": {"tau_f": 0.01}, "intervals": {"tau_f": [None, None]}}
     j = zoo.judge(rec)

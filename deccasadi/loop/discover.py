@@ -602,8 +602,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         t = lap("final_estimate", t)
     # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
     # parameter on a bound of its range other than its null is standing in for something else
-    reported = (final or {}).get("params") or (best or {}).get("params") or {}
-    bound = on_bound(EFFECTS[selected], reported) if selected is not None else []
+    src = final if (final or {}).get("params") else best  # both carry on_bound of their params
+    reported = (src or {}).get("params") or {}
+    bound = (src or {}).get("on_bound") or [] if selected is not None else []
     demoted = None
     if bound:
         demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
