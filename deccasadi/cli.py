@@ -104,6 +104,11 @@ def cmd_fit(args):
     if res.get("vaf"):
         for c, v in res["vaf"].items():
             print(f"  {c}: VAF LS {100 * v['LS']:.2f} %  TS {100 * v['TS']:.2f} %")
+    from .loop.residuals import periodicity_caveat
+
+    caveat = periodicity_caveat(result.get("periodicity"))
+    if caveat:
+        print(f"caveat: {caveat}")
     print(f"wrote {Path(args.out) / 'result.json'}")
     return 0 if res.get("params") else 1
 

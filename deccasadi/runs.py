@@ -65,12 +65,19 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                         result["identifiability"]["profile"] = profile_intervals(prob, res["params"], ident, names)
                     except Exception as e:  # reported, never sinks the run (the fit is written either way)
                         result["identifiability"]["profile"] = {"error": f"{type(e).__name__}: {e}"}
+    from .data.io import read_trials
+    from .loop.residuals import cycle_variation, periodicity_caveat
+
+    # cycle averages (Eq. 7) assume a periodic steady state: say so when the data are not one
+    result["periodicity"] = cycle_variation(read_trials(trials), prob.skip)
+    caveat = periodicity_caveat(result["periodicity"])
     result["trials"] = [str(t) for t in trials]
     write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},
                  seed=seed)
     rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
-        ("Result", f"{res['message']}. E_tot = {res.get('objective')}\n\n" + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
+        ("Result", f"{res['message']}. E_tot = {res.get('objective')}\n\n"
+         + (f"**Caveat**: {caveat}.\n\n" if caveat else "") + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
          [f.name for f in figs]),
         ("Parameters", table([[k, v] for k, v in (res.get("params") or {}).items()], ["parameter", "value"]), []),
         *_profile_section(result.get("identifiability", {}).get("profile")),

@@ -81,3 +81,28 @@ def test_fit_profile_of_a_parameter_that_is_not_fitted_exits_2_before_fitting(tm
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--profile" in lines[0] and "'K_hp'" in lines[0] and "not a fitted parameter" in lines[0]
     assert not (tmp_path / "run" / "starts.jsonl").exists()  # refused before any fitting
+
+
+def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, capsys, monkeypatch):
+    """Cycle averages assume periodic sway. ``deccasadi fit`` on a trial whose trunk sway carries
+    a 2.7-Hz oscillation not locked to the cycle (5x the noise SD) records the cycle variation
+    in result.json and says so on the console and in report.md; on the same trial without it
+    it says nothing."""
+    from deccasadi.data.io import write_trial
+
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    src = tmp_path / "low.csv"
+    assert main(["simulate", "--condition", "low", "--cycles", "3", "--noise", "2e-4", "--out", str(src)]) == 0
+    tr = read_trial(src)
+    data = dict(tr.data)
+    data["TS"] = data["TS"] + 5 * 2e-4 * np.sin(2 * np.pi * 2.7 * tr.t)
+    osc = write_trial(tmp_path / "osc" / "low.csv", tr.t, data, tr.meta)
+    for trial, periodic in ((src, True), (osc, False)):
+        out = tmp_path / f"run_{periodic}"
+        capsys.readouterr()
+        assert main(["fit", str(trial), "--workers", "1", "--quiet", "--out", str(out)]) == 0
+        res = json.loads((out / "result.json").read_text())
+        assert res["periodicity"]["periodic"] is periodic, res["periodicity"]
+        said = "not a periodic steady state" in capsys.readouterr().out
+        assert said is (not periodic)
+        assert ("not a periodic steady state" in (out / "report.md").read_text()) is (not periodic)

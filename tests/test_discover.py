@@ -214,7 +214,7 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
     """Periodic sway plus white noise: the cycles vary as much as the noise (ratio ≈ 1). The
     same trials with a 2.7-Hz oscillation whose phase drifts from cycle to cycle (not a
     harmonic of the 4-s cycle; amplitude 5x the noise SD): not periodic, the peak found there."""
-    from deccasadi.loop.residuals import PERIODIC_RATIO, cycle_variation
+    from deccasadi.loop.residuals import PERIODIC_RATIO, cycle_variation, periodicity_caveat
 
     trials, _ = _trials(seed=3)
     cv = cycle_variation(trials)
@@ -227,6 +227,13 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
     cv = cycle_variation(osc)
     assert not cv["periodic"] and cv["ratio"] > 3 * PERIODIC_RATIO, cv
     assert abs(cv["peak_hz"] - 2.7) <= 0.25 and cv["signal"].endswith(":TS")
+    assert "not a periodic steady state" in periodicity_caveat(cv) and periodicity_caveat(cycle_variation(trials)) is None
+    # two cycles, the first skipped: one cycle cannot vary from the others, so nothing is told
+    n = trials[0].samples_per_cycle
+    short = [Trial(tr.path, tr.t[:2 * n], {k: v[:2 * n] for k, v in tr.data.items()}, tr.meta) for tr in osc]
+    assert short[0].cycles == 2
+    cv = cycle_variation(short)
+    assert cv["periodic"] is None and periodicity_caveat(cv) is None
 
 
 def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeypatch):

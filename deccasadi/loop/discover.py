@@ -388,7 +388,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from ..fit.runner import run_tasks
     from ..model.parameters import FITTED as FITTED_ALL
     from ..model.parameters import ParameterSet
-    from .residuals import attribute, cycle_variation, residual_analysis, stimulus_lines
+    from .residuals import attribute, cycle_variation, periodicity_caveat, residual_analysis, stimulus_lines
 
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
@@ -657,11 +657,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                    + (f"residual sits mostly off every stimulus's lines ({100 * top_in[1]:.0f} %), " if top_in[0] == "none"
                       else f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), ")
                    + f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
-    if periodicity["periodic"] is False:
-        verdict += (f". Caveat: the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much "
-                    f"as white measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz: a "
-                    "self-sustained oscillation, spontaneous sway or a drift); cycle averages carry that as noise, which "
-                    "raises the noise floor and can hide an effect")
+    caveat = periodicity_caveat(periodicity)
+    if caveat:
+        verdict += f". Caveat: {caveat}"
     resid_after = resid
     if after_effect is not None:
         ea = EFFECTS[after_effect]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
+__all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation", "periodicity_caveat",
            "INPUT_CHANNELS", "PERIODIC_RATIO"]
 
 INPUT_CHANNELS = {"FS": "FS", "VS": "VS", "F_h": "F_h", "F_s": "F_s", "a_b": "a_b"}
@@ -66,6 +66,8 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
     A/B noise floor assume the first case."""
     worst, by = None, {}
     for tr in trials:
+        if tr.cycles - skip < 2:  # one cycle cannot vary from the others: nothing to tell
+            continue
         n = tr.samples_per_cycle
         f = np.fft.rfftfreq(n, tr.dt)
         hi = f >= min(f_noise, 0.5 * f[-1])
@@ -82,6 +84,17 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
         return {"ratio": None, "peak_hz": None, "signal": None, "periodic": None, "by_signal": by}
     return {"ratio": worst[1]["ratio"], "peak_hz": worst[1]["peak_hz"], "signal": worst[0],
             "periodic": bool(worst[1]["ratio"] <= PERIODIC_RATIO), "by_signal": by}
+
+
+def periodicity_caveat(periodicity: dict) -> str | None:
+    """The sentence a result carries when ``cycle_variation`` finds the cycles not periodic
+    (None when they are, or when it could not tell)."""
+    if not periodicity or periodicity.get("periodic") is not False:
+        return None
+    return (f"the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much as white "
+            f"measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz: a "
+            "self-sustained oscillation, spontaneous sway or a drift); cycle averages carry that as noise, which "
+            "raises the noise floor and can hide an effect")
 
 
 def whiteness(residual, max_lag: int | None = None) -> dict:
