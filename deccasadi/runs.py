@@ -127,7 +127,10 @@ def discovery_report_sections(res: dict, figs) -> list:
 
     rows = [[r["effect"], "library" if r["library"] else ("augmentation" if r["augmentation"] else "-"),
              f"{r['score']:.3g}", f"{r['p_value']:.2g}"] for r in res["ranking"][:12]]
-    crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), c.get("heldout_condition_gain"),
+    has_c = bool(res.get("criterion", {}).get("heldout_condition"))
+    hcg = lambda c: ("not run" if has_c and c.get("ssr_heldout_condition") is None and "delta_bic" in c  # noqa: E731
+                     else c.get("heldout_condition_gain"))
+    crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), hcg(c),
              c.get("explained_fraction"), ", ".join(c.get("on_bound") or []) or "-", c.get("passes")]
             for c in res["candidates"]]
     band = lambda R: ", ".join(f"{k} {100 * v:.0f} %" for k, v in R["pooled"]["by_band"].items())  # noqa: E731
@@ -173,7 +176,10 @@ def discovery_report_sections(res: dict, figs) -> list:
          ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
         ("Ranking (score test, best 12)", table(rows, ["candidate", "kind", "score", "p"]), []),
         ("Refitted candidates", table(crow, ["candidate", "ΔBIC", "held-out cycles gain", "held-out condition gain",
-                                              "explained", "on its bound", "passes"]), []),
+                                              "explained", "on its bound", "passes"])
+         + ("" if not has_c else "\n\nA candidate that fails on the fitting cycles (ΔBIC) or the held-out ones "
+            "is not refitted without the held-out condition (\"not run\"): it fails whatever that condition says."),
+         []),
     ]
     if res.get("timing_s"):
         sections.append(("Wall time by stage", ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in res["timing_s"].items())

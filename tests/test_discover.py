@@ -264,3 +264,25 @@ def test_the_zoo_judges_an_interval_only_where_one_was_given():
     assert j["right"] and j["truth_in_interval"] is None
     assert zoo.judge({**rec, "intervals": {"tau_f": [0.09, 0.11]}})["truth_in_interval"] is True
     assert zoo.judge({**rec, "intervals": {"tau_f": [0.102, 0.11]}})["truth_in_interval"] is False
+
+
+def test_the_refit_without_the_heldout_condition_runs_for_the_candidates_that_pass_on_a_and_b(tmp_path):
+    """Three library candidates refitted on force-lag data: each is fitted on A; only those whose
+    BIC and held-out cycles pass are refitted without the held-out condition (a candidate that
+    fails on A or B fails whatever C says), and the choice needs all three tests."""
+    from deccasadi.fit.runner import read_journal
+    from deccasadi.loop.discover import BIC_MARGIN, HELDOUT_GAIN, discover
+
+    trials, base = _trials("force_lag", {"tau_f": 1.7 * EFFECTS["force_lag"].moderate["tau_f"]}, seed=21)
+    res = discover(trials, fitted=FIT, base=base, n_refit=3, augment=False, run_dir=tmp_path, workers=1,
+                   final_refit=False)
+    cands = [c for c in res["candidates"] if "delta_bic" in c]
+    assert len(cands) == 3, res["candidates"]
+    ab = {c["effect"] for c in cands if c["delta_bic"] < -BIC_MARGIN and c["heldout_gain"] > HELDOUT_GAIN}
+    first = res["candidates"][0]["effect"]  # the round's journals are named after its first candidate
+    runC = {tuple(r["label"])[0] for r in read_journal(tmp_path / f"refits_{first}_C.jsonl")} if ab else set()
+    assert runC == ab and "force_lag" in ab and len(ab) < 3, (ab, [(c["effect"], c["delta_bic"], c["heldout_gain"]) for c in cands])
+    for c in cands:
+        assert (c.get("ssr_heldout_condition") is not None) is (c["effect"] in ab)
+        assert c["passes"] is (c["effect"] in ab and c["heldout_condition_gain"] > HELDOUT_GAIN)
+    assert res["selected"] == "force_lag"

@@ -20,7 +20,7 @@ Procedure (``discover``; docs/model.md, "Discovery")
    sensor, a PD command, an actuator or a passive torque).
 5. **Refit the best few library candidates** (``n_refit``) on A, started along the score
    step (the fraction of it with the smallest forward error; nothing from any documented
-   magnitude), and each also on the conditions without C.
+   magnitude); the ones that pass on A and B (step 6) also on the conditions without C.
 6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
    its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
    base refitted on the same conditions). Candidates whose held-out errors differ by less
@@ -444,36 +444,46 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     N = sum(2 * c.stimulus.n for c in condsA)
     t = lap("score_tests", t)
 
+    base_C = {}  # the base refitted without the held-out condition (shared by the rounds)
+
     def refit_round(names):
-        """Refit the candidates ``names`` on A (all conditions) and on A without the held-out
-        condition, plus the base on the latter; judge each."""
-        tasks, labels, info = [], [], {}
-        probs = {}
-        for name in names:
+        """Refit the candidates ``names`` on A (all conditions), and the base on A without the
+        held-out condition; judge each on A (BIC) and B; refit the ones that pass those two on
+        A without the held-out condition and judge them on it. (A candidate that fails on A or
+        B fails whatever C says, so its refit without C is not run — the same choice, at 3 to 5
+        fits instead of 7 for three candidates.)"""
+        probs, fits = {}, {}
+
+        def task(name, tag):
             e = EFFECTS[name]
-            bp = base_params.replace(**e.null())
+            conds = condsA if tag == "A" else [condsA[i] for i in keepC]
+            prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
             d = next(x for x in ranking if x["effect"] == name)
-            for tag, conds in (("A", condsA), ("A-C", [condsA[i] for i in keepC] if ic is not None else None)):
-                if conds is None:
-                    continue
-                prob = _problem(conds, bp, FITTED + e.param_names, (name,), cyc)
-                start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"])
-                start = _backtrack(prob, start, e, d["step"])
-                tasks.append((len(tasks), (prob.to_spec(), start)))
-                labels.append((name, tag))
-                probs[(name, tag)] = prob
-        if ic is not None and "base" not in info:
+            start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"])
+            probs[(name, tag)] = prob
+            return prob.to_spec(), _backtrack(prob, start, e, d["step"])
+
+        def run(labels, specs, journal):
+            if not labels:
+                return
+            recs = run_tasks(_refit_task, {"labels": labels, "threads": 1}, list(enumerate(specs)),
+                             workers=workers or min(2, len(specs)), run_dir=run_dir, resume=resume,
+                             progress=progress, label="candidate refits", journal=journal, executor=executor,
+                             scheduler=scheduler)
+            fits.update({labels[r["index"]]: r for r in recs})
+
+        labels = [(name, "A") for name in names]
+        specs = [task(name, "A") for name in names]
+        if ic is not None and ("base", "A-C") not in base_C:  # the base without C: once per discovery
             pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc)
-            tasks.append((len(tasks), (pb.to_spec(), {k: base_fit["params"][k] for k in FITTED})))
             labels.append(("base", "A-C"))
-            probs[("base", "A-C")] = pb
-        recs = run_tasks(_refit_task, {"labels": labels, "threads": 1}, tasks, workers=workers or min(2, len(tasks)),
-                         run_dir=run_dir, resume=resume, progress=progress, label="candidate refits",
-                         journal=f"candidates_{names[0]}.jsonl", executor=executor, scheduler=scheduler)
-        by = {labels[r["index"]]: r for r in recs}
+            specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}))
+        run(labels, specs, f"refits_{names[0]}.jsonl")
+        if ("base", "A-C") in fits:
+            base_C[("base", "A-C")] = fits[("base", "A-C")]
         ssrC0 = None
         if ic is not None:
-            rb = by.get(("base", "A-C"))
+            rb = base_C.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
             probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc)
             try:
@@ -483,11 +493,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         out = []
         for name in names:
             e = EFFECTS[name]
-            rec = by.get((name, "A")) or {}
+            rec = fits.get((name, "A")) or {}
             c = {"effect": name, "library": e.library, "augmentation": e.augmentation, "success": bool(rec.get("success")),
                  "status": rec.get("status"), "converged": rec.get("converged"), "reason": rec.get("reason")}
+            out.append(c)
             if not rec.get("params"):
-                out.append(c)
                 continue
             probE = probs[(name, "A")]
             params = rec["params"]
@@ -504,10 +514,20 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             explained = float(np.clip((ssrA0 - ssrA) / reducible, 0.0, 1.0)) if reducible > 0 else 0.0
             c.update(params={pn: params[pn] for pn in e.param_names}, ssr_fit=ssrA, ssr_heldout=ssrB,
                      delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
-                     all_params=params)
-            passes = dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN
-            if ic is not None:
-                rc = by.get((name, "A-C")) or {}
+                     all_params=params, passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
+                     heldout_condition_gain=None)
+        # the held-out condition, for the candidates that pass on A and B
+        labelsC = [(c["effect"], "A-C") for c in out if c.get("passes") and ic is not None]
+        run(labelsC, [task(name, "A-C") for name, _ in labelsC], f"refits_{names[0]}_C.jsonl")
+        for c in out:
+            if "passes" not in c:
+                continue
+            e, name, params = EFFECTS[c["effect"]], c["effect"], c["all_params"]
+            probE = probs[(name, "A")]
+            rec = fits.get((name, "A")) or {}
+            passes = c["passes"]
+            if ic is not None and passes:
+                rc = fits.get((name, "A-C")) or {}
                 if rc.get("params"):
                     probCe = _problem([condsAll[ic]], base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
                     try:
@@ -519,13 +539,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                              heldout_condition=condsAll[ic].name)
                     passes = passes and gainC > HELDOUT_GAIN
                 else:
-                    c["heldout_condition_gain"] = None
                     passes = False
             c["on_bound"] = on_bound(e, params)  # judged on the reported estimate, after the final fit
             c["passes"] = bool(passes)
             if not passes:  # intervals only where a candidate can be reported (a selected one gets the final's)
                 c["intervals"] = None
-                out.append(c)
                 continue
             try:
                 from ..fit.identifiability import analyze
@@ -534,7 +552,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 c["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
             except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
                 c["intervals"] = {"error": str(ex)}
-            out.append(c)
         return out, ssrC0
 
     def indistinguishable(best, others):
