@@ -191,8 +191,8 @@ def judge(rec) -> dict:
     covered = None
     if isinstance(iv, dict) and all(pn in iv for pn in errs):
         tv = rec["truth_values"]
-        # None ends: no interval was given (the final fit did not converge): not judged
-        if all(None not in iv[pn] for pn in errs):
+        # None or NaN ends: no interval was given (the final fit did not converge): not judged
+        if all(v is not None and np.isfinite(v) for pn in errs for v in iv[pn]):
             covered = all(iv[pn][0] <= tv[pn] <= iv[pn][1] for pn in errs)
     res = rec.get("resolution") or {}
     return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within,

@@ -255,13 +255,16 @@ def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeyp
 
 
 def test_the_zoo_judges_an_interval_only_where_one_was_given():
-    """A named effect whose final fit did not converge has no interval ([None, None]): not
-    judged (the judge crashed on it); a given interval is judged either way."""
+    """A named effect whose final fit did not converge has no interval ([None, None], or NaN
+    before the record is written): not judged (the judge crashed on None and called NaN a miss);
+    a given interval is judged either way."""
     zoo = _zoo()
     rec = {"truth_effect": "force_lag", "selected": "force_lag", "indistinguishable": [], "truth_values": {"tau_f": 0.1},
            "param_errors": {"tau_f": 0.01}, "intervals": {"tau_f": [None, None]}}
     j = zoo.judge(rec)
     assert j["right"] and j["truth_in_interval"] is None
+    # in the worker, before the record is written as JSON, the same interval is NaN
+    assert zoo.judge({**rec, "intervals": {"tau_f": [float("nan"), float("nan")]}})["truth_in_interval"] is None
     assert zoo.judge({**rec, "intervals": {"tau_f": [0.09, 0.11]}})["truth_in_interval"] is True
     assert zoo.judge({**rec, "intervals": {"tau_f": [0.102, 0.11]}})["truth_in_interval"] is False
 
