@@ -254,6 +254,30 @@ def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeyp
     assert res["after"]["objective"] == res["baseline"]["objective"]
 
 
+def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(monkeypatch):
+    """When the final fit gives no intervals (NaN: it did not converge), the selected fit's
+    on A are reported instead — the same as that candidate's, containing the truth — and
+    the result says where they come from."""
+    import deccasadi.loop.discover as D
+
+    real = D._final_fit
+
+    def unconverged(*a, **k):
+        out = real(*a, **k)
+        out["intervals"] = {pn: [float("nan"), float("nan")] for pn in out["params"]}
+        return out
+
+    monkeypatch.setattr(D, "_final_fit", unconverged)
+    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
+    res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False)
+    assert res["selected"] == "force_lag"
+    chosen = next(c for c in res["candidates"] if c["effect"] == "force_lag")
+    lo, hi = res["final"]["intervals"]["tau_f"]
+    assert [lo, hi] == chosen["intervals"]["tau_f"] and lo < tau < hi
+    assert "did not converge" in res["final"]["intervals_from"]
+
+
 def test_the_zoo_judges_an_interval_only_where_one_was_given():
     """A named effect whose final fit did not converge has no interval ([None, None], or NaN
     before the record is written): not judged (the judge crashed on None and called NaN a miss);

@@ -33,9 +33,10 @@ Procedure (``discover``; docs/model.md, "Discovery")
    condition from its fit on A, and, if that leaves more than 1.5× the noise floor, also from
    the start set with the effect at A's values (the lower error wins); its values and 95 %
    intervals are reported as ``final`` (the splits were for choosing; the estimate uses all
-   the data). If that estimate (A's without a final fit) puts a parameter on a bound of its
-   range other than its null, the effect is not claimed (``demoted``): it stands in for
-   something the library lacks.
+   the data; a final fit that does not converge gives no intervals: then A's, said so). If
+   that estimate (A's without a final fit) puts a parameter on a bound of its range other
+   than its null, the effect is not claimed (``demoted``): it stands in for something the
+   library lacks.
 8. **Beyond the library**: when no library candidate is selected, the best augmentations
    are refitted and judged by the same three tests; one that passes is reported as
    ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
@@ -616,6 +617,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             after = {"objective": e1, "vaf": v1}
         else:
             final.pop("all_params", None)
+        # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
+        # cycles, so wider; at its own values), said so
+        chosen = next((c for c in candidates if c["effect"] == after_effect), {})
+        if not _intervals_given(final.get("intervals"), after_effect) and _intervals_given(chosen.get("intervals"),
+                                                                                            after_effect):
+            final["intervals"] = chosen["intervals"]
+            final["intervals_from"] = ("the fit on the fitting cycles (2, 4, 6, 8), at its values: the final fit did "
+                                       "not converge, so it gives none")
         t = lap("final_estimate", t)
     # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
     # parameter on a bound of its range other than its null is standing in for something else
@@ -718,6 +727,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 
 #: a final fit leaving more than this multiple of the noise floor is retried from a second start
 FINAL_RETRY_FLOOR = 1.5
+
+
+def _intervals_given(iv, name) -> bool:
+    """Does ``iv`` hold a finite 95 % interval for every parameter of effect ``name``?"""
+    return isinstance(iv, dict) and all(
+        isinstance(iv.get(pn), (list, tuple)) and len(iv[pn]) == 2
+        and all(v is not None and np.isfinite(v) for v in iv[pn]) for pn in EFFECTS[name].param_names)
 
 
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
