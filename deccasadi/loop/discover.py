@@ -44,6 +44,7 @@ Procedure (``discover``; docs/model.md, "Discovery")
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -467,8 +468,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         def run(labels, specs, journal):
             if not labels:
                 return
-            recs = run_tasks(_refit_task, {"labels": labels, "threads": 1}, list(enumerate(specs)),
-                             workers=workers or min(2, len(specs)), run_dir=run_dir, resume=resume,
+            nw = workers or min(2, len(specs))
+            # a lone refit (often the one without C), workers not set: it gets the core the idle worker
+            # would leave (threads over the shooting intervals)
+            thr = 2 if workers is None and nw == 1 and executor == "local" and (os.cpu_count() or 1) >= 2 else 1
+            recs = run_tasks(_refit_task, {"labels": labels, "threads": thr}, list(enumerate(specs)),
+                             workers=nw, run_dir=run_dir, resume=resume,
                              progress=progress, label="candidate refits", journal=journal, executor=executor,
                              scheduler=scheduler)
             fits.update({labels[r["index"]]: r for r in recs})
