@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation", "periodicity_caveat",
-           "INPUT_CHANNELS", "PERIODIC_RATIO"]
+__all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
+           "periodicity_caveat", "INPUT_CHANNELS", "PERIODIC_RATIO"]
 
 INPUT_CHANNELS = {"FS": "FS", "VS": "VS", "F_h": "F_h", "F_s": "F_s", "a_b": "a_b"}
 
