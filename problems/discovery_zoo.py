@@ -1,6 +1,7 @@
 """A zoo of undeclared effects: does discovery name what is there, and only that?
 
-    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--workers N] [--resume [--report-only]] --out RUN_DIR
+    python problems/discovery_zoo.py [--quick] [--seed 0] [--period 8] [--cases 0-5,27] [--workers N]
+        [--resume [--report-only]] --out RUN_DIR
 
 Generated cases, each on its own random base truth (every fitted parameter of a random
 Table IIa subject moved by a factor in 0.8–1.25) with white measurement noise of a random
@@ -209,6 +210,9 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
     ap.add_argument("--report-only", action="store_true",
                     help="with --resume: report the cases in the journal and run no more (a partial zoo)")
+    ap.add_argument("--cases", default=None,
+                    help="run only these case indices, e.g. 0-5,27 (each keeps its seed: a subset is the same "
+                         "cases as in the whole zoo; add --resume to add them to an existing run directory)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     import os
@@ -231,13 +235,17 @@ def main(argv=None):
         cases = [c for r in rounds for c in r]
         shared = {"fitted": FITTED, "period": a.period, "n_refit": 3}
     tasks = [(i, (c, a.seed * 1000 + i)) for i, c in enumerate(cases)]
+    if a.cases:
+        keep = case_indices(a.cases, len(cases))
+        tasks = [t for t in tasks if t[0] in keep]
     if a.report_only:
         from deccasadi.fit.runner import read_journal
 
         last = {r.get("index"): r for r in read_journal(out / "cases.jsonl")}  # a later line wins
         have = {i for i, r in last.items() if not r.get("crashed")}  # a crashed case would be rerun: left out
-        tasks, cases = [t for t in tasks if t[0] in have], [c for i, c in enumerate(cases) if i in have]
+        tasks = [t for t in tasks if t[0] in have]
         a.resume = True
+    cases = [payload[0] for _, payload in tasks]  # the cases this run covers
     t0 = time.perf_counter()
     recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
                      resume=a.resume, progress=True, label="cases", journal="cases.jsonl")
@@ -288,6 +296,21 @@ def main(argv=None):
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0
+
+
+def case_indices(spec: str, n: int) -> set:
+    """Case indices from ``--cases`` ("0-5,27"); a bad or out-of-range entry exits with one line."""
+    out = set()
+    for part in str(spec).split(","):
+        try:
+            lo, _, hi = part.strip().partition("-")
+            lo, hi = int(lo), int(hi or lo)
+        except ValueError:
+            raise SystemExit(f"discovery_zoo: --cases: {part.strip()!r} is not an index or a range like 0-5")
+        if not 0 <= lo <= hi < n:
+            raise SystemExit(f"discovery_zoo: --cases: {part.strip()!r} is outside the cases 0-{n - 1}")
+        out |= set(range(lo, hi + 1))
+    return out
 
 
 def _by_effect(recs) -> list:

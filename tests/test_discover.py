@@ -313,3 +313,14 @@ def test_the_refit_without_the_heldout_condition_runs_for_the_candidates_that_pa
         assert (c.get("ssr_heldout_condition") is not None) is (c["effect"] in ab)
         assert c["passes"] is (c["effect"] in ab and c["heldout_condition_gain"] > HELDOUT_GAIN)
     assert res["selected"] == "force_lag"
+
+
+def test_the_zoo_runs_a_subset_of_its_cases_by_index():
+    """``--cases 0-2,27``: those indices (each keeps its seed); a bad or out-of-range entry is
+    refused with one line."""
+    zoo = _zoo()
+    assert zoo.case_indices("0-2,27", 29) == {0, 1, 2, 27}
+    assert zoo.case_indices(" 5 ", 29) == {5}
+    for bad, words in (("3-x", "not an index"), ("27-29", "outside the cases 0-28"), ("-1", "not an index")):
+        with pytest.raises(SystemExit, match=words):
+            zoo.case_indices(bad, 29)
