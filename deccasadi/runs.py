@@ -65,11 +65,10 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                         result["identifiability"]["profile"] = profile_intervals(prob, res["params"], ident, names)
                     except Exception as e:  # reported, never sinks the run (the fit is written either way)
                         result["identifiability"]["profile"] = {"error": f"{type(e).__name__}: {e}"}
-    from .data.io import read_trials
     from .loop.residuals import cycle_variation, periodicity_caveat
 
     # cycle averages (Eq. 7) assume a periodic steady state: say so when the data are not one
-    result["periodicity"] = cycle_variation(read_trials(trials), prob.skip)
+    result["periodicity"] = cycle_variation(prob.trials, prob.skip)
     caveat = periodicity_caveat(result["periodicity"])
     result["trials"] = [str(t) for t in trials]
     write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},

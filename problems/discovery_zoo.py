@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import FallError  # noqa: E402
 from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
+from deccasadi.loop.discover import intervals_given  # noqa: E402
 from deccasadi.loop.residuals import PERIODIC_RATIO  # noqa: E402
 from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
 
@@ -190,11 +191,9 @@ def judge(rec) -> dict:
     # does the interval the user is shown contain the truth (None: not named, or no interval recorded)
     iv = rec.get("intervals") if rec["selected"] == t else None
     covered = None
-    if isinstance(iv, dict) and all(pn in iv for pn in errs):
+    if intervals_given(iv, errs):  # None or NaN ends, or none recorded: no interval was given, not judged
         tv = rec["truth_values"]
-        # None or NaN ends: no interval was given (the final fit did not converge): not judged
-        if all(v is not None and np.isfinite(v) for pn in errs for v in iv[pn]):
-            covered = all(iv[pn][0] <= tv[pn] <= iv[pn][1] for pn in errs)
+        covered = all(iv[pn][0] <= tv[pn] <= iv[pn][1] for pn in errs)
     res = rec.get("resolution") or {}
     return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within,
             "truth_in_interval": covered, "resolved": res.get("resolved_to_10pct"),

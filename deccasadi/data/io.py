@@ -72,14 +72,18 @@ class Trial:
     def cycles(self) -> int:
         return len(self.t) // self.samples_per_cycle
 
+    def cycle_matrix(self, column: str) -> np.ndarray:
+        """The whole cycles of ``column``, one per row (cycles × samples per cycle)."""
+        n = self.samples_per_cycle
+        return np.asarray(self.data[column][:self.cycles * n], float).reshape(self.cycles, n)
+
     def cycle_average(self, column: str, skip: int = 1, zero_mean: bool = False, cycles=None) -> np.ndarray:
         """Average over the cycles after the first ``skip`` (or over the cycle indices ``cycles``)."""
         from ..sim.simulator import cycle_average
 
         if cycles is None:
             return cycle_average(self.data[column], self.samples_per_cycle, skip, zero_mean)
-        n = self.samples_per_cycle
-        x = self.data[column][:self.cycles * n].reshape(self.cycles, n)
+        x = self.cycle_matrix(column)
         bad = [c for c in cycles if not 0 <= c < self.cycles]
         if bad:
             raise InputError(f"{self.path}: cycle {bad[0]} does not exist ({self.cycles} cycles)")

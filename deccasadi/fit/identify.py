@@ -158,7 +158,9 @@ class IdentificationProblem:
         conds = [tr.fit_condition(spec.dt, kw.get("skip", 1)) for tr in trials]
         cycles = {tr.cycles for tr in trials}
         kw.setdefault("cycles", cycles.pop())
-        return cls(conds, base, spec=spec, **kw)
+        prob = cls(conds, base, spec=spec, **kw)
+        prob.trials = trials  # the trial objects read (run_fit checks their periodicity)
+        return prob
 
     # --- building blocks ----------------------------------------------------------------
     @property

@@ -55,7 +55,8 @@ from scipy.stats import chi2
 from ..errors import FallError, InputError
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
-__all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates"]
+__all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates",
+           "intervals_given"]
 
 CYCLES_A = (1, 3, 5, 7)  # 0-based: cycles 2, 4, 6, 8
 CYCLES_B = (2, 4, 6)  # cycles 3, 5, 7
@@ -614,19 +615,18 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if final_refit and selected is not None:
         final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
                            progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)))
-        if final.get("all_params"):
-            after_params = final.pop("all_params")
+        fitted_all = final.pop("all_params", None)
+        if fitted_all:
+            after_params = fitted_all
             probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
                              FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
             e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
             after = {"objective": e1, "vaf": v1}
-        else:
-            final.pop("all_params", None)
         # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
         # cycles, so wider; at its own values), said so
         chosen = next((c for c in candidates if c["effect"] == after_effect), {})
-        if not _intervals_given(final.get("intervals"), after_effect) and _intervals_given(chosen.get("intervals"),
-                                                                                            after_effect):
+        names = EFFECTS[after_effect].param_names
+        if not intervals_given(final.get("intervals"), names) and intervals_given(chosen.get("intervals"), names):
             final["intervals"] = chosen["intervals"]
             final["intervals_from"] = ("the fit on the fitting cycles (2, 4, 6, 8), at its values: the final fit did "
                                        "not converge, so it gives none")
@@ -635,7 +635,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     # parameter on a bound of its range other than its null is standing in for something else
     src = final if (final or {}).get("params") else best  # both carry on_bound of their params
     reported = (src or {}).get("params") or {}
-    bound = (src or {}).get("on_bound") or [] if selected is not None else []
+    bound = ((src or {}).get("on_bound") or []) if selected is not None else []
     demoted = None
     if bound:
         demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
@@ -734,11 +734,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 FINAL_RETRY_FLOOR = 1.5
 
 
-def _intervals_given(iv, name) -> bool:
-    """Does ``iv`` hold a finite 95 % interval for every parameter of effect ``name``?"""
+def intervals_given(iv, names) -> bool:
+    """Does ``iv`` hold a finite 95 % interval for every parameter in ``names``? (None or NaN
+    ends: an analysis that gave none, e.g. at a fit that did not converge.)"""
     return isinstance(iv, dict) and all(
         isinstance(iv.get(pn), (list, tuple)) and len(iv[pn]) == 2
-        and all(v is not None and np.isfinite(v) for v in iv[pn]) for pn in EFFECTS[name].param_names)
+        and all(v is not None and np.isfinite(v) for v in iv[pn]) for pn in names)
 
 
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,

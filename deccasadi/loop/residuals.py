@@ -72,7 +72,7 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
         f = np.fft.rfftfreq(n, tr.dt)
         hi = f >= min(f_noise, 0.5 * f[-1])
         for k in ("LS", "TS"):
-            x = np.asarray(tr.data[k][:tr.cycles * n], float).reshape(tr.cycles, n)[skip:]
+            x = tr.cycle_matrix(k)[skip:]
             P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)[1:]
             level = float(np.mean(P[hi[1:]]))
             ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
