@@ -324,3 +324,32 @@ def test_the_zoo_runs_a_subset_of_its_cases_by_index():
     for bad, words in (("3-x", "not an index"), ("27-29", "outside the cases 0-28"), ("-1", "not an index")):
         with pytest.raises(SystemExit, match=words):
             zoo.case_indices(bad, 29)
+
+
+def test_the_dynamic_family_is_scored_at_its_best_time_constant(monkeypatch):
+    """The dynamic augmentation's τ is not identified at g = 0, so its score is taken over a grid
+    of τ (a sup-score): on data with a lag of τ = 1 s blended into the ankle actuator (ten times
+    the registry default) the largest score is at τ = 1 s, above the score at the default, its
+    p-value is corrected for the grid's size, and the refit starts at that τ."""
+    import dataclasses
+
+    from scipy.stats import chi2
+
+    from deccasadi.fit.identify import fit
+    from deccasadi.loop import discover as D
+
+    name = "aug_dynamic_ankle_actuator"
+    trials, base = _trials(name, {"g_ankle_actuator": 0.3, "tau_ankle_actuator": 1.0}, seed=3)
+    condsA = D._conditions(trials, 0.01, D.CYCLES_A)
+    probA = D._problem(condsA, base, FIT, (), 8)
+    bp = probA.params(fit(probA, "ipopt", starts=1, seed=0, workers=1)["params"])
+    (sup,), _ = D.score_candidates(condsA, bp, FIT, [name], 8)
+    assert sup["nuisance"] == {"tau_ankle_actuator": 1.0}
+    n = len(EFFECTS[name].score_grid["tau_ankle_actuator"])  # the default 0.1 s is one of the grid's values
+    assert sup["p_value"] == pytest.approx(min(1.0, n * chi2.sf(sup["score"], 1)), rel=1e-9)
+    monkeypatch.setitem(EFFECTS, name, dataclasses.replace(EFFECTS[name], score_grid={}))
+    (at_default,), _ = D.score_candidates(condsA, bp, FIT, [name], 8)
+    assert at_default["nuisance"] == {}
+    assert sup["score"] > at_default["score"], (sup["score"], at_default["score"])  # 331 against 251
+    start = D.score_step_start({}, EFFECTS[name], sup["step"], sup["nuisance"])
+    assert start["tau_ankle_actuator"] == 1.0 and start["g_ankle_actuator"] != 0.0

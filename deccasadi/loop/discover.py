@@ -115,27 +115,64 @@ def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
     """Score test of every candidate at its null from one sensitivity pass of the model with
     all of them switched on (at their nulls it is the base model exactly). Returns one dict per
     candidate, best first: score, p-value, the predicted step, the predicted reduction and the
-    predicted correction of the residual (for comparing candidates' shapes)."""
+    predicted correction of the residual (for comparing candidates' shapes).
+
+    A candidate with a ``score_grid`` (a nuisance parameter not identified at the null, such as
+    the dynamic family's τ) is scored at each of its grid values too, one more pass per value
+    for all such candidates together: its score is the largest (a sup-score), its p-value the
+    χ² one times the grid's size (Bonferroni, capped at 1), and ``nuisance`` holds the value
+    that gave it (the refit starts there)."""
     from ..fit.identifiability import output_sensitivity
 
     cands = list(candidates)
-    score_params = tuple(pn for c in cands for pn in EFFECTS[c].score)
-    nulls = {k: v for c in cands for k, v in EFFECTS[c].null().items()}
-    prob = _problem(condsA, base_params.replace(**nulls), tuple(fitted) + score_params, cands, cycles)
-    vals = {k: prob.base[k] for k in prob.fitted}
-    r, J = output_sensitivity(prob, vals)
     nb = len(fitted)
-    sigma2 = float(r @ r) / max(len(r) - nb, 1)
+
+    def one_pass(names, nuisance):
+        score_params = tuple(pn for c in names for pn in EFFECTS[c].score)
+        nulls = {k: v for c in names for k, v in EFFECTS[c].null().items()}
+        prob = _problem(condsA, base_params.replace(**{**nulls, **nuisance}), tuple(fitted) + score_params, names,
+                        cycles)
+        r, J = output_sensitivity(prob, {k: prob.base[k] for k in prob.fitted})
+        sigma2 = float(r @ r) / max(len(r) - nb, 1)
+        res = {}
+        for c in names:
+            cols = [nb + score_params.index(pn) for pn in EFFECTS[c].score]
+            res[c] = lm_score(r, np.hstack([J[:, :nb], J[:, cols]]), nb, EFFECTS[c], sigma2)
+        return r, res
+
+    r, best = one_pass(cands, {})
     ssr0 = float(r @ r)
+    points = {c: _grid_points(EFFECTS[c]) for c in cands}
+    nuis = {c: points[c][0] for c in cands}
+    for k in range(1, max(len(v) for v in points.values())):
+        names = [c for c in cands if k < len(points[c])]  # every gridded candidate at its k-th value, one pass
+        _, res = one_pass(names, {pn: v for c in names for pn, v in points[c][k].items()})
+        for c in names:
+            if res[c]["score"] > best[c]["score"]:
+                best[c], nuis[c] = res[c], points[c][k]
     out = []
     for c in cands:
-        e = EFFECTS[c]
-        cols = [nb + score_params.index(pn) for pn in e.score]
-        sc = lm_score(r, np.hstack([J[:, :nb], J[:, cols]]), nb, e, sigma2)
+        e, sc = EFFECTS[c], best[c]
+        p = min(1.0, sc["p_value"] * len(points[c]))  # Bonferroni over the values the sup was taken over
         out.append({"effect": c, "library": e.library, "augmentation": e.augmentation, "score": sc["score"],
-                    "df": len(e.score), "p_value": sc["p_value"], "predicted_reduction_fraction":
-                    sc["reduction"] / ssr0 if ssr0 > 0 else 0.0, "step": sc["step"], "_correction": sc["correction"]})
+                    "df": len(e.score), "p_value": float(p), "predicted_reduction_fraction":
+                    sc["reduction"] / ssr0 if ssr0 > 0 else 0.0, "step": sc["step"], "nuisance": nuis[c],
+                    "_correction": sc["correction"]})
     return sorted(out, key=lambda d: -d["score"]), r
+
+
+def _grid_points(effect) -> list:
+    """The nuisance values at which ``effect`` is scored: its registry defaults first (the one
+    pass with every candidate), then each of its ``score_grid`` values not equal to them."""
+    from ..model.parameters import REGISTRY
+
+    default = {pn: float(REGISTRY[pn].default) for pn in effect.score_grid}
+    pts = [default]
+    for vals in zip(*effect.score_grid.values()):
+        pt = dict(zip(effect.score_grid, map(float, vals)))
+        if pt not in pts:
+            pts.append(pt)
+    return pts
 
 
 def lm_score(r, J, nb: int, effect, sigma2: float | None = None) -> dict:
@@ -194,10 +231,11 @@ def _attribution_match(r, corr, conds, attribute, stimulus_lines):
     return float(va @ vb / den) if den > 0 else 0.0
 
 
-def score_step_start(base_start: dict, effect, step: dict) -> dict:
+def score_step_start(base_start: dict, effect, step: dict, nuisance: dict | None = None) -> dict:
     """``base_start`` with the effect's parameters at the score test's linear prediction from
     their null values, clipped into the bounds (no closer than 0.1 % of the range to a bound);
-    a nuisance parameter of the score test (not in ``step``) at its registry default. Nothing
+    a nuisance parameter of the score test (not in ``step``) at the value its sup-score chose
+    (``nuisance``, for an effect with a ``score_grid``), else at its registry default. Nothing
     here depends on the effect's documented moderate magnitude: how far along the step the
     refit starts is decided by the forward error (``_backtrack``)."""
     from ..model.parameters import REGISTRY
@@ -210,7 +248,7 @@ def score_step_start(base_start: dict, effect, step: dict) -> dict:
             v = p.default + float(step[pn])
             start[pn] = float(np.clip(v, p.lower + 1e-3 * span, p.upper - 1e-3 * span))
         else:
-            start[pn] = float(p.default)
+            start[pn] = float((nuisance or {}).get(pn, p.default))
     return start
 
 
@@ -462,7 +500,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             conds = condsA if tag == "A" else [condsA[i] for i in keepC]
             prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
             d = next(x for x in ranking if x["effect"] == name)
-            start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"])
+            start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"], d.get("nuisance"))
             probs[(name, tag)] = prob
             return prob.to_spec(), _backtrack(prob, start, e, d["step"])
 
@@ -704,7 +742,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "residual": {"pooled": resid["pooled"], "conditions": resid["conditions"], "f_split_hz": resid["f_split_hz"]},
         "residual_after": {"pooled": resid_after["pooled"], "effect": after_effect},
         "ranking": [{k: d[k] for k in ("effect", "library", "augmentation", "score", "p_value", "df",
-                                        "predicted_reduction_fraction", "step")} for d in ranking],
+                                        "predicted_reduction_fraction", "step", "nuisance")} for d in ranking],
         "candidates": [{k: v for k, v in c.items() if k != "all_params"} for c in candidates],
         "selected": selected,
         "demoted": demoted,

@@ -47,6 +47,11 @@ class Effect:
     hooks: dict = field(default_factory=dict)
     library: bool = True
     augmentation: str | None = None  # the entry point of a generic augmentation
+    #: values of a nuisance parameter of the score test (not in ``score``) at which the score is
+    #: also evaluated; the test takes the largest (a sup-score: the nuisance is not identified at
+    #: the null), its p-value corrected for the grid's size (Bonferroni), and the refit starts at
+    #: the best value. Empty: the nuisance stays at its registry default.
+    score_grid: dict = field(default_factory=dict)
 
     @property
     def param_names(self) -> tuple:
@@ -443,13 +448,13 @@ def _aug_coupling(ctx, e):
 
 
 def _augmentation(family, entry, meaning, pn, symbol, unit, lower, upper, pmeaning, moderate, hooks, kind="effect",
-                 extra=(), states=()):
+                 extra=(), states=(), score_grid=None):
     """A generic augmentation ``aug_<family>_<entry>``: score parameter ``pn`` (null 0), and
     ``extra`` further parameters (nuisances of the score test)."""
     name = f"aug_{family}_{entry}"
     par = _par(name, pn, symbol, unit, 0.0, lower, upper, pmeaning, kind)
     return Effect(name, meaning, (par, *[_par(name, *a) for a in extra]), moderate=moderate, score=(pn,),
-                  states=states, hooks=hooks, library=False, augmentation=entry)
+                  states=states, hooks=hooks, library=False, augmentation=entry, score_grid=dict(score_grid or {}))
 
 
 def _cross_augmentations():
@@ -470,6 +475,12 @@ def _cross_augmentations():
     return out
 
 
+#: the time constants at which the dynamic family's score is evaluated (its τ is not identified
+#: at g = 0): half a decade apart over the sway band's time scales, the default 0.1 s among them
+#: (docs/model.md, "Beyond the library")
+DYNAMIC_TAU_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
+
+
 def _augmentations():
     out = []
     for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
@@ -487,7 +498,7 @@ def _augmentations():
             "dynamic", entry, f"first-order lag blended into the {words}", pg, f"g_{{{entry}}}", "1", -0.9, 2.0,
             f"gain of the lag blended into the {words}", {pg: 0.5, pk: 0.1}, {stage: hook, "update": update},
             extra=((pk, fr"\tau_{{{entry}}}", "s", 0.1, 0.005, 5.0, f"time constant of the lag blended into the {words}",
-                    "time_constant"),), states=(("z", 1),)))
+                    "time_constant"),), states=(("z", 1),), score_grid={pk: DYNAMIC_TAU_GRID}))
     return out + _cross_augmentations()
 
 
