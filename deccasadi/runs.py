@@ -125,7 +125,8 @@ def discovery_report_sections(res: dict, figs) -> list:
     from .report import table
 
     rows = [[r["effect"], "library" if r["library"] else ("augmentation" if r["augmentation"] else "-"),
-             f"{r['score']:.3g}", f"{r['p_value']:.2g}"] for r in res["ranking"][:12]]
+             f"{r['score']:.3g}", f"{r['p_value']:.2g}",
+             ", ".join(f"{k} = {v:g}" for k, v in (r.get("nuisance") or {}).items()) or "-"] for r in res["ranking"][:12]]
     has_c = bool(res.get("criterion", {}).get("heldout_condition"))
     hcg = lambda c: ("not run" if has_c and c.get("ssr_heldout_condition") is None and "delta_bic" in c  # noqa: E731
                      else c.get("heldout_condition_gain"))
@@ -174,7 +175,7 @@ def discovery_report_sections(res: dict, figs) -> list:
     sections += [
         ("Residual", "Power of the base fit's residual by perturbation pathway: " +
          ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
-        ("Ranking (score test, best 12)", table(rows, ["candidate", "kind", "score", "p"]), []),
+        ("Ranking (score test, best 12)", table(rows, ["candidate", "kind", "score", "p", "nuisance (best of its grid)"]), []),
         ("Refitted candidates", table(crow, ["candidate", "ΔBIC", "held-out cycles gain", "held-out condition gain",
                                               "explained", "on its bound", "passes"])
          + ("" if not has_c else "\n\nA candidate that fails on the fitting cycles (ΔBIC) or the held-out ones "
