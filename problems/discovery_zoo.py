@@ -80,14 +80,24 @@ def draw_case(rng, effect, fitted, td_min):
     return subj, nominal, vals, eff, float(np.exp(rng.uniform(np.log(1e-4), np.log(5e-4))))
 
 
+#: the zoo's inputs: three BalRoom-like conditions (support-surface tilt 0.02, 0.03, 0.04 rad
+#: peak, the visual scene and the pushes at their defaults), white measurement noise
+CONDITIONS = ("low", "med", "high")
+
+
 def make_case(shared, payload):
     """The generated trials of a case and its truth: (trials, subject, nominal, truth, effect
-    values, noise SD). A truth that falls is redrawn."""
+    values, noise SD). A truth that falls is redrawn. ``payload``: (effect, seed) or (effect,
+    seed, inputs) with inputs a dict of any of ``conditions``, ``period`` (s), ``peaks`` (of the
+    visual scene and the pushes: ``model.stimuli.condition``) and ``noise_corr_time`` (s:
+    exponentially correlated measurement noise) — other inputs than the zoo's own
+    (``problems/discovery_inputs.py``)."""
     from deccasadi.data.io import Trial
     from deccasadi.model.body import Body
     from deccasadi.sim.synthetic import simulate_trial
 
-    effect, seed = payload
+    effect, seed, *more = payload
+    inputs = more[0] if more else {}
     rng = np.random.default_rng(seed)
     body = Body.winter()
     for _ in range(30):
@@ -95,9 +105,10 @@ def make_case(shared, payload):
         truth = nominal.replace(**vals)
         try:
             trials = []
-            for i, c in enumerate(("low", "med", "high")):
+            for i, c in enumerate(inputs.get("conditions", CONDITIONS)):
                 t, d, m = simulate_trial(truth, body, c, 8, noise, seed * 10 + i, (effect,) if effect else (), eff,
-                                         period=shared["period"])
+                                         period=inputs.get("period", shared["period"]), peaks=inputs.get("peaks"),
+                                         noise_corr_time=inputs.get("noise_corr_time", 0.0))
                 trials.append(Trial(f"<{effect}:{c}>", t, d, m))
             return trials, subj, nominal, truth, eff, noise
         except FallError:
@@ -136,7 +147,7 @@ def run_case(shared, index, payload) -> dict:
     """One case (runs in a worker)."""
     from deccasadi.loop.discover import discover
 
-    effect, seed = payload
+    effect = payload[0]
     fitted = shared["fitted"]
     case = make_case(shared, payload)
     trials, subj, nominal, truth, eff, noise = case

@@ -96,6 +96,15 @@ def test_discovery_zoo_script(tmp_path):
     assert {c["index"] for c in part["cases"]} == {json.loads(x)["index"] for x in lines[:2]}
 
 
+def test_discovery_inputs_script(tmp_path):
+    """A zoo case on inputs the zoo does not use (two conditions, correlated measurement
+    noise): the library effect is named with its parameter within 10 %."""
+    res = _run("discovery_inputs.py", tmp=tmp_path)
+    (c,) = res["cases"]
+    assert c["success"] and c["judged"]["right"], c["verdict"]
+    assert res["summary"]["right"] == 1.0
+
+
 def test_hessian_study_script(tmp_path):
     res = _run("hessian_study.py", tmp=tmp_path)
     assert res["runs"]
