@@ -345,6 +345,13 @@ def test_the_dynamic_family_is_scored_at_its_best_time_constant(monkeypatch):
     bp = probA.params(fit(probA, "ipopt", starts=1, seed=0, workers=1)["params"])
     (sup,), _ = D.score_candidates(condsA, bp, FIT, [name], 8)
     assert sup["nuisance"] == {"tau_ankle_actuator": 1.0}
+    # the same score from one full pass at τ = 1 s (the grid's passes compute the g column only)
+    from deccasadi.fit.identifiability import output_sensitivity
+
+    prob = D._problem(condsA, bp.replace(g_ankle_actuator=0.0, tau_ankle_actuator=1.0), FIT + ("g_ankle_actuator",),
+                      (name,), 8)
+    r, J = output_sensitivity(prob, {k: prob.base[k] for k in prob.fitted})
+    assert sup["score"] == pytest.approx(D.lm_score(r, J, len(FIT), EFFECTS[name])["score"], rel=1e-6)
     n = len(EFFECTS[name].score_grid["tau_ankle_actuator"])  # the default 0.1 s is one of the grid's values
     assert sup["p_value"] == pytest.approx(min(1.0, n * chi2.sf(sup["score"], 1)), rel=1e-9)
     monkeypatch.setitem(EFFECTS, name, dataclasses.replace(EFFECTS[name], score_grid={}))

@@ -127,26 +127,31 @@ def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
     cands = list(candidates)
     nb = len(fitted)
 
-    def one_pass(names, nuisance):
+    def one_pass(names, nuisance, J_base=None):
+        """Scores of ``names`` with their nuisances at ``nuisance``; with ``J_base`` (the base
+        parameters' sensitivity: the same at every nuisance, the model being the base model)
+        only the score parameters' columns are computed."""
         score_params = tuple(pn for c in names for pn in EFFECTS[c].score)
         nulls = {k: v for c in names for k, v in EFFECTS[c].null().items()}
-        prob = _problem(condsA, base_params.replace(**{**nulls, **nuisance}), tuple(fitted) + score_params, names,
-                        cycles)
+        own = () if J_base is not None else tuple(fitted)
+        prob = _problem(condsA, base_params.replace(**{**nulls, **nuisance}), own + score_params, names, cycles)
         r, J = output_sensitivity(prob, {k: prob.base[k] for k in prob.fitted})
+        if J_base is not None:
+            J = np.hstack([J_base, J])
         sigma2 = float(r @ r) / max(len(r) - nb, 1)
         res = {}
         for c in names:
             cols = [nb + score_params.index(pn) for pn in EFFECTS[c].score]
             res[c] = lm_score(r, np.hstack([J[:, :nb], J[:, cols]]), nb, EFFECTS[c], sigma2)
-        return r, res
+        return r, J[:, :nb], res
 
-    r, best = one_pass(cands, {})
+    r, J_base, best = one_pass(cands, {})
     ssr0 = float(r @ r)
     points = {c: _grid_points(EFFECTS[c]) for c in cands}
     nuis = {c: points[c][0] for c in cands}
     for k in range(1, max(len(v) for v in points.values())):
         names = [c for c in cands if k < len(points[c])]  # every gridded candidate at its k-th value, one pass
-        _, res = one_pass(names, {pn: v for c in names for pn, v in points[c][k].items()})
+        _, _, res = one_pass(names, {pn: v for c in names for pn, v in points[c][k].items()}, J_base)
         for c in names:
             if res[c]["score"] > best[c]["score"]:
                 best[c], nuis[c] = res[c], points[c][k]
