@@ -17,6 +17,8 @@ import time
 
 import numpy as np
 
+from .report import stage_times
+
 __all__ = ["run_bench"]
 
 
@@ -264,7 +266,7 @@ def markdown_table(b: dict) -> str:
         st = b.get("discover_stages_s") or {}
         extra.append(f"Full-size discovery (3 conditions × 16-s cycles, 22 base parameters): {b['discover_s']:.0f} s, "
                      f"selected {b.get('discover_selected')}"
-                     + (" (" + ", ".join(f"{k.replace('_', ' ')} {v:.0f} s" for k, v in st.items()) + ")" if st else "") + ".")
+                     + (f" ({stage_times(st, 0)})" if st else "") + ".")
     if "freiburg_person_s" in b:
         extra.append(f"Freiburg FRFs: {b['freiburg_person_s']:.1f} s per person-eye (median of "
                      f"{b['freiburg_people_measured']}), all 98 projected {b['freiburg_all_s_projected']:.0f} s "

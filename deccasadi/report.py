@@ -62,6 +62,11 @@ def table(rows: list, headers: list) -> str:
     return "\n".join(out)
 
 
+def stage_times(timing: dict, digits: int = 1) -> str:
+    """"base fit 28.5 s, score tests 7.5 s, …": a run's wall time by stage (``timing_s``)."""
+    return ", ".join(f"{k.replace('_', ' ')} {v:.{digits}f} s" for k, v in timing.items())
+
+
 def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"

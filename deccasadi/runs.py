@@ -122,7 +122,7 @@ def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, work
 
 def discovery_report_sections(res: dict, figs) -> list:
     """The report of a :func:`discover` result (after ``write_discovery_figures``)."""
-    from .report import table
+    from .report import stage_times, table
 
     rows = [[r["effect"], "library" if r["library"] else ("augmentation" if r["augmentation"] else "-"),
              f"{r['score']:.3g}", f"{r['p_value']:.2g}",
@@ -183,8 +183,7 @@ def discovery_report_sections(res: dict, figs) -> list:
          []),
     ]
     if res.get("timing_s"):
-        sections.append(("Wall time by stage", ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in res["timing_s"].items())
-                         + f"; total {res['wall_s']:.1f} s.", []))
+        sections.append(("Wall time by stage", f"{stage_times(res['timing_s'])}; total {res['wall_s']:.1f} s.", []))
     return sections
 
 

@@ -540,7 +540,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 ssrC0 = _ssr_against(probC, pC, [condsAll[ic]])[0]
             except FallError:  # the base fitted without it predicts a fall there: its error is unbounded
                 ssrC0 = np.inf
-        out = []
+        out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
         for name in names:
             e = EFFECTS[name]
             rec = fits.get((name, "A")) or {}
@@ -566,12 +566,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                      delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
                      all_params=params, passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
                      heldout_condition_gain=None)
+            fitted_A.append(c)
         # the held-out condition, for the candidates that pass on A and B
-        labelsC = [(c["effect"], "A-C") for c in out if c.get("passes") and ic is not None]
+        labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"] and ic is not None]
         run(labelsC, [task(name, "A-C") for name, _ in labelsC], f"refits_{names[0]}_C.jsonl")
-        for c in out:
-            if "passes" not in c:
-                continue
+        for c in fitted_A:
             e, name, params = EFFECTS[c["effect"]], c["effect"], c["all_params"]
             probE = probs[(name, "A")]
             rec = fits.get((name, "A")) or {}
