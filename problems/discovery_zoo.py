@@ -123,7 +123,7 @@ def resolution_at_truth(shared, payload, case=None) -> dict | None:
     noise), and whether the data resolve every one to 10 % (twice the SD within 10 %). An
     estimator can do no better on average: a case the data do not resolve cannot be judged
     on "within 10 %" alone."""
-    from deccasadi.fit.identifiability import output_sensitivity
+    from deccasadi.fit.identifiability import _sandwich_middle, noise_spectra, output_sensitivity
     from deccasadi.loop.discover import _conditions, _problem
 
     effect = payload[0]
@@ -137,10 +137,18 @@ def resolution_at_truth(shared, payload, case=None) -> dict | None:
     sigma2 = float(r @ r) / max(len(r) - J.shape[1], 1)
     cs = np.linalg.norm(J, axis=0)
     cs = np.where(cs > 0, cs, 1.0)
-    cov = sigma2 * np.linalg.pinv((J / cs).T @ (J / cs)) / np.outer(cs, cs)
-    sd = {pn: float(np.sqrt(max(cov[prob.fitted.index(pn), prob.fitted.index(pn)], 0.0)) / abs(eff[pn]))
-          for pn in e.score}
-    return {"relative_sd": sd, "resolved_to_10pct": all(2 * v < 0.10 for v in sd.values())}
+    Ainv = np.linalg.pinv((J / cs).T @ (J / cs))
+    cov = sigma2 * Ainv / np.outer(cs, cs)
+    rel = lambda C: {pn: float(np.sqrt(max(C[prob.fitted.index(pn), prob.fitted.index(pn)], 0.0)) / abs(eff[pn]))  # noqa: E731
+                     for pn in e.score}
+    sd = rel(cov)
+    # the same with the data's cycle-to-cycle spread as the noise (sandwich covariance of the
+    # least-squares fit): a self-sustained oscillation the truth makes counts as noise, as it does
+    # for a cycle average that cannot follow its phase
+    spectra, _ = noise_spectra(prob, {k: prob.base[k] for k in prob.fitted}, r, model_change=False)
+    sd_c = rel(Ainv @ _sandwich_middle(J / cs, spectra) @ Ainv / np.outer(cs, cs))
+    return {"relative_sd": sd, "resolved_to_10pct": all(2 * v < 0.10 for v in sd.values()),
+            "relative_sd_cycle_spread": sd_c, "resolved_cycle_spread": all(2 * v < 0.10 for v in sd_c.values())}
 
 
 def run_case(shared, index, payload) -> dict:
@@ -208,6 +216,7 @@ def judge(rec) -> dict:
     res = rec.get("resolution") or {}
     return {"kind": "library", "named": named, "params_within_10pct": within, "right": named and within,
             "truth_in_interval": covered, "resolved": res.get("resolved_to_10pct"),
+            "resolved_cycle_spread": res.get("resolved_cycle_spread"),
             "periodic": (rec.get("periodicity") or {}).get("periodic")}
 
 
@@ -260,7 +269,13 @@ def main(argv=None):
     recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
                      resume=a.resume, progress=True, label="cases", journal="cases.jsonl")
     recs = sorted(recs, key=lambda r: r["index"])
+    payloads = dict(tasks)
     for r in recs:
+        res = r.get("resolution")
+        if r.get("success") and res is not None and "relative_sd_cycle_spread" not in res:
+            # a case journalled before the cycle-spread resolution existed: it depends on the truth
+            # and the generated data only (no fit), so it is computed now
+            r["resolution"] = resolution_at_truth(shared, payloads[r["index"]])
         if r.get("success"):
             r["judged"] = judge(r)
     ok = [r for r in recs if r.get("success")]
@@ -278,6 +293,10 @@ def main(argv=None):
                                                  "truth_in_interval"),
                "library_resolved": frac([r for r in lib if r["judged"]["resolved"] is not None], "resolved"),
                "library_resolved_named_right": frac([r for r in lib if r["judged"]["resolved"]], "right"),
+               "library_resolved_cycle_spread": frac([r for r in lib if r["judged"]["resolved_cycle_spread"] is not None],
+                                                     "resolved_cycle_spread"),
+               "library_resolved_cycle_spread_named_right": frac([r for r in lib if r["judged"]["resolved_cycle_spread"]],
+                                                                 "right"),
                "library_periodic_named_right": frac([r for r in lib if r["judged"]["periodic"]], "right"),
                "median_case_s": float(np.median([r["wall_s"] for r in ok])) if ok else None}
     fig = save(confusion_matrix(ok), out / "confusion.png")
@@ -286,6 +305,8 @@ def main(argv=None):
              r["judged"]["right"], ", ".join(f"{k} {100 * v:+.1f} %" for k, v in (r.get("param_errors") or {}).items()
                                            if v is not None),
              ", ".join(f"{k} {100 * v:.1f} %" for k, v in ((r.get("resolution") or {}).get("relative_sd") or {}).items()),
+             ", ".join(f"{k} {100 * v:.3g} %" for k, v in
+                       ((r.get("resolution") or {}).get("relative_sd_cycle_spread") or {}).items()),
              _ratio(r), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
     write_report(out, "Discovery zoo", [
         ("Summary", f"{len(ok)} of {len(cases)} cases ran. Library effects named right with their parameters within "
@@ -296,13 +317,19 @@ def main(argv=None):
          f"{_share([r for r in lib if r['judged']['truth_in_interval'] is not None], 'truth_in_interval')}. "
          f"Library cases whose data resolve the effect's parameters to 10 % (Cramér–Rao at the truth, twice the SD "
          f"within 10 %): {_share([r for r in lib if r['judged']['resolved'] is not None], 'resolved')}; of those, "
-         f"named right: {_share([r for r in lib if r['judged']['resolved']], 'right')}. Library cases whose data are a "
+         f"named right: {_share([r for r in lib if r['judged']['resolved']], 'right')}. The same with the data's "
+         f"cycle-to-cycle spread as the noise (a self-sustained oscillation of the truth counts as noise, as it does for a "
+         f"cycle average that cannot follow its phase): resolved "
+         f"{_share([r for r in lib if r['judged']['resolved_cycle_spread'] is not None], 'resolved_cycle_spread')}; "
+         f"of those, named right: {_share([r for r in lib if r['judged']['resolved_cycle_spread']], 'right')}. "
+         f"Library cases whose data are a "
          f"periodic steady state (cycle-to-cycle variation at most {PERIODIC_RATIO:g}× white noise, "
          f"`loop.residuals.cycle_variation`), named right: {_share([r for r in lib if r['judged']['periodic']], 'right')}.",
          [fig.name]),
         ("By effect", table(_by_effect(ok), ["truth", "cases", "right", "named / right entry"]), []),
         ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error",
-                                "Cramér–Rao SD at the truth", "cycle variation / white noise", "noise", "s"]), []),
+                                "Cramér–Rao SD at the truth", "the same, cycle spread as noise",
+                                "cycle variation / white noise", "noise", "s"]), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0

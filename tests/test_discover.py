@@ -360,3 +360,39 @@ def test_the_dynamic_family_is_scored_at_its_best_time_constant(monkeypatch):
     assert sup["score"] > at_default["score"], (sup["score"], at_default["score"])  # 331 against 251
     start = D.score_step_start({}, EFFECTS[name], sup["step"], sup["nuisance"])
     assert start["tau_ankle_actuator"] == 1.0 and start["g_ankle_actuator"] != 0.0
+
+
+def test_noise_from_the_cycle_spread_with_and_without_the_models_own_change():
+    """Noise-free data of the truth: the model makes the same cycle-to-cycle change (its
+    transient from rest), so the noise with that change removed is nil, and without removing it
+    it is the data's own spread — the periodogram of the cycles' deviations, computed here
+    independently (what the zoo's cycle-spread resolution takes as the noise)."""
+    from deccasadi.fit.identifiability import noise_spectra, output_sensitivity
+    from deccasadi.loop import discover as D
+
+    body = Body.winter()
+    truth = ParameterSet.from_preset("subject2", body)
+    trials = []
+    for c in ("low", "high"):
+        t, d, m = simulate_trial(truth, body, c, 8, 0.0, 0, period=4.0)
+        trials.append(Trial(f"<{c}>", t, d, m))
+    conds = D._conditions(trials, 0.01, None)
+    prob = D._problem(conds, truth, FIT, (), 8)
+    vals = {k: truth[k] for k in FIT}
+    r, _ = output_sensitivity(prob, vals)
+    with_model, _ = noise_spectra(prob, vals, r)
+    data_only, src = noise_spectra(prob, vals, r, model_change=False)
+    assert src == "cycles" and len(data_only) == 4
+    samples = prob.transcription().obj.samples
+    b = 0
+    for c in conds:
+        for key in ("LS", "TS"):
+            y = np.asarray(c.cycles[key])[:, samples]
+            dev = y - y.mean(0)
+            dev = dev - dev.mean(1, keepdims=True)
+            K, ns = dev.shape
+            w = prob.weights[key] / (np.linalg.norm(c.measured[key][samples]) if prob.relative else 1.0)
+            expect = w ** 2 * (np.abs(np.fft.fft(dev, axis=1)) ** 2 / ns).mean(0) / (K - 1)
+            np.testing.assert_allclose(data_only[b], expect, rtol=1e-9)
+            assert expect.sum() > 0 and with_model[b].sum() < 1e-12 * expect.sum()
+            b += 1

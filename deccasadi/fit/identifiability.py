@@ -101,7 +101,7 @@ class Identifiability:
         return "\n".join(lines)
 
 
-def noise_spectra(problem, params: dict, r):
+def noise_spectra(problem, params: dict, r, model_change: bool = True):
     """The noise of the fit's residual, as a power spectrum per block of residual rows (one
     block per condition and signal), and where it came from.
 
@@ -111,7 +111,9 @@ def noise_spectra(problem, params: dict, r):
     K cycles and corrected by K/(K − 1), divided by K (the noise of the average), scaled like
     the residual (``"cycles"``). Otherwise the residual's own periodogram smoothed over 7 lines
     (``"residual"``: it holds any misfit too, so it overstates the noise of a misspecified fit).
-    Returns ([S_b], source): S_b has one value per DFT line of the block's ns samples, with
+    ``model_change=False``: the data's cycle-to-cycle spread alone, the model's not removed —
+    a change the model makes too (a self-sustained oscillation) then counts as noise: what a
+    cycle average that cannot follow it can tell. Returns ([S_b], source): S_b has one value per DFT line of the block's ns samples, with
     Σ_k S_b,k / ns the expected noise power per sample."""
     ms = problem.transcription()
     samples = ms.obj.samples
@@ -125,7 +127,7 @@ def noise_spectra(problem, params: dict, r):
             for key in ("LS", "TS"):
                 y = np.asarray(c.cycles[key], float)
                 yh = getattr(sim, key)[:sim.cycles * n].reshape(sim.cycles, n)[c.cycles["indices"]]
-                d = ((y - y.mean(0)) - (yh - yh.mean(0)))[:, samples]
+                d = ((y - y.mean(0)) - ((yh - yh.mean(0)) if model_change else 0.0))[:, samples]
                 d = d - d.mean(axis=1, keepdims=True)
                 K = d.shape[0]
                 P = np.abs(np.fft.fft(d, axis=1)) ** 2 / ns
