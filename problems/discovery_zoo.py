@@ -122,7 +122,10 @@ def resolution_at_truth(shared, payload, case=None) -> dict | None:
     condition, as the final estimate is fitted; σ² from the residual at the truth, i.e. the
     noise), and whether the data resolve every one to 10 % (twice the SD within 10 %). An
     estimator can do no better on average: a case the data do not resolve cannot be judged
-    on "within 10 %" alone."""
+    on "within 10 %" alone. ``relative_sd_cycle_spread``: the same with the data's
+    cycle-to-cycle spread as the noise (``noise_spectra(model_change=False)``, sandwich
+    covariance) — for a truth that oscillates by itself, what a fit on cycle averages, which
+    cannot follow the oscillation's phase, can tell (for a periodic one the two agree)."""
     from deccasadi.fit.identifiability import _sandwich_middle, noise_spectra, output_sensitivity
     from deccasadi.loop.discover import _conditions, _problem
 

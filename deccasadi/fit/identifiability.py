@@ -113,8 +113,9 @@ def noise_spectra(problem, params: dict, r, model_change: bool = True):
     (``"residual"``: it holds any misfit too, so it overstates the noise of a misspecified fit).
     ``model_change=False``: the data's cycle-to-cycle spread alone, the model's not removed —
     a change the model makes too (a self-sustained oscillation) then counts as noise: what a
-    cycle average that cannot follow it can tell. Returns ([S_b], source): S_b has one value per DFT line of the block's ns samples, with
-    Σ_k S_b,k / ns the expected noise power per sample."""
+    cycle average that cannot follow it can tell. Returns ([S_b], source): S_b has one value
+    per DFT line of the block's ns samples, with Σ_k S_b,k / ns the expected noise power per
+    sample."""
     ms = problem.transcription()
     samples = ms.obj.samples
     ns = len(samples)
