@@ -61,9 +61,11 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
     of each cycle (after the first ``skip``) from their mean, its power against that of a white
     measurement noise at the level of its power above ``f_noise`` Hz (where sway has next to
     none): ``ratio`` ≈ 1 for a periodic response plus white noise, ≫ 1 when the sway changes
-    from cycle to cycle (a self-sustained oscillation, spontaneous sway, a drift); ``peak_hz``
-    is where the deviation's power peaks (of the worst signal). Cycle averaging (Eq. 7) and the
-    A/B noise floor assume the first case."""
+    from cycle to cycle (a self-sustained oscillation, spontaneous sway, a drift — or a
+    measurement noise correlated in time, whose power above ``f_noise`` is below its average:
+    50-ms correlated noise on a periodic truth gives 4.3, 20 ms 2.0; the ratio cannot tell these
+    apart); ``peak_hz`` is where the deviation's power peaks (of the worst signal). Cycle
+    averaging (Eq. 7) and the A/B noise floor assume the first case."""
     worst, by = None, {}
     for tr in trials:
         if tr.cycles - skip < 2:  # one cycle cannot vary from the others: nothing to tell
@@ -93,8 +95,8 @@ def periodicity_caveat(periodicity: dict) -> str | None:
         return None
     return (f"the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much as white "
             f"measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz: a "
-            "self-sustained oscillation, spontaneous sway or a drift); cycle averages carry that as noise, which "
-            "raises the noise floor and can hide an effect")
+            "self-sustained oscillation, spontaneous sway, a drift, or measurement noise correlated in time); cycle "
+            "averages carry that as noise, which raises the noise floor and can hide an effect")
 
 
 def whiteness(residual, max_lag: int | None = None) -> dict:
