@@ -76,15 +76,11 @@ def main(argv=None):
                "wall_s": time.perf_counter() - t0}
     fig = save(confusion_matrix(ok), out / "confusion.png")
     write_result(out, {"summary": summary, "cases": recs}, options=vars(a))
-    rows = [[r["inputs"], r["truth_effect"] or "clean", r["selected"] or "-",
-             (r["augmentation"] or {}).get("entry_point", "-"), r["judged"]["right"],
-             ", ".join(f"{k} {100 * v:+.1f} %" for k, v in (r.get("param_errors") or {}).items() if v is not None),
-             zoo._ratio(r), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
+    rows = [[r["inputs"], *zoo.case_row(r)] for r in ok]
     write_report(out, "Discovery on other inputs", [
         ("Summary", f"{len(ok)} of {len(cases)} cases ran; right by the zoo's judge: {sum(right)} of {len(ok)}.",
          [fig.name]),
-        ("Cases", table(rows, ["inputs", "truth", "selected", "augmentation entry", "right", "parameter error",
-                                "cycle variation / white noise", "noise", "s"]), []),
+        ("Cases", table(rows, ["inputs", *zoo.CASE_HEADERS]), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0

@@ -304,13 +304,7 @@ def main(argv=None):
                "median_case_s": float(np.median([r["wall_s"] for r in ok])) if ok else None}
     fig = save(confusion_matrix(ok), out / "confusion.png")
     write_result(out, {"summary": summary, "cases": recs}, options=vars(a), seed=a.seed)
-    rows = [[r["truth_effect"] or "clean", r["selected"] or "-", (r["augmentation"] or {}).get("entry_point", "-"),
-             r["judged"]["right"], ", ".join(f"{k} {100 * v:+.1f} %" for k, v in (r.get("param_errors") or {}).items()
-                                           if v is not None),
-             ", ".join(f"{k} {100 * v:.1f} %" for k, v in ((r.get("resolution") or {}).get("relative_sd") or {}).items()),
-             ", ".join(f"{k} {100 * v:.3g} %" for k, v in
-                       ((r.get("resolution") or {}).get("relative_sd_cycle_spread") or {}).items()),
-             _ratio(r), f"{r['noise']:.1e}", round(r["wall_s"])] for r in ok]
+    rows = [case_row(r) for r in ok]
     write_report(out, "Discovery zoo", [
         ("Summary", f"{len(ok)} of {len(cases)} cases ran. Library effects named right with their parameters within "
          f"10 %: {_share(lib, 'right')}; clean, nothing claimed: {_share(clean, 'right')}; outside the library, no "
@@ -330,12 +324,23 @@ def main(argv=None):
          f"`loop.residuals.cycle_variation`), named right: {_share([r for r in lib if r['judged']['periodic']], 'right')}.",
          [fig.name]),
         ("By effect", table(_by_effect(ok), ["truth", "cases", "right", "named / right entry"]), []),
-        ("Cases", table(rows, ["truth", "selected", "augmentation entry", "right", "parameter error",
-                                "Cramér–Rao SD at the truth", "the same, cycle spread as noise",
-                                "cycle variation / white noise", "noise", "s"]), []),
+        ("Cases", table(rows, CASE_HEADERS), []),
     ])
     print(f"{summary}\nwrote {out / 'report.md'}")
     return 0
+
+
+CASE_HEADERS = ["truth", "selected", "augmentation entry", "right", "parameter error", "Cramér–Rao SD at the truth",
+                "the same, cycle spread as noise", "cycle variation / white noise", "noise", "s"]
+
+
+def case_row(r) -> list:
+    """A judged case's row of the report's table (``CASE_HEADERS``)."""
+    res = r.get("resolution") or {}
+    pct = lambda d, f: ", ".join(f"{k} {100 * v:{f}} %" for k, v in (d or {}).items() if v is not None)  # noqa: E731
+    return [r["truth_effect"] or "clean", r["selected"] or "-", (r["augmentation"] or {}).get("entry_point", "-"),
+            r["judged"]["right"], pct(r.get("param_errors"), "+.1f"), pct(res.get("relative_sd"), ".1f"),
+            pct(res.get("relative_sd_cycle_spread"), ".3g"), _ratio(r), f"{r['noise']:.1e}", round(r["wall_s"])]
 
 
 def case_indices(spec: str, n: int) -> set:

@@ -115,6 +115,7 @@ class IdentificationProblem:
         self.fit_every = int(fit_every) if fit_every else max(1, int(round(0.04 / self.spec.dt)))
         self._sim = None
         self._ms = None
+        self.trials = None  # the trial objects the conditions were read from (``from_trials``)
 
     # --- plain data for workers ---------------------------------------------------------
     def to_spec(self) -> ProblemSpec:
@@ -159,7 +160,7 @@ class IdentificationProblem:
         cycles = {tr.cycles for tr in trials}
         kw.setdefault("cycles", cycles.pop())
         prob = cls(conds, base, spec=spec, **kw)
-        prob.trials = trials  # the trial objects read (run_fit checks their periodicity)
+        prob.trials = trials  # run_fit checks their periodicity
         return prob
 
     # --- building blocks ----------------------------------------------------------------

@@ -490,7 +490,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     N = sum(2 * c.stimulus.n for c in condsA)
     t = lap("score_tests", t)
 
-    base_C = {}  # the base refitted without the held-out condition (shared by the rounds)
+    # the base refitted without the held-out condition and its error there: once per discovery
+    # (shared by the library and the augmentation rounds)
+    base_C = {}
 
     def refit_round(names):
         """Refit the candidates ``names`` on A (all conditions), and the base on A without the
@@ -524,22 +526,20 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 
         labels = [(name, "A") for name in names]
         specs = [task(name, "A") for name in names]
-        if ic is not None and ("base", "A-C") not in base_C:  # the base without C: once per discovery
+        if ic is not None and not base_C:
             pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc)
             labels.append(("base", "A-C"))
             specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}))
         run(labels, specs, f"refits_{names[0]}.jsonl")
-        if ("base", "A-C") in fits:
-            base_C[("base", "A-C")] = fits[("base", "A-C")]
-        ssrC0 = None
-        if ic is not None:
-            rb = base_C.get(("base", "A-C"))
+        if ic is not None and not base_C:
+            rb = fits.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
             probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc)
             try:
-                ssrC0 = _ssr_against(probC, pC, [condsAll[ic]])[0]
+                base_C["ssr"] = _ssr_against(probC, pC, [condsAll[ic]])[0]
             except FallError:  # the base fitted without it predicts a fall there: its error is unbounded
-                ssrC0 = np.inf
+                base_C["ssr"] = np.inf
+        ssrC0 = base_C.get("ssr")
         out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
         for name in names:
             e = EFFECTS[name]
