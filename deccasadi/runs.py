@@ -172,6 +172,20 @@ def discovery_report_sections(res: dict, figs) -> list:
             + (f". Resembles the library effect {a['resembles']} (cosine of the predicted corrections "
                f"{a['similarity'][a['resembles']]:.2f})." if a.get("resembles") else ". Resembles no library effect.")),
             [f.name for f in figs[2:3]]))
+    osc = res.get("oscillation")
+    if osc:
+        pk, bm = osc["peak"], osc["base_mode"]
+        orow = [[o["effect"], ", ".join(o["moving"]),
+                 ", ".join(f"{k} = {v:.4g}" for k, v in o["values"].items()) if o["values"] else "stable in its range",
+                 o["mode_hz"], o["consistent"]] for o in osc["onsets"]]
+        sections.append(("Self-sustained oscillation", (
+            f"The cycles' change from one to the next is a line at {pk['hz']:.2f} Hz ({pk['condition']}:{pk['signal']}, "
+            f"{100 * pk['share']:.0f} % of its power within ±15 %). The fitted base's quasi-linear loop (dead zones "
+            f"at their describing gains) has its least-stable oscillatory mode at {bm['hz']:.2f} Hz, |λ| {bm['rho']:.4f}. "
+            "Each library effect grown from its null along its documented direction until that loop loses "
+            f"stability (the onset; consistent: within {100 * osc['tolerance']:.0f} % of the line's frequency) — the "
+            "onset is a lower bound on the effect's size, not an estimate.\n\n"
+            + table(orow, ["effect", "moving", "onset at", "onset mode Hz", "consistent"])), []))
     sections += [
         ("Residual", "Power of the base fit's residual by perturbation pathway: " +
          ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),

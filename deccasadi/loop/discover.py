@@ -41,6 +41,12 @@ Procedure (``discover``; docs/model.md, "Discovery")
    are refitted and judged by the same three tests; one that passes is reported as
    ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
    the held-out errors before and after, and the library effect its correction resembles.
+
+When the cycles are not periodic because the sway holds a self-sustained oscillation (a line
+in their cycle-to-cycle change), the verdict also says which library effects make the fitted
+base's loop oscillate near that frequency and from what size on (``oscillation``;
+``loop/oscillation.py``): a fit on cycle averages cannot follow the oscillation, so none can
+be chosen by steps 4–7, but the structure can still say which could cause it.
 """
 from __future__ import annotations
 
@@ -434,6 +440,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from ..fit.runner import run_tasks
     from ..model.parameters import FITTED as FITTED_ALL
     from ..model.parameters import ParameterSet
+    from .oscillation import diagnose as diagnose_oscillation
+    from .oscillation import sentence as oscillation_sentence
     from .residuals import attribute, cycle_variation, periodicity_caveat, residual_analysis, stimulus_lines
 
     t_start = time.perf_counter()
@@ -482,6 +490,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * (1 / 4) / (1 / 4 + 1 / 3) / float(np.mean(a.measured[k] ** 2) + 1e-300)
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
+    # a self-sustained oscillation in the cycles: which library effect makes the loop oscillate so
+    oscillation = diagnose_oscillation(trials, condsAll, base_params, list(effects or LIBRARY), periodicity, dt)
+    if oscillation is not None:
+        t = lap("oscillation", t)
     # 4. score tests: the library and the augmentations, one sensitivity pass
     lib = list(effects or LIBRARY)
     cands = lib + (list(AUGMENTATIONS) if augment else [])
@@ -733,6 +745,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     caveat = periodicity_caveat(periodicity)
     if caveat:
         verdict += f". Caveat: {caveat}"
+    if oscillation is not None:
+        verdict += f"; {oscillation_sentence(oscillation)}"
     resid_after = resid
     if after_effect is not None:
         ea = EFFECTS[after_effect]
@@ -761,6 +775,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "params": after_params,
         "noise_floor": floor,
         "periodicity": periodicity,
+        "oscillation": oscillation,
         "criterion": {"fit_on_cycles": [c + 1 for c in CYCLES_A], "heldout_cycles": [c + 1 for c in CYCLES_B],
                       "heldout_condition": condsAll[ic].name if ic is not None else None,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT},

@@ -1,0 +1,204 @@
+"""Which library effect makes the loop oscillate as the data do? (a Hopf-onset diagnosis)
+
+When the cycles are not a periodic steady state because the sway holds a self-sustained
+oscillation (``residuals.cycle_variation``: a narrow spectral peak in the cycles' deviations
+from their mean), a fit on cycle averages cannot follow the oscillation's phase, so no
+refit there can name the effect behind it (docs/model.md, "Are the cycles periodic?"). What
+can still be said is where a loop of this structure starts to oscillate: in describing-
+function terms a limit cycle exists when the quasi-linear loop (``model.linear``; each dead
+zone replaced by its gain for the signal that reaches it) has a pair of eigenvalues on the
+unit circle, at the oscillation's frequency. So, at the fitted base, each library effect is
+switched on and grown along its documented direction (null → moderate, scaled by s, its
+nuisance parameters at their defaults) until the loop's least-stable mode crosses the unit
+circle (the onset s*, found by a grid and bisection; the dead zones' gains from a simulation
+of the base on the condition that oscillates, which is what they are at an oscillation's
+onset); the frequency of the crossing mode is compared with the data's peak. An effect whose
+onset frequency lies within ``tol`` of the peak *can* make this oscillation, from that
+magnitude on — a lower bound on its size, not an estimate (a limit cycle's amplitude, not
+its onset, fixes the magnitude). An effect that never destabilises the loop in its range, or
+does so at another frequency (or by a real eigenvalue: a fall, not an oscillation), cannot.
+Nothing is claimed from it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import FallError
+from ..model.effects import EFFECTS
+
+__all__ = ["oscillation_peak", "least_stable_mode", "onset", "diagnose", "sentence"]
+
+#: share of the cycles' deviation power within ±PEAK_BAND of its peak frequency from which the
+#: deviation counts as an oscillation (a line) rather than broadband change (a drift, spontaneous
+#: sway, correlated noise)
+PEAK_SHARE = 0.25
+PEAK_BAND = 0.15
+#: an onset frequency within this fraction of the data's peak (plus half a frequency bin) is
+#: consistent with it: the onset's mode sits 5-20 % above the limit cycle's own frequency (the
+#: dead zones pass more of a grown oscillation; measured on the zoo's two self-oscillating truths)
+FREQ_TOL = 0.2
+
+
+def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3) -> dict | None:
+    """The strongest line in the trials' cycle-to-cycle deviations: per trial and sway signal,
+    the power spectrum of each cycle's deviation from the cycles' mean (as in
+    ``cycle_variation``), its peak above ``f_min`` Hz (below it a drift has its power: one or
+    two bins of an 8-s cycle) and the share of the deviation's power within ±15 % of the peak
+    frequency. Returns the signal with the largest share (``condition``, ``signal``, ``hz``,
+    ``share``), or None when no trial has two cycles to compare."""
+    best = None
+    for i, tr in enumerate(trials):
+        if tr.cycles - skip < 2:
+            continue
+        n = tr.samples_per_cycle
+        f = np.fft.rfftfreq(n, tr.dt)[1:]
+        for k in ("LS", "TS"):
+            x = tr.cycle_matrix(k)[skip:]
+            P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)[1:]
+            tot = float(P.sum())
+            if tot <= 0 or not np.any(f >= f_min):
+                continue
+            j = int(np.argmax(np.where(f >= f_min, P, -1.0)))
+            band = np.abs(f - f[j]) <= PEAK_BAND * f[j]
+            df = float(f[1] - f[0]) if len(f) > 1 else float(f[0])
+            hz = float(f[j])
+            if 0 < j < len(f) - 1 and min(P[j - 1], P[j + 1]) > 0:  # parabolic peak of the log power
+                a, b, c = np.log(P[j - 1]), np.log(P[j]), np.log(P[j + 1])
+                if a - 2 * b + c < 0:
+                    hz += df * float(np.clip(0.5 * (a - c) / (a - 2 * b + c), -0.5, 0.5))
+            rec = {"trial": i, "condition": tr.condition, "signal": k, "hz": hz, "bin_hz": df,
+                   "share": float(P[band].sum() / tot)}
+            if best is None or rec["share"] > best["share"]:
+                best = rec
+    return best
+
+
+def least_stable_mode(lin, params, gains, oscillatory: bool = False) -> tuple:
+    """(|λ|, frequency in Hz) of the quasi-linear loop's eigenvalue of largest modulus, leaving
+    out what ``LinearizedLoop.stability`` leaves out (pure integrators of an input, eigenvalues
+    at exactly 1) and, with ``oscillatory``, the real ones (the slow low-pass modes, 0.9994 at
+    10 ms, would otherwise always be the answer)."""
+    A = lin.step_matrix(lin.model.param_vector(params), gains)
+    keep = ~np.all(np.abs(A - np.eye(A.shape[0])) < 1e-14, axis=1)
+    lam = np.linalg.eigvals(A[np.ix_(keep, keep)])
+    lam = lam[np.abs(lam - 1.0) > 1e-7]
+    if oscillatory:
+        lam = lam[np.abs(lam.imag) > 1e-9]
+    if lam.size == 0:
+        return 0.0, 0.0
+    i = int(np.argmax(np.abs(lam)))
+    return float(abs(lam[i])), float(abs(np.angle(lam[i])) / (2 * np.pi * lin.spec.dt))
+
+
+def _directions(effect) -> list:
+    """The paths along which ``effect`` is grown: (null, step, s_max) with the score parameters
+    moving as null + s·(moderate − null) — all together and, for an effect with several, each
+    alone (the others at their null: which one can make the oscillation); s_max keeps every
+    moving parameter inside its range (at most 10)."""
+    e = EFFECTS[effect]
+    null = e.null()
+    full = {p.name: e.moderate[p.name] - p.default for p in e.params if p.name in e.score}
+    sets = [full] + ([{k: d} for k, d in full.items()] if len(full) > 1 else [])
+    out = []
+    for step in sets:
+        s_max = 10.0
+        for k, d in step.items():
+            p = next(q for q in e.params if q.name == k)
+            if d > 0:
+                s_max = min(s_max, (p.upper - p.default) / d)
+            elif d < 0:
+                s_max = min(s_max, (p.lower - p.default) / d)
+        out.append((null, {k: d for k, d in step.items() if d != 0}, s_max))
+    return out
+
+
+def onset(lin, effect, direction, base_params, gains, grid: int = 30, iters: int = 12) -> dict:
+    """The smallest scale s* along ``direction`` (one of ``_directions(effect)``) at which the
+    quasi-linear loop ``lin`` (built with ``effect``) at ``base_params`` with dead-zone
+    ``gains`` has a mode on or outside the unit circle, the frequency of that mode and the
+    effect's moving values there; ``scale`` None when the loop stays stable over the whole
+    range (or the direction is empty)."""
+    null, step, s_max = direction
+    out = {"effect": effect, "moving": sorted(step), "scale": None, "values": None, "mode_hz": None,
+           "s_max": s_max}
+    if not step or s_max <= 0:
+        return out
+    at = lambda s: base_params.replace(**{**null, **{k: null[k] + s * d for k, d in step.items()}})  # noqa: E731
+    s_grid = s_max * np.geomspace(1e-3, 1.0, grid)
+    lo, rho_lo = 0.0, least_stable_mode(lin, at(0.0), gains)[0]
+    out["rho_null"] = rho_lo
+    if rho_lo >= 1.0:  # unstable already without it: nothing to grow
+        out.update(scale=0.0, values={k: null[k] for k in step}, mode_hz=least_stable_mode(lin, at(0.0), gains)[1])
+        return out
+    hi = None
+    for s in s_grid:
+        if least_stable_mode(lin, at(s), gains)[0] >= 1.0:
+            hi = float(s)
+            break
+        lo = float(s)
+    if hi is None:
+        return out
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if least_stable_mode(lin, at(mid), gains)[0] >= 1.0:
+            hi = mid
+        else:
+            lo = mid
+    out.update(scale=hi, values={k: null[k] + hi * d for k, d in step.items()},
+               mode_hz=least_stable_mode(lin, at(hi), gains)[1])
+    return out
+
+
+def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: float = 0.01,
+             tol: float = FREQ_TOL) -> dict | None:
+    """The Hopf-onset diagnosis of the module docstring, or None when the cycles are periodic
+    (or cannot be told) or their change is not a line (``PEAK_SHARE``). ``conds``: the trials'
+    fit conditions (for the stimulus of the oscillating one); ``effects``: the library
+    candidates to grow."""
+    from ..model.dec import ModelSpec
+    from ..model.linear import LinearizedLoop, statistical_gains
+    from ..sim.simulator import Simulator
+
+    if not periodicity or periodicity.get("periodic") is not False:
+        return None
+    peak = oscillation_peak(trials)
+    if peak is None or peak["share"] < PEAK_SHARE:
+        return None
+    spec = ModelSpec(dt=dt)
+    try:
+        sim = Simulator(spec).run(base_params, conds[peak["trial"]].stimulus, 2, signals=True)
+    except FallError:
+        return None
+    n = conds[peak["trial"]].stimulus.n
+    gains = statistical_gains(sim, base_params, spec, window=slice(n, 2 * n))
+    rho, hz = least_stable_mode(LinearizedLoop(spec), base_params, gains, oscillatory=True)
+    onsets = []
+    for e in effects:
+        dirs = _directions(e)
+        if not any(st for _, st, _ in dirs):
+            continue
+        lin = LinearizedLoop(ModelSpec(dt=dt, effects=(e,)))
+        for d in dirs:
+            o = onset(lin, e, d, base_params, gains)
+            o["consistent"] = bool(o["scale"] is not None and o["mode_hz"] > 0
+                                   and abs(o["mode_hz"] - peak["hz"]) <= tol * peak["hz"] + 0.5 * peak["bin_hz"])
+            onsets.append(o)
+    return {"peak": peak, "base_mode": {"rho": rho, "hz": hz}, "gains": gains, "onsets": onsets,
+            "consistent": sorted({o["effect"] for o in onsets if o["consistent"]}), "tolerance": tol}
+
+
+def sentence(diag: dict | None) -> str | None:
+    """The diagnosis in words (None without one)."""
+    if not diag:
+        return None
+    pk, bm = diag["peak"], diag["base_mode"]
+    head = (f"the cycles' change is an oscillation at {pk['hz']:.2f} Hz ({pk['condition']}:{pk['signal']}, "
+            f"{100 * pk['share']:.0f} % of it within ±{100 * PEAK_BAND:.0f} %); the fitted base's least-stable mode is at "
+            f"{bm['hz']:.2f} Hz (|λ| {bm['rho']:.4f})")
+    cons = [o for o in diag["onsets"] if o["consistent"]]
+    if not cons:
+        return head + "; no library effect makes the quasi-linear loop oscillate near that frequency in its range"
+    parts = [f"{o['effect']} from " + ", ".join(f"{k} = {v:.3g}" for k, v in o["values"].items())
+             + f" (onset at {o['mode_hz']:.2f} Hz)" for o in cons]
+    return (head + "; library effects that make the loop oscillate near that frequency: " + "; ".join(parts)
+            + " — a lower bound on the effect's size, not an estimate: cycle averages cannot follow the oscillation")

@@ -1,0 +1,91 @@
+"""The Hopf-onset diagnosis of a self-sustained oscillation (loop/oscillation.py), checked
+against the nonlinear time simulation it describes."""
+import numpy as np
+import pytest
+
+from deccasadi.data.io import Trial
+from deccasadi.loop import oscillation as osc
+from deccasadi.loop.residuals import cycle_variation
+from deccasadi.model.body import Body
+from deccasadi.model.dec import ModelSpec
+from deccasadi.model.effects import LIBRARY
+from deccasadi.model.linear import LinearizedLoop, statistical_gains
+from deccasadi.model.parameters import ParameterSet
+from deccasadi.model.stimuli import condition
+from deccasadi.sim.simulator import Simulator
+from deccasadi.sim.synthetic import simulate_trial
+
+LAG = {"tau_act_a": 0.017, "tau_act_h": 0.017}
+
+
+def _trial(effect_values, noise=2e-4, noise_corr_time=0.0):
+    truth = ParameterSet.from_preset("subject6")  # its hip loop sits near its stability limit
+    eff = ("activation_lag",) if effect_values else ()
+    t, d, m = simulate_trial(truth, Body.winter(), "med", 8, noise, 1, eff, effect_values, period=4.0,
+                             noise_corr_time=noise_corr_time)
+    return truth, Trial("<osc>", t, d, m)
+
+
+@pytest.fixture(scope="module")
+def oscillating():
+    return _trial(LAG)
+
+
+def test_a_limit_cycle_sits_on_the_unit_circle_of_its_describing_function_loop(oscillating):
+    """Harmonic balance, two transcriptions: the time simulation of a truth whose activation lag
+    tips it into a limit cycle, and the quasi-linear loop at that truth with each dead zone at its
+    describing gain over the simulated oscillation — whose least-stable mode must then sit on the
+    unit circle (|λ| within 1 %) at the oscillation's frequency (within 10 %; the data's peak from
+    a plain periodogram of the trunk's cycle deviations)."""
+    truth, tr = oscillating
+    ps = truth.replace(**LAG)
+    spec = ModelSpec(effects=("activation_lag",))
+    st = condition("med", dt=0.01, period=4.0)
+    r = Simulator(spec).run(ps, st, 8, signals=True)
+    gains = statistical_gains(r, ps, spec, window=slice(st.n, None))
+    rho, hz = osc.least_stable_mode(LinearizedLoop(spec), ps, gains, oscillatory=True)
+    x = tr.cycle_matrix("TS")[1:]
+    P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)
+    f_peak = np.fft.rfftfreq(tr.samples_per_cycle, tr.dt)[np.argmax(P)]
+    assert abs(rho - 1) < 0.01 and abs(hz / f_peak - 1) < 0.1, (rho, hz, f_peak)
+    # without the lag the same loop is stable
+    rho0, _ = osc.least_stable_mode(LinearizedLoop(ModelSpec()), truth, gains, oscillatory=True)
+    assert rho0 < 0.995
+
+
+def test_the_diagnosis_names_the_effect_that_makes_the_oscillation(oscillating):
+    """At the truth's base (the lag taken out): activation lag makes the loop oscillate near the
+    data's line, from a lag below the truth's (an onset is a lower bound); the onset is a real
+    change of stability (just below it stable, at it not); integral control destabilises it at
+    another frequency (a slow mode), and effects without dynamics in the loop never do."""
+    truth, tr = oscillating
+    per = cycle_variation([tr])
+    assert per["periodic"] is False
+    d = osc.diagnose([tr], [tr.fit_condition(0.01, 1)], truth, list(LIBRARY), per)
+    assert d is not None and d["peak"]["share"] > 0.5 and abs(d["peak"]["hz"] - per["peak_hz"]) <= d["peak"]["bin_hz"]
+    assert "activation_lag" in d["consistent"] and "integral_control" not in d["consistent"]
+    joint = next(o for o in d["onsets"] if o["effect"] == "activation_lag" and len(o["moving"]) == 2)
+    assert joint["consistent"] and 0 < joint["values"]["tau_act_h"] < LAG["tau_act_h"]
+    lin = LinearizedLoop(ModelSpec(effects=("activation_lag",)))
+    below = truth.replace(**{k: 0.97 * v for k, v in joint["values"].items()})
+    at = truth.replace(**{k: 1.001 * v for k, v in joint["values"].items()})
+    assert osc.least_stable_mode(lin, below, d["gains"])[0] < 1 <= osc.least_stable_mode(lin, at, d["gains"])[0]
+    ki = [o for o in d["onsets"] if o["effect"] == "integral_control"]
+    assert ki and all(not o["consistent"] for o in ki)
+    for name in ("force_lag", "ankle_stiffness_cubic"):
+        assert all(o["scale"] is None for o in d["onsets"] if o["effect"] == name)
+    text = osc.sentence(d)
+    assert "activation_lag" in text and "lower bound" in text
+
+
+def test_no_diagnosis_for_periodic_cycles_or_broadband_change():
+    """Periodic cycles: no diagnosis. Cycles that change without a line (a measurement noise
+    correlated over 50 ms, flagged as not periodic by the cycle variation): none either."""
+    truth, tr = _trial(None)
+    per = cycle_variation([tr])
+    assert per["periodic"] and osc.diagnose([tr], [tr.fit_condition(0.01, 1)], truth, list(LIBRARY), per) is None
+    truth, tr = _trial(None, noise=3e-4, noise_corr_time=0.05)
+    per = cycle_variation([tr])
+    assert per["periodic"] is False, per
+    assert osc.oscillation_peak([tr])["share"] < osc.PEAK_SHARE
+    assert osc.diagnose([tr], [tr.fit_condition(0.01, 1)], truth, list(LIBRARY), per) is None
