@@ -176,14 +176,20 @@ def discovery_report_sections(res: dict, figs) -> list:
     if osc:
         pk, bm = osc["peak"], osc["base_mode"]
         orow = [[o["effect"], ", ".join(o["moving"]),
-                 ", ".join(f"{k} = {v:.4g}" for k, v in o["values"].items()) if o["values"] else "stable in its range",
+                 ("unstable at its null" if o["scale"] == 0 else ", ".join(f"{k} = {v:.4g}" for k, v in o["values"].items()))
+                 if o["values"] else "stable in its range",
                  o["mode_hz"], o["consistent"]] for o in osc["onsets"]]
         sections.append(("Self-sustained oscillation", (
             f"The cycles' change from one to the next is a line at {pk['hz']:.2f} Hz ({pk['condition']}:{pk['signal']}, "
             f"{100 * pk['share']:.0f} % of its power within ±15 %). The fitted base's quasi-linear loop (dead zones "
-            f"at their describing gains) has its least-stable oscillatory mode at {bm['hz']:.2f} Hz, |λ| {bm['rho']:.4f}. "
-            "Each library effect grown from its null along its documented direction until that loop loses "
-            f"stability (the onset; consistent: within {100 * osc['tolerance']:.0f} % of the line's frequency) — the "
+            f"at their describing gains) has its least-stable oscillatory mode at {bm['hz']:.2f} Hz, |λ| {bm['rho']:.4f} "
+            f"(damping ratio {bm['damping_ratio']:.3f})"
+            + ("; it sits at the line, weakly damped or growing: the base alone can make this oscillation, or its "
+               "fit was bent toward it (its parameters then biased by it) — cycle averages cannot tell which. "
+               if bm.get("resonant") else ". ")
+            + "Each library effect grown from its null along its documented direction until that loop loses "
+            f"stability (the onset; consistent: within {100 * osc['tolerance']:.0f} % of the line's frequency, at "
+            "5 % of its documented size or more) — the "
             "onset is a lower bound on the effect's size, not an estimate.\n\n"
             + table(orow, ["effect", "moving", "onset at", "onset mode Hz", "consistent"])), []))
     sections += [

@@ -172,6 +172,11 @@ def run_case(shared, index, payload) -> dict:
            "heldout_condition_before": res["baseline"]["objective_heldout_condition"],
            "ranking_top": [r["effect"] for r in res["ranking"][:5]], "demoted": res.get("demoted"),
            "periodicity": {k: res["periodicity"][k] for k in ("ratio", "peak_hz", "signal", "periodic")}}
+    osc = res.get("oscillation")
+    if osc:  # the Hopf-onset diagnosis of a self-sustained oscillation (loop/oscillation.py)
+        rec["oscillation"] = {"hz": osc["peak"]["hz"], "consistent": osc["consistent"],
+                              "base_resonant": osc["base_mode"]["resonant"], "base_mode_hz": osc["base_mode"]["hz"],
+                              "base_damping_ratio": osc["base_mode"]["damping_ratio"]}
     if res["selected"]:
         c = next(c for c in res["candidates"] if c["effect"] == res["selected"])
         fin = res.get("final") or {}

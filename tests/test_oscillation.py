@@ -89,3 +89,51 @@ def test_no_diagnosis_for_periodic_cycles_or_broadband_change():
     assert per["periodic"] is False, per
     assert osc.oscillation_peak([tr])["share"] < osc.PEAK_SHARE
     assert osc.diagnose([tr], [tr.fit_condition(0.01, 1)], truth, list(LIBRARY), per) is None
+
+
+def test_discovery_on_oscillating_sway_says_which_effect_could_make_it(tmp_path):
+    """The wiring, through the CLI entry: data whose activation lag makes them oscillate; four base
+    parameters fitted (from the thesis' start values). The result carries the diagnosis, the
+    verdict says it and the report has its section."""
+    import json
+
+    from deccasadi.data.io import write_trial
+    from deccasadi.runs import run_discover
+
+    fit = ("g_fs", "g_ls", "g_ga", "td_a")
+    body = Body.winter()
+    truth = ParameterSet.from_preset("subject6", body)
+    paths = []
+    for i, c in enumerate(("low", "high")):
+        t, d, m = simulate_trial(truth, body, c, 8, 2e-4, 5 + i, ("activation_lag",), LAG, period=4.0)
+        paths.append(write_trial(tmp_path / f"{c}.csv", t, d, m))
+    base = truth.replace(**{k: ParameterSet.from_preset("start")[k] for k in fit})
+    run_discover(paths, tmp_path / "run", fitted=fit, base=base, n_refit=1, augment=False, progress=False)
+    res = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert res["periodicity"]["periodic"] is False
+    d = res["oscillation"]
+    assert d is not None and "activation_lag" in d["consistent"], res["verdict"]
+    assert "lower bound" in res["verdict"]
+    assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
+
+
+def test_damping_ratio_of_a_sampled_mode_and_the_resonant_base_flag(oscillating, monkeypatch):
+    """ζ from a discrete eigenvalue against the continuous mode it samples (exp(s·dt) with
+    s = ω_n(−ζ ± i√(1−ζ²))); and the wiring of the flag: a base whose least-stable mode sits at
+    the line with little damping is said to be biased by it, and an onset at the null (the base
+    unstable already) is consistent with nothing."""
+    dt = 0.01
+    for zeta, fn in ((0.05, 3.0), (0.3, 0.7), (-0.02, 2.0)):
+        s = 2 * np.pi * fn * (-zeta + 1j * np.sqrt(1 - zeta ** 2))
+        lam = np.exp(s * dt)
+        assert abs(osc.damping_ratio(abs(lam), np.angle(lam) / (2 * np.pi * dt), dt) - zeta) < 1e-9
+    truth, tr = oscillating
+    per = cycle_variation([tr])
+    line = osc.oscillation_peak([tr])["hz"]
+    # every loop, with or without the effect, unstable at the line: the base is biased, and the
+    # onsets sit at the effect's null
+    monkeypatch.setattr(osc, "least_stable_mode", lambda lin, p, g, oscillatory=False: (1.0005, line))
+    d = osc.diagnose([tr], [tr.fit_condition(0.01, 1)], truth, ["activation_lag", "integral_control"], per)
+    assert d["base_mode"]["resonant"] and d["base_mode"]["damping_ratio"] < 0
+    assert d["onsets"] and all(o["scale"] == 0 for o in d["onsets"]) and d["consistent"] == []
+    assert "biased" in osc.sentence(d) and "loop is unstable at the line" in osc.sentence(d)

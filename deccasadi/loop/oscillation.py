@@ -16,8 +16,12 @@ onset); the frequency of the crossing mode is compared with the data's peak. An 
 onset frequency lies within ``tol`` of the peak *can* make this oscillation, from that
 magnitude on — a lower bound on its size, not an estimate (a limit cycle's amplitude, not
 its onset, fixes the magnitude). An effect that never destabilises the loop in its range, or
-does so at another frequency (or by a real eigenvalue: a fall, not an oscillation), cannot.
-Nothing is claimed from it.
+does so at another frequency (or by a real eigenvalue: a fall, not an oscillation), cannot;
+nor can one whose onset is negligible (below 5 % of its documented size: the base is then at
+the brink by itself). When the fitted base's own least-stable mode sits at the line, weakly
+damped or growing, that is said: the base alone can make the oscillation (in harmonic balance
+a limit cycle of its own sits on the unit circle), or the fit bent its loop toward it — cycle
+averages cannot tell which. Nothing is claimed from the diagnosis.
 """
 from __future__ import annotations
 
@@ -26,26 +30,36 @@ import numpy as np
 from ..errors import FallError
 from ..model.effects import EFFECTS
 
-__all__ = ["oscillation_peak", "least_stable_mode", "onset", "diagnose", "sentence"]
+__all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "diagnose", "sentence"]
 
 #: share of the cycles' deviation power within ±PEAK_BAND of its peak frequency from which the
 #: deviation counts as an oscillation (a line) rather than broadband change (a drift, spontaneous
 #: sway, correlated noise)
 PEAK_SHARE = 0.25
 PEAK_BAND = 0.15
+#: an onset below this fraction of the effect's documented (moderate) size is no cause: the base
+#: is at the brink of that oscillation by itself
+MIN_SCALE = 0.05
+#: the fitted base resonates at the line when its least-stable oscillatory mode lies within this
+#: fraction of the line's frequency (plus half a bin) with a damping ratio below RESONANT_ZETA
+RESONANT_FREQ = 0.05
+RESONANT_ZETA = 0.1
 #: an onset frequency within this fraction of the data's peak (plus half a frequency bin) is
 #: consistent with it: the onset's mode sits 5-20 % above the limit cycle's own frequency (the
 #: dead zones pass more of a grown oscillation; measured on the zoo's two self-oscillating truths)
 FREQ_TOL = 0.2
 
 
-def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3) -> dict | None:
+def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3, f_max: float = 10.0) -> dict | None:
     """The strongest line in the trials' cycle-to-cycle deviations: per trial and sway signal,
     the power spectrum of each cycle's deviation from the cycles' mean (as in
-    ``cycle_variation``), its peak above ``f_min`` Hz (below it a drift has its power: one or
-    two bins of an 8-s cycle) and the share of the deviation's power within ±15 % of the peak
-    frequency. Returns the signal with the largest share (``condition``, ``signal``, ``hz``,
-    ``share``), or None when no trial has two cycles to compare."""
+    ``cycle_variation``), its peak between ``f_min`` Hz (below it a drift has its power: one or
+    two bins of an 8-s cycle) and ``f_max`` Hz (above it sway has next to no power:
+    ``cycle_variation`` takes the white level there), refined between bins by a parabola through
+    the log power, and the share of the deviation's power (all frequencies) within ±15 % of the
+    peak frequency — a white deviation puts at most 6 % there. Returns the signal with the
+    largest share (``condition``, ``signal``, ``hz``, ``bin_hz``, ``share``), or None when no
+    trial has two cycles to compare."""
     best = None
     for i, tr in enumerate(trials):
         if tr.cycles - skip < 2:
@@ -56,9 +70,10 @@ def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3) -> dict | None:
             x = tr.cycle_matrix(k)[skip:]
             P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)[1:]
             tot = float(P.sum())
-            if tot <= 0 or not np.any(f >= f_min):
+            inband = (f >= f_min) & (f <= f_max)
+            if tot <= 0 or not np.any(inband):
                 continue
-            j = int(np.argmax(np.where(f >= f_min, P, -1.0)))
+            j = int(np.argmax(np.where(inband, P, -1.0)))
             band = np.abs(f - f[j]) <= PEAK_BAND * f[j]
             df = float(f[1] - f[0]) if len(f) > 1 else float(f[0])
             hz = float(f[j])
@@ -71,6 +86,13 @@ def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3) -> dict | None:
             if best is None or rec["share"] > best["share"]:
                 best = rec
     return best
+
+
+def damping_ratio(rho: float, hz: float, dt: float) -> float:
+    """ζ of a discrete eigenvalue of modulus ``rho`` at ``hz`` (step ``dt``): −σ/|s| with
+    s = ln λ / dt; negative for a growing mode."""
+    sigma, omega = np.log(max(rho, 1e-300)) / dt, 2 * np.pi * hz
+    return float(-sigma / np.hypot(sigma, omega)) if (sigma or omega) else 0.0
 
 
 def least_stable_mode(lin, params, gains, oscillatory: bool = False) -> tuple:
@@ -172,6 +194,11 @@ def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: 
     n = conds[peak["trial"]].stimulus.n
     gains = statistical_gains(sim, base_params, spec, window=slice(n, 2 * n))
     rho, hz = least_stable_mode(LinearizedLoop(spec), base_params, gains, oscillatory=True)
+    zeta = damping_ratio(rho, hz, dt)
+    # a weakly damped or growing mode of the fitted base at the line: the base alone can make the
+    # oscillation (harmonic balance: a limit cycle of its own sits on the unit circle), or the fit
+    # bent its loop toward it (then its parameters are biased by it) — cycle averages cannot tell
+    resonant = bool(abs(hz - peak["hz"]) <= RESONANT_FREQ * peak["hz"] + 0.5 * peak["bin_hz"] and zeta < RESONANT_ZETA)
     onsets = []
     for e in effects:
         dirs = _directions(e)
@@ -180,10 +207,11 @@ def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: 
         lin = LinearizedLoop(ModelSpec(dt=dt, effects=(e,)))
         for d in dirs:
             o = onset(lin, e, d, base_params, gains)
-            o["consistent"] = bool(o["scale"] is not None and o["mode_hz"] > 0
+            o["consistent"] = bool(o["scale"] is not None and o["scale"] >= MIN_SCALE and o["mode_hz"] > 0
                                    and abs(o["mode_hz"] - peak["hz"]) <= tol * peak["hz"] + 0.5 * peak["bin_hz"])
             onsets.append(o)
-    return {"peak": peak, "base_mode": {"rho": rho, "hz": hz}, "gains": gains, "onsets": onsets,
+    return {"peak": peak, "base_mode": {"rho": rho, "hz": hz, "damping_ratio": zeta, "resonant": resonant},
+            "gains": gains, "onsets": onsets,
             "consistent": sorted({o["effect"] for o in onsets if o["consistent"]}), "tolerance": tol}
 
 
@@ -194,11 +222,19 @@ def sentence(diag: dict | None) -> str | None:
     pk, bm = diag["peak"], diag["base_mode"]
     head = (f"the cycles' change is an oscillation at {pk['hz']:.2f} Hz ({pk['condition']}:{pk['signal']}, "
             f"{100 * pk['share']:.0f} % of it within ±{100 * PEAK_BAND:.0f} %); the fitted base's least-stable mode is at "
-            f"{bm['hz']:.2f} Hz (|λ| {bm['rho']:.4f})")
+            f"{bm['hz']:.2f} Hz (|λ| {bm['rho']:.4f}, damping ratio {bm['damping_ratio']:.3f})")
+    if bm.get("resonant"):
+        head += (" — the base's own loop is " + ("unstable" if bm["rho"] >= 1 else "close to its stability limit")
+                 + " at the line: the base alone can make this oscillation, or its fit was bent toward it (its "
+                 "parameters then biased by it); cycle averages cannot tell which")
     cons = [o for o in diag["onsets"] if o["consistent"]]
     if not cons:
-        return head + "; no library effect makes the quasi-linear loop oscillate near that frequency in its range"
-    parts = [f"{o['effect']} from " + ", ".join(f"{k} = {v:.3g}" for k, v in o["values"].items())
-             + f" (onset at {o['mode_hz']:.2f} Hz)" for o in cons]
-    return (head + "; library effects that make the loop oscillate near that frequency: " + "; ".join(parts)
+        return (head + "; no library effect of at least 5 % of its documented size makes that base's quasi-linear loop "
+                "start to oscillate near the line")
+    by = {}
+    for o in cons:
+        by.setdefault(o["effect"], []).append(", ".join(f"{k} = {v:.3g}" for k, v in o["values"].items())
+                                              + f" (onset at {o['mode_hz']:.2f} Hz)")
+    return (head + "; library effects that make the loop start to oscillate near the line: "
+            + "; ".join(f"{e} from " + " or ".join(v) for e, v in by.items())
             + " — a lower bound on the effect's size, not an estimate: cycle averages cannot follow the oscillation")
