@@ -106,9 +106,14 @@ def cmd_fit(args):
             print(f"  {c}: VAF LS {100 * v['LS']:.2f} %  TS {100 * v['TS']:.2f} %")
     from .loop.residuals import periodicity_caveat
 
+    from .loop.oscillation import sentence
+
     caveat = periodicity_caveat(result.get("periodicity"))
     if caveat:
         print(f"caveat: {caveat}")
+    osc = sentence(result.get("oscillation"))
+    if osc:
+        print(f"oscillation: {osc}")
     print(f"wrote {Path(args.out) / 'result.json'}")
     return 0 if res.get("params") else 1
 

@@ -70,13 +70,22 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     # cycle averages (Eq. 7) assume a periodic steady state: say so when the data are not one
     result["periodicity"] = cycle_variation(prob.trials, prob.skip)
     caveat = periodicity_caveat(result["periodicity"])
+    osc = None
+    if res.get("params"):  # a line in the cycles' change: which library effect could make it (discover's check)
+        from .loop.oscillation import diagnose, sentence
+        from .model.effects import LIBRARY
+
+        result["oscillation"] = diagnose(prob.trials, prob.conditions, prob.params(res["params"]), list(LIBRARY),
+                                         result["periodicity"], prob.spec.dt)
+        osc = sentence(result["oscillation"])
     result["trials"] = [str(t) for t in trials]
     write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},
                  seed=seed)
     rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
         ("Result", f"{res['message']}. E_tot = {res.get('objective')}\n\n"
-         + (f"**Caveat**: {caveat}.\n\n" if caveat else "") + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
+         + (f"**Caveat**: {caveat}.\n\n" if caveat else "") + (f"**Oscillation**: {osc}.\n\n" if osc else "")
+         + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
          [f.name for f in figs]),
         ("Parameters", table([[k, v] for k, v in (res.get("params") or {}).items()], ["parameter", "value"]), []),
         *_profile_section(result.get("identifiability", {}).get("profile")),

@@ -86,8 +86,8 @@ def test_fit_profile_of_a_parameter_that_is_not_fitted_exits_2_before_fitting(tm
 def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, capsys, monkeypatch):
     """Cycle averages assume periodic sway. ``deccasadi fit`` on a trial whose trunk sway carries
     a 2.7-Hz oscillation not locked to the cycle (5x the noise SD) records the cycle variation
-    in result.json and says so on the console and in report.md; on the same trial without it
-    it says nothing."""
+    in result.json and says so on the console and in report.md, with the oscillation diagnosis
+    (the change is a line); on the same trial without it it says nothing."""
     from deccasadi.data.io import write_trial
 
     monkeypatch.setenv("DECCASADI_INPROCESS", "1")
@@ -103,6 +103,11 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
         assert main(["fit", str(trial), "--workers", "1", "--quiet", "--out", str(out)]) == 0
         res = json.loads((out / "result.json").read_text())
         assert res["periodicity"]["periodic"] is periodic, res["periodicity"]
-        said = "not a periodic steady state" in capsys.readouterr().out
-        assert said is (not periodic)
+        printed = capsys.readouterr().out
+        assert ("not a periodic steady state" in printed) is (not periodic)
         assert ("not a periodic steady state" in (out / "report.md").read_text()) is (not periodic)
+        # the change is a line: the oscillation diagnosis is recorded and said (discover's check)
+        assert (res["oscillation"] is None) is periodic
+        assert periodic or abs(res["oscillation"]["peak"]["hz"] - 2.7) < 0.05, res["oscillation"]["peak"]
+        assert ("\noscillation: " in printed) is (not periodic)
+        assert ("**Oscillation**" in (out / "report.md").read_text()) is (not periodic)
