@@ -137,7 +137,7 @@ def discovery_report_sections(res: dict, figs) -> list:
              f"{r['score']:.3g}", f"{r['p_value']:.2g}",
              ", ".join(f"{k} = {v:g}" for k, v in (r.get("nuisance") or {}).items()) or "-"] for r in res["ranking"][:12]]
     has_c = bool(res.get("criterion", {}).get("heldout_condition"))
-    hcg = lambda c: ("not run" if has_c and c.get("ssr_heldout_condition") is None and "delta_bic" in c  # noqa: E731
+    hcg = lambda c: ("not run" if has_c and c.get("heldout_condition_refit") is False  # noqa: E731
                      else c.get("heldout_condition_gain"))
     crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), hcg(c),
              c.get("explained_fraction"), ", ".join(c.get("on_bound") or []) or "-", c.get("passes")]

@@ -311,8 +311,16 @@ def test_the_refit_without_the_heldout_condition_runs_for_the_candidates_that_pa
     assert runC == ab and "force_lag" in ab and len(ab) < 3, (ab, [(c["effect"], c["delta_bic"], c["heldout_gain"]) for c in cands])
     for c in cands:
         assert (c.get("ssr_heldout_condition") is not None) is (c["effect"] in ab)
+        assert c["heldout_condition_refit"] is (c["effect"] in runC)
         assert c["passes"] is (c["effect"] in ab and c["heldout_condition_gain"] > HELDOUT_GAIN)
     assert res["selected"] == "force_lag"
+    # the report's table says "not run" for exactly the candidates not refitted without it
+    from deccasadi.runs import discovery_report_sections
+
+    text = "\n".join(body for _, body, _ in discovery_report_sections(res, [tmp_path / "a.png"] * 3))
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and any(ln.startswith(f"| {c['effect']} |") for c in cands)
+            and "not run" in ln]
+    assert len(rows) == len(cands) - len(runC)
 
 
 def test_the_zoo_runs_a_subset_of_its_cases_by_index():

@@ -577,10 +577,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             c.update(params={pn: params[pn] for pn in e.param_names}, ssr_fit=ssrA, ssr_heldout=ssrB,
                      delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
                      all_params=params, passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
-                     heldout_condition_gain=None)
+                     heldout_condition_gain=None, heldout_condition_refit=False)
             fitted_A.append(c)
         # the held-out condition, for the candidates that pass on A and B
         labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"] and ic is not None]
+        for c in fitted_A:  # which were refitted without the held-out condition (the report's "not run")
+            c["heldout_condition_refit"] = (c["effect"], "A-C") in labelsC
         run(labelsC, [task(name, "A-C") for name, _ in labelsC], f"refits_{names[0]}_C.jsonl")
         for c in fitted_A:
             e, name, params = EFFECTS[c["effect"]], c["effect"], c["all_params"]
