@@ -100,10 +100,7 @@ def least_stable_mode(lin, params, gains, oscillatory: bool = False) -> tuple:
     out what ``LinearizedLoop.stability`` leaves out (pure integrators of an input, eigenvalues
     at exactly 1) and, with ``oscillatory``, the real ones (the slow low-pass modes, 0.9994 at
     10 ms, would otherwise always be the answer)."""
-    A = lin.step_matrix(lin.model.param_vector(params), gains)
-    keep = ~np.all(np.abs(A - np.eye(A.shape[0])) < 1e-14, axis=1)
-    lam = np.linalg.eigvals(A[np.ix_(keep, keep)])
-    lam = lam[np.abs(lam - 1.0) > 1e-7]
+    lam = lin.live_eigenvalues(lin.model.param_vector(params), gains)
     if oscillatory:
         lam = lam[np.abs(lam.imag) > 1e-9]
     if lam.size == 0:

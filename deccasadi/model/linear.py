@@ -104,6 +104,11 @@ def statistical_gains(sim_result, params, spec: ModelSpec, window=None) -> dict:
     return out
 
 
+def _not_integrators(A) -> np.ndarray:
+    """Rows of the step matrix that are not a pure integrator of an input (x⁺ = x + input)."""
+    return ~np.all(np.abs(A - np.eye(A.shape[0])) < 1e-14, axis=1)
+
+
 class LinearizedLoop:
     """The describing-function linearisation of a model and its frequency responses.
 
@@ -194,9 +199,7 @@ class LinearizedLoop:
         res = self.matrices(p, gains, derivatives)
         J0, w = res[0], res[1].ravel()
         A = self.step_matrix(p, gains, J0, w)
-        N = A.shape[0]
-        eye = np.eye(N)
-        keep = ~np.all(np.abs(A - eye) < 1e-14, axis=1)
+        keep = _not_integrators(A)
         Ak = A[np.ix_(keep, keep)]
         lam = np.linalg.eigvals(Ak)
         live = np.abs(lam - 1.0) > 1e-7
@@ -231,6 +234,14 @@ class LinearizedLoop:
             for q in range(npar):
                 dex[q] += float(np.real(phase * (u @ dAs[q] @ v)))
         return excess, dex, rho
+
+    def live_eigenvalues(self, p, gains) -> np.ndarray:
+        """The linearised step's eigenvalues without what :meth:`stability` leaves out (pure
+        integrators of an input, eigenvalues at exactly 1)."""
+        A = self.step_matrix(p, gains)
+        keep = _not_integrators(A)
+        lam = np.linalg.eigvals(A[np.ix_(keep, keep)])
+        return lam[np.abs(lam - 1.0) > 1e-7]
 
     def spectral_radius(self, p, gains) -> float:
         """Largest |eigenvalue| of the linearised step (pure input integrators and the continuum
