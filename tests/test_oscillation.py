@@ -91,6 +91,25 @@ def test_no_diagnosis_for_periodic_cycles_or_broadband_change():
     assert osc.diagnose([tr], [tr.fit_condition(0.01, 1)], truth, list(LIBRARY), per) is None
 
 
+def test_a_line_that_dies_out_is_a_transient_not_an_oscillation():
+    """A 2.7-Hz sinusoid added to periodic sway (10x the noise SD): kept up, the line lasts
+    (later cycles' deviation power ≈ the earlier ones'); decaying with a 3-s time constant it is a
+    transient — the cycles are flagged as not periodic, but there is no oscillation to diagnose."""
+    truth, tr = _trial(None)
+    out = {}
+    for tau in (None, 3.0):
+        data = dict(tr.data)
+        env = 1.0 if tau is None else np.exp(-(tr.t - tr.period) / tau)
+        data["TS"] = data["TS"] + 10 * 2e-4 * env * np.sin(2 * np.pi * 2.7 * tr.t)
+        t2 = Trial(tr.path, tr.t, data, tr.meta)
+        per = cycle_variation([t2])
+        pk = osc.oscillation_peak([t2])
+        assert per["periodic"] is False and pk["share"] > osc.PEAK_SHARE and abs(pk["hz"] - 2.7) < 0.1, (per, pk)
+        out[tau] = (pk["sustained"], osc.diagnose([t2], [t2.fit_condition(0.01, 1)], truth, ["activation_lag"], per))
+    assert 0.7 < out[None][0] < 1.4 and out[None][1] is not None
+    assert out[3.0][0] < 0.05 and out[3.0][1] is None
+
+
 def test_discovery_on_oscillating_sway_says_which_effect_could_make_it(tmp_path):
     """The wiring, through the CLI entry: data whose activation lag makes them oscillate; four base
     parameters fitted (from the thesis' start values). The result carries the diagnosis, the

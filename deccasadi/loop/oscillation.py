@@ -37,6 +37,9 @@ __all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "d
 #: sway, correlated noise)
 PEAK_SHARE = 0.25
 PEAK_BAND = 0.15
+#: a line whose later cycles hold less than this fraction of the earlier cycles' deviation power
+#: (per cycle) is a transient, not a self-sustained oscillation (``_sustained``)
+SUSTAINED = 0.25
 #: an onset below this fraction of the effect's documented (moderate) size is no cause: the base
 #: is at the brink of that oscillation by itself
 MIN_SCALE = 0.05
@@ -82,7 +85,7 @@ def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3, f_max: float = 1
                 if a - 2 * b + c < 0:
                     hz += df * float(np.clip(0.5 * (a - c) / (a - 2 * b + c), -0.5, 0.5))
             rec = {"trial": i, "condition": tr.condition, "signal": k, "hz": hz, "bin_hz": df,
-                   "share": float(P[band].sum() / tot)}
+                   "share": float(P[band].sum() / tot), "sustained": _sustained(x, band)}
             if best is None or rec["share"] > best["share"]:
                 best = rec
     return best
@@ -93,6 +96,21 @@ def damping_ratio(rho: float, hz: float, dt: float) -> float:
     s = ln λ / dt; negative for a growing mode."""
     sigma, omega = np.log(max(rho, 1e-300)) / dt, 2 * np.pi * hz
     return float(-sigma / np.hypot(sigma, omega)) if (sigma or omega) else 0.0
+
+
+def _sustained(x, band) -> float | None:
+    """Does the line last? Its deviation power per cycle in the later half of the cycles ``x``
+    (each half's deviations from its own mean) over that in the earlier half: ≈ 1 for a
+    self-sustained oscillation, ≪ 1 for a transient that dies out or locks to the stimulus (the
+    zoo: 0.81–1.05 against 0.002–0.007). None with fewer than four cycles."""
+    m = x.shape[0] // 2
+    if m < 2:
+        return None
+
+    def power(xs):
+        return float(np.sum(np.abs(np.fft.rfft(xs - xs.mean(axis=0), axis=1)[:, 1:][:, band]) ** 2)) / (len(xs) - 1)
+    early = power(x[:m])
+    return power(x[-m:]) / early if early > 0 else None
 
 
 def least_stable_mode(lin, params, gains, oscillatory: bool = False) -> tuple:
@@ -171,8 +189,9 @@ def onset(lin, effect, direction, base_params, gains, grid: int = 30, iters: int
 def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: float = 0.01,
              tol: float = FREQ_TOL) -> dict | None:
     """The Hopf-onset diagnosis of the module docstring, or None when the cycles are periodic
-    (or cannot be told) or their change is not a line (``PEAK_SHARE``). ``conds``: the trials'
-    fit conditions (for the stimulus of the oscillating one); ``effects``: the library
+    (or cannot be told) or their change is not a line (``PEAK_SHARE``) that lasts (``SUSTAINED``:
+    a transient from the start, e.g. integral control's slow mode settling, is none). ``conds``:
+    the trials' fit conditions (for the stimulus of the oscillating one); ``effects``: the library
     candidates to grow."""
     from ..model.dec import ModelSpec
     from ..model.linear import LinearizedLoop, statistical_gains
@@ -181,7 +200,7 @@ def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: 
     if not periodicity or periodicity.get("periodic") is not False:
         return None
     peak = oscillation_peak(trials)
-    if peak is None or peak["share"] < PEAK_SHARE:
+    if peak is None or peak["share"] < PEAK_SHARE or (peak["sustained"] is not None and peak["sustained"] < SUSTAINED):
         return None
     spec = ModelSpec(dt=dt)
     try:
