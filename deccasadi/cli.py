@@ -104,9 +104,8 @@ def cmd_fit(args):
     if res.get("vaf"):
         for c, v in res["vaf"].items():
             print(f"  {c}: VAF LS {100 * v['LS']:.2f} %  TS {100 * v['TS']:.2f} %")
-    from .loop.residuals import periodicity_caveat
-
     from .loop.oscillation import sentence
+    from .loop.residuals import periodicity_caveat
 
     caveat = periodicity_caveat(result.get("periodicity"))
     if caveat:

@@ -70,7 +70,7 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     # cycle averages (Eq. 7) assume a periodic steady state: say so when the data are not one
     result["periodicity"] = cycle_variation(prob.trials, prob.skip)
     caveat = periodicity_caveat(result["periodicity"])
-    osc = None
+    osc, result["oscillation"] = None, None
     if res.get("params"):  # a line in the cycles' change: which library effect could make it (discover's check)
         from .loop.oscillation import diagnose, sentence
         from .model.effects import LIBRARY
@@ -183,6 +183,8 @@ def discovery_report_sections(res: dict, figs) -> list:
             [f.name for f in figs[2:3]]))
     osc = res.get("oscillation")
     if osc:
+        from .loop.oscillation import MIN_SCALE, PEAK_BAND
+
         pk, bm = osc["peak"], osc["base_mode"]
         orow = [[o["effect"], ", ".join(o["moving"]),
                  ("unstable at its null" if o["scale"] == 0 else ", ".join(f"{k} = {v:.4g}" for k, v in o["values"].items()))
@@ -190,7 +192,7 @@ def discovery_report_sections(res: dict, figs) -> list:
                  o["mode_hz"], o["consistent"]] for o in osc["onsets"]]
         sections.append(("Self-sustained oscillation", (
             f"The cycles' change from one to the next is a line at {pk['hz']:.2f} Hz ({pk['condition']}:{pk['signal']}, "
-            f"{100 * pk['share']:.0f} % of its power within ±15 %). The fitted base's quasi-linear loop (dead zones "
+            f"{100 * pk['share']:.0f} % of its power within ±{100 * PEAK_BAND:.0f} %). The fitted base's quasi-linear loop (dead zones "
             f"at their describing gains) has its least-stable oscillatory mode at {bm['hz']:.2f} Hz, |λ| {bm['rho']:.4f} "
             f"(damping ratio {bm['damping_ratio']:.3f})"
             + ("; it sits at the line, weakly damped or growing: the base alone can make this oscillation, or its "
@@ -198,8 +200,8 @@ def discovery_report_sections(res: dict, figs) -> list:
                if bm.get("resonant") else ". ")
             + "Each library effect grown from its null along its documented direction until that loop loses "
             f"stability (the onset; consistent: within {100 * osc['tolerance']:.0f} % of the line's frequency, at "
-            "5 % of its documented size or more) — the "
-            "onset is a lower bound on the effect's size, not an estimate.\n\n"
+            f"{100 * MIN_SCALE:.0f} % of its documented size or more) — the onset is a lower bound on the effect's "
+            "size, not an estimate.\n\n"
             + table(orow, ["effect", "moving", "onset at", "onset mode Hz", "consistent"])), []))
     sections += [
         ("Residual", "Power of the base fit's residual by perturbation pathway: " +

@@ -490,12 +490,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * (1 / 4) / (1 / 4 + 1 / 3) / float(np.mean(a.measured[k] ** 2) + 1e-300)
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
+    lib = list(effects or LIBRARY)
     # a self-sustained oscillation in the cycles: which library effect makes the loop oscillate so
-    oscillation = diagnose_oscillation(trials, condsAll, base_params, list(effects or LIBRARY), periodicity, dt)
+    oscillation = diagnose_oscillation(trials, condsAll, base_params, lib, periodicity, dt)
     if oscillation is not None:
         t = lap("oscillation", t)
     # 4. score tests: the library and the augmentations, one sensitivity pass
-    lib = list(effects or LIBRARY)
     cands = lib + (list(AUGMENTATIONS) if augment else [])
     ranking, r_base = score_candidates(condsA, base_params, FITTED, cands, cyc)
     corr = {d["effect"]: d.pop("_correction") for d in ranking}

@@ -30,7 +30,8 @@ import numpy as np
 from ..errors import FallError
 from ..model.effects import EFFECTS
 
-__all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "diagnose", "sentence"]
+__all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "diagnose", "sentence",
+           "PEAK_SHARE", "PEAK_BAND", "SUSTAINED", "MIN_SCALE", "FREQ_TOL"]
 
 #: share of the cycles' deviation power within ±PEAK_BAND of its peak frequency from which the
 #: deviation counts as an oscillation (a line) rather than broadband change (a drift, spontaneous
@@ -246,8 +247,8 @@ def sentence(diag: dict | None) -> str | None:
                  "parameters then biased by it); cycle averages cannot tell which")
     cons = [o for o in diag["onsets"] if o["consistent"]]
     if not cons:
-        return (head + "; no library effect of at least 5 % of its documented size makes that base's quasi-linear loop "
-                "start to oscillate near the line")
+        return (head + f"; no library effect of at least {100 * MIN_SCALE:.0f} % of its documented size makes that base's "
+                "quasi-linear loop start to oscillate near the line")
     by = {}
     for o in cons:
         by.setdefault(o["effect"], []).append(", ".join(f"{k} = {v:.3g}" for k, v in o["values"].items())
