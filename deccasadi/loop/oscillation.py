@@ -103,7 +103,7 @@ def _sustained(x, band) -> float | None:
     """Does the line last? Its deviation power per cycle in the later half of the cycles ``x``
     (each half's deviations from its own mean) over that in the earlier half: ≈ 1 for a
     self-sustained oscillation, ≪ 1 for a transient that dies out or locks to the stimulus (the
-    self-oscillating zoo truths: 0.81–1.05, its transients 0.002–0.007). None with fewer than
+    self-oscillating zoo truths: 0.81–1.42, its transients 0.002–0.007). None with fewer than
     four cycles."""
     m = x.shape[0] // 2
     if m < 2:
