@@ -1,8 +1,8 @@
 """Which library effect makes the loop oscillate as the data do? (a Hopf-onset diagnosis)
 
 When the cycles are not a periodic steady state because the sway holds a self-sustained
-oscillation (``residuals.cycle_variation``: a narrow spectral peak in the cycles' deviations
-from their mean), a fit on cycle averages cannot follow the oscillation's phase, so no
+oscillation (``residuals.cycle_variation``; here: a narrow spectral peak in the cycles'
+deviations from their mean that lasts over the cycles — not a transient dying out), a fit on cycle averages cannot follow the oscillation's phase, so no
 refit there can name the effect behind it (docs/model.md, "Are the cycles periodic?"). What
 can still be said is where a loop of this structure starts to oscillate: in describing-
 function terms a limit cycle exists when the quasi-linear loop (``model.linear``; each dead
