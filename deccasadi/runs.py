@@ -183,25 +183,18 @@ def discovery_report_sections(res: dict, figs) -> list:
             [f.name for f in figs[2:3]]))
     osc = res.get("oscillation")
     if osc:
-        from .loop.oscillation import MIN_SCALE, PEAK_BAND
+        from .loop.oscillation import MIN_SCALE, sentence
 
-        pk, bm = osc["peak"], osc["base_mode"]
         orow = [[o["effect"], ", ".join(o["moving"]),
                  ("unstable at its null" if o["scale"] == 0 else ", ".join(f"{k} = {v:.4g}" for k, v in o["values"].items()))
                  if o["values"] else "stable in its range",
                  o["mode_hz"], o["consistent"]] for o in osc["onsets"]]
+        text = sentence(osc)
         sections.append(("Self-sustained oscillation", (
-            f"The cycles' change from one to the next is a line at {pk['hz']:.2f} Hz ({pk['condition']}:{pk['signal']}, "
-            f"{100 * pk['share']:.0f} % of its power within ±{100 * PEAK_BAND:.0f} %). The fitted base's quasi-linear loop (dead zones "
-            f"at their describing gains) has its least-stable oscillatory mode at {bm['hz']:.2f} Hz, |λ| {bm['rho']:.4f} "
-            f"(damping ratio {bm['damping_ratio']:.3f})"
-            + ("; it sits at the line, weakly damped or growing: the base alone can make this oscillation, or its "
-               "fit was bent toward it (its parameters then biased by it) — cycle averages cannot tell which. "
-               if bm.get("resonant") else ". ")
-            + "Each library effect grown from its null along its documented direction until that loop loses "
-            f"stability (the onset; consistent: within {100 * osc['tolerance']:.0f} % of the line's frequency, at "
-            f"{100 * MIN_SCALE:.0f} % of its documented size or more) — the onset is a lower bound on the effect's "
-            "size, not an estimate.\n\n"
+            text[0].upper() + text[1:] + ".\n\nEach library effect is grown from its null along its documented direction "
+            "until the fitted base's quasi-linear loop (dead zones at their describing gains) loses stability — the "
+            f"onset; consistent: within {100 * osc['tolerance']:.0f} % of the line's frequency, at {100 * MIN_SCALE:.0f} % "
+            "of its documented size or more.\n\n"
             + table(orow, ["effect", "moving", "onset at", "onset mode Hz", "consistent"])), []))
     sections += [
         ("Residual", "Power of the base fit's residual by perturbation pathway: " +

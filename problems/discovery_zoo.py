@@ -150,8 +150,9 @@ def resolution_at_truth(shared, payload, case=None) -> dict | None:
     # for a cycle average that cannot follow its phase
     spectra, _ = noise_spectra(prob, {k: prob.base[k] for k in prob.fitted}, r, model_change=False)
     sd_c = rel(Ainv @ _sandwich_middle(J / cs, spectra) @ Ainv / np.outer(cs, cs))
-    return {"relative_sd": sd, "resolved_to_10pct": all(2 * v < 0.10 for v in sd.values()),
-            "relative_sd_cycle_spread": sd_c, "resolved_cycle_spread": all(2 * v < 0.10 for v in sd_c.values())}
+    resolved = lambda d: all(2 * v < 0.10 for v in d.values())  # noqa: E731
+    return {"relative_sd": sd, "resolved_to_10pct": resolved(sd), "relative_sd_cycle_spread": sd_c,
+            "resolved_cycle_spread": resolved(sd_c)}
 
 
 def run_case(shared, index, payload) -> dict:

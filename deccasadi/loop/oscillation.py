@@ -29,6 +29,8 @@ import numpy as np
 
 from ..errors import FallError
 from ..model.effects import EFFECTS
+from ..model.parameters import REGISTRY
+from .residuals import cycle_deviation_power
 
 __all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "diagnose", "sentence",
            "PEAK_SHARE", "PEAK_BAND", "SUSTAINED", "MIN_SCALE", "FREQ_TOL"]
@@ -72,7 +74,7 @@ def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3, f_max: float = 1
         f = np.fft.rfftfreq(n, tr.dt)[1:]
         for k in ("LS", "TS"):
             x = tr.cycle_matrix(k)[skip:]
-            P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)[1:]
+            P = cycle_deviation_power(x).sum(axis=0)
             tot = float(P.sum())
             inband = (f >= f_min) & (f <= f_max)
             if tot <= 0 or not np.any(inband):
@@ -110,7 +112,7 @@ def _sustained(x, band) -> float | None:
         return None
 
     def power(xs):
-        return float(np.sum(np.abs(np.fft.rfft(xs - xs.mean(axis=0), axis=1)[:, 1:][:, band]) ** 2)) / (len(xs) - 1)
+        return float(cycle_deviation_power(xs)[:, band].sum()) / (len(xs) - 1)
     early = power(x[:m])
     return power(x[-m:]) / early if early > 0 else None
 
@@ -142,7 +144,7 @@ def _directions(effect) -> list:
     for step in sets:
         s_max = 10.0
         for k, d in step.items():
-            p = next(q for q in e.params if q.name == k)
+            p = REGISTRY[k]
             if d > 0:
                 s_max = min(s_max, (p.upper - p.default) / d)
             elif d < 0:
@@ -163,28 +165,29 @@ def onset(lin, effect, direction, base_params, gains, grid: int = 30, iters: int
     if not step or s_max <= 0:
         return out
     at = lambda s: base_params.replace(**{**null, **{k: null[k] + s * d for k, d in step.items()}})  # noqa: E731
-    s_grid = s_max * np.geomspace(1e-3, 1.0, grid)
-    lo, rho_lo = 0.0, least_stable_mode(lin, at(0.0), gains)[0]
-    out["rho_null"] = rho_lo
-    if rho_lo >= 1.0:  # unstable already without it: nothing to grow
-        out.update(scale=0.0, values={k: null[k] for k in step}, mode_hz=least_stable_mode(lin, at(0.0), gains)[1])
+    mode = lambda s: least_stable_mode(lin, at(s), gains)  # noqa: E731
+    lo, m0 = 0.0, mode(0.0)
+    out["rho_null"] = m0[0]
+    if m0[0] >= 1.0:  # unstable already without it: nothing to grow
+        out.update(scale=0.0, values={k: null[k] for k in step}, mode_hz=m0[1])
         return out
     hi = None
-    for s in s_grid:
-        if least_stable_mode(lin, at(s), gains)[0] >= 1.0:
-            hi = float(s)
+    for s in s_max * np.geomspace(1e-3, 1.0, grid):
+        m = mode(s)
+        if m[0] >= 1.0:
+            hi, m_hi = float(s), m
             break
         lo = float(s)
     if hi is None:
         return out
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        if least_stable_mode(lin, at(mid), gains)[0] >= 1.0:
-            hi = mid
+        m = mode(mid)
+        if m[0] >= 1.0:
+            hi, m_hi = mid, m
         else:
             lo = mid
-    out.update(scale=hi, values={k: null[k] + hi * d for k, d in step.items()},
-               mode_hz=least_stable_mode(lin, at(hi), gains)[1])
+    out.update(scale=hi, values={k: null[k] + hi * d for k, d in step.items()}, mode_hz=m_hi[1])
     return out
 
 

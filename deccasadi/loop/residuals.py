@@ -56,6 +56,12 @@ def attribute(residual, lines: dict, period: float, f_split: float = 0.5) -> dic
 PERIODIC_RATIO = 3.0
 
 
+def cycle_deviation_power(x) -> np.ndarray:
+    """Power of each cycle's deviation from the cycles' mean, per DFT line without the mean
+    line: ``x`` is (cycles, samples per cycle); returns (cycles, lines)."""
+    return np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)[:, 1:]) ** 2
+
+
 def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
     """Are the trials' cycles a periodic steady state? Per trial and sway signal, the deviation
     of each cycle (after the first ``skip``) from their mean, its power against that of a white
@@ -75,7 +81,7 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
         hi = f >= min(f_noise, 0.5 * f[-1])
         for k in ("LS", "TS"):
             x = tr.cycle_matrix(k)[skip:]
-            P = np.sum(np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)) ** 2, axis=0)[1:]
+            P = cycle_deviation_power(x).sum(axis=0)
             level = float(np.mean(P[hi[1:]]))
             ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
             rec = {"ratio": ratio, "peak_hz": float(f[1:][np.argmax(P)])}
