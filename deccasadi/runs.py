@@ -139,8 +139,12 @@ def discovery_report_sections(res: dict, figs) -> list:
     has_c = bool(res.get("criterion", {}).get("heldout_condition"))
     hcg = lambda c: ("not run" if has_c and c.get("heldout_condition_refit") is False  # noqa: E731
                      else c.get("heldout_condition_gain"))
+    restart = lambda c: ("-" if not c.get("restart") else  # noqa: E731
+                         f"{c['restart']['first_objective']:.4g} → {c['restart']['objective']:.4g}, "
+                         + ("taken" if c["restart"]["won"] else "not taken")
+                         if c["restart"].get("objective") is not None else c["restart"].get("reason", "failed"))
     crow = [[c["effect"], c.get("delta_bic"), c.get("heldout_gain"), hcg(c),
-             c.get("explained_fraction"), ", ".join(c.get("on_bound") or []) or "-", c.get("passes")]
+             c.get("explained_fraction"), ", ".join(c.get("on_bound") or []) or "-", restart(c), c.get("passes")]
             for c in res["candidates"]]
     band = lambda R: ", ".join(f"{k} {100 * v:.0f} %" for k, v in R["pooled"]["by_band"].items())  # noqa: E731
     b0, b1 = res["baseline"], res["after"]
@@ -201,9 +205,13 @@ def discovery_report_sections(res: dict, figs) -> list:
          ", ".join(f"{k} {100 * v:.0f} %" for k, v in res["residual"]["pooled"]["by_input"].items()), [figs[0].name]),
         ("Ranking (score test, best 12)", table(rows, ["candidate", "kind", "score", "p", "nuisance (best of its grid)"]), []),
         ("Refitted candidates", table(crow, ["candidate", "ΔBIC", "held-out cycles gain", "held-out condition gain",
-                                              "explained", "on its bound", "passes"])
+                                              "explained", "on its bound", "restart (E on A)", "passes"])
          + ("" if not has_c else "\n\nA candidate that fails on the fitting cycles (ΔBIC) or the held-out ones "
-            "is not refitted without the held-out condition (\"not run\"): it fails whatever that condition says."),
+            "is not refitted without the held-out condition (\"not run\"): it fails whatever that condition says.")
+         + ("\n\nA refit that lowers the BIC but stays above " + f"{res['criterion'].get('retry_floor', 0):g}"
+            + " × the noise floor is run again from the start set with the effect at its values (\"restart\"): "
+            "the lower error is taken, unless the restart's base part alone is below the base fit."
+            if any(c.get("restart") for c in res["candidates"]) else ""),
          []),
     ]
     if res.get("timing_s"):

@@ -404,3 +404,66 @@ def test_noise_from_the_cycle_spread_with_and_without_the_models_own_change():
             np.testing.assert_allclose(data_only[b], expect, rtol=1e-9)
             assert expect.sum() > 0 and with_model[b].sum() < 1e-12 * expect.sum()
             b += 1
+
+
+@pytest.mark.parametrize("poor_base", [False, True])
+def test_a_refit_stuck_above_the_floor_is_run_again_from_the_start_set(tmp_path, monkeypatch, poor_base):
+    """A candidate's refit on A that lowers the BIC but stays above RETRY_FLOOR × the noise floor
+    (here made so: its force-lag time constant cut to 40 % of what the refit found, base part
+    kept — as a refit caught by the base fit's compensation for the missing effect ends, seed-3
+    zoo case 0) is run again from the start set with the effect at its values. That restart is
+    a real fit: it must reach the truth (τ_F within 10 %), be taken, and the refit without the
+    held-out condition must start as it did. With a base fit left off its optimum (poor_base:
+    g_fs × 1.3 after fitting), the restart's base part alone beats the base fit, so its gain is
+    not the effect's: it is not taken, and the first refit stands."""
+    import json
+
+    import deccasadi.fit.identify as I
+    import deccasadi.loop.discover as D
+    from deccasadi.fit.runner import read_journal
+
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")  # the patched task runs in this process
+    real_task, real_fit = D._refit_task, I.fit
+
+    def stuck(shared, index, payload):
+        rec = real_task(shared, index, payload)
+        if tuple(shared["labels"][index]) == ("force_lag", "A") and rec.get("params"):
+            rec["params"] = {**rec["params"], "tau_f": 0.4 * rec["params"]["tau_f"]}
+        return rec
+
+    def poor(*a, **k):
+        res = real_fit(*a, **k)
+        if poor_base and k.get("run_dir") and str(k["run_dir"]).endswith("base"):
+            res["params"] = {**res["params"], "g_fs": 1.3 * res["params"]["g_fs"]}
+        return res
+
+    monkeypatch.setattr(D, "_refit_task", stuck)
+    monkeypatch.setattr(I, "fit", poor)
+    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
+    res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False, run_dir=tmp_path, workers=1,
+                     final_refit=False)
+    c = next(c for c in res["candidates"] if c["effect"] == "force_lag")
+    r = c["restart"]
+    assert r["first_objective"] > D.RETRY_FLOOR * res["noise_floor"]  # why it ran
+    restart = read_journal(tmp_path / "refits_force_lag_restart.jsonl")
+    assert len(restart) == 1 and tuple(restart[0]["label"]) == ("force_lag", "A restart")
+    s0 = restart[0]["start"]
+    assert all(s0[k] == pytest.approx(base[k]) for k in FIT)  # from the start set, not the base fit
+    if not poor_base:
+        assert r["won"] and r["objective"] < r["first_objective"]
+        assert r["objective_effect_null"] >= res["baseline"]["objective_fit"]
+        assert abs(c["params"]["tau_f"] / tau - 1) < 0.1 and c["ssr_fit"] == pytest.approx(r["objective"])
+        runC = read_journal(tmp_path / "refits_force_lag_C.jsonl")
+        startC = next(x["start"] for x in runC if tuple(x["label"]) == ("force_lag", "A-C"))
+        assert startC == s0
+        assert res["selected"] == "force_lag"
+    else:
+        assert r["objective_effect_null"] < res["baseline"]["objective_fit"]
+        assert not r["won"] and "not the effect's" in r["reason"]
+        assert c["ssr_fit"] == pytest.approx(r["first_objective"])
+    from deccasadi.runs import discovery_report_sections
+
+    text = "\n".join(body for _, body, _ in discovery_report_sections(res, [tmp_path / "a.png"] * 3))
+    assert "restart" in text and ("not taken" in text) is (not r["won"]) and "taken" in text
+    json.dumps(res["candidates"])  # the record stays JSON

@@ -20,7 +20,12 @@ Procedure (``discover``; docs/model.md, "Discovery")
    sensor, a PD command, an actuator or a passive torque).
 5. **Refit the best few library candidates** (``n_refit``) on A, started along the score
    step (the fraction of it with the smallest forward error; nothing from any documented
-   magnitude); the ones that pass on A and B (step 6) also on the conditions without C.
+   magnitude); the ones that pass on A and B (step 6) also on the conditions without C. A
+   refit that lowers the BIC but leaves more than ``RETRY_FLOOR`` × the noise floor is run
+   again from the start set with the effect at its values (the base parameters then start
+   free of their compensation for the missing effect); the lower error wins, unless the
+   restart's base part alone beats the base fit (then the base fit was not at its optimum and
+   the gain is not the effect's: the first refit stands).
 6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
    its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
    base refitted on the same conditions). Candidates whose held-out errors differ by less
@@ -69,6 +74,9 @@ CYCLES_B = (2, 4, 6)  # cycles 3, 5, 7
 BIC_MARGIN = 10.0
 HELDOUT_GAIN = 0.10
 CONFIDENT = 0.75
+#: a refit (candidate on A, or the final fit) leaving more than this multiple of the noise floor
+#: is run again from the start set with the effect at its values (docs/model.md, "Discovery")
+RETRY_FLOOR = 1.5
 #: known equivalences between library effects (in a limit of their parameters)
 EQUIVALENCES = [
     {"effects": ("torque_feedback", "integral_control"),
@@ -514,13 +522,20 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         fits instead of 7 for three candidates.)"""
         probs, fits = {}, {}
 
+        def delta_bic(ssr, e):
+            return N * np.log(max(ssr, 1e-300) / max(ssrA0, 1e-300)) + len(e.param_names) * np.log(N)
+
+        restarted = {}  # name -> the restart's start (the start set with the effect's values), if it won on A
+
         def task(name, tag):
             e = EFFECTS[name]
             conds = condsA if tag == "A" else [condsA[i] for i in keepC]
             prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
+            probs[(name, tag)] = prob
+            if tag == "A-C" and name in restarted:  # started as the refit on A that won
+                return prob.to_spec(), restarted[name]
             d = next(x for x in ranking if x["effect"] == name)
             start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"], d.get("nuisance"))
-            probs[(name, tag)] = prob
             return prob.to_spec(), _backtrack(prob, start, e, d["step"])
 
         def run(labels, specs, journal):
@@ -553,6 +568,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 base_C["ssr"] = np.inf
         ssrC0 = base_C.get("ssr")
         out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
+        retry = []  # (name, candidate, params, error on A) of the refits run again from the start set
         for name in names:
             e = EFFECTS[name]
             rec = fits.get((name, "A")) or {}
@@ -568,9 +584,47 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 params = {**base_fit["params"], **e.null()}
                 ssrA = ssrA0
                 c["note"] = "refit ended above the base error; the effect is kept at its null value"
+            if delta_bic(ssrA, e) < -BIC_MARGIN and ssrA > RETRY_FLOOR * floor:
+                retry.append((name, c, params, ssrA))
+            c["params"], c["all_params"], c["ssr_fit"] = {pn: params[pn] for pn in e.param_names}, params, ssrA
+            fitted_A.append(c)
+        # a refit that explains something but stays far above the floor: again from the start set
+        if retry:
+            labelsR = [(name, "A restart") for name, *_ in retry]
+            startsR = [{**{k2: float(start_set[k2]) for k2 in FITTED}, **{pn: p[pn] for pn in EFFECTS[name].param_names}}
+                       for name, _, p, _ in retry]
+            run(labelsR, [(probs[(name, "A")].to_spec(), s0) for (name, *_), s0 in zip(retry, startsR)],
+                f"refits_{names[0]}_restart.jsonl")
+            for (name, c, _, ssr1), s0 in zip(retry, startsR):
+                e, rr = EFFECTS[name], fits.get((name, "A restart")) or {}
+                info = {"start": "the start set with the effect at the first refit's values", "objective": None,
+                        "won": False}
+                c["restart"] = info
+                if not rr.get("params"):
+                    info["reason"] = rr.get("reason") or "the restart failed"
+                    continue
+                probE = probs[(name, "A")]
+                ssr2 = _ssr_against(probE, rr["params"], condsA)[0]
+                try:  # the restart's base part alone: below the base fit, the base fit was not at its optimum
+                    ssr2_null = _ssr_against(probE, {**rr["params"], **e.null()}, condsA)[0]
+                except FallError:
+                    ssr2_null = np.inf
+                info.update(objective=float(ssr2), objective_effect_null=float(ssr2_null),
+                            first_objective=float(ssr1))
+                if ssr2 < ssr1 and ssr2_null >= ssrA0:
+                    info["won"] = True
+                    restarted[name] = s0
+                    fits[(name, "A")] = rr
+                    c.update(status=rr.get("status"), converged=rr.get("converged"), reason=rr.get("reason"),
+                             params={pn: rr["params"][pn] for pn in e.param_names}, all_params=rr["params"],
+                             ssr_fit=ssr2)
+                elif ssr2 < ssr1:
+                    info["reason"] = "its base part alone is below the base fit: the gain is not the effect's"
+        for c in fitted_A:
+            name, e, params, ssrA = c["effect"], EFFECTS[c["effect"]], c["all_params"], c["ssr_fit"]
+            probE = probs[(name, "A")]
             ssrB = _ssr_against(probE, params, condsB)[0]
-            k = len(e.param_names)
-            dbic = N * np.log(max(ssrA, 1e-300) / max(ssrA0, 1e-300)) + k * np.log(N)
+            dbic = delta_bic(ssrA, e)
             gainB = (ssrB0 - ssrB) / ssrB0 if ssrB0 > 0 else 0.0
             reducible = ssrA0 - floor
             explained = float(np.clip((ssrA0 - ssrA) / reducible, 0.0, 1.0)) if reducible > 0 else 0.0
@@ -578,7 +632,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                      delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
                      all_params=params, passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
                      heldout_condition_gain=None, heldout_condition_refit=False)
-            fitted_A.append(c)
         # the held-out condition, for the candidates that pass on A and B
         labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"] and ic is not None]
         for c in fitted_A:  # which were refitted without the held-out condition (the report's "not run")
@@ -780,7 +833,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "oscillation": oscillation,
         "criterion": {"fit_on_cycles": [c + 1 for c in CYCLES_A], "heldout_cycles": [c + 1 for c in CYCLES_B],
                       "heldout_condition": condsAll[ic].name if ic is not None else None,
-                      "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT},
+                      "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT,
+                      "retry_floor": RETRY_FLOOR},
         "wall_s": time.perf_counter() - t_start,
         "timing_s": timing,
         "_spectra": resid["spectra"],
@@ -789,8 +843,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     }
 
 
-#: a final fit leaving more than this multiple of the noise floor is retried from a second start
-FINAL_RETRY_FLOOR = 1.5
 
 
 def intervals_given(iv, names) -> bool:
@@ -804,7 +856,7 @@ def intervals_given(iv, names) -> bool:
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
                floor_all=None) -> dict:
     """The chosen model refitted on every cycle (2-8) of every condition from its fit on the
-    fitting cycles; if that leaves more than ``FINAL_RETRY_FLOOR`` × the noise floor of the
+    fitting cycles; if that leaves more than ``RETRY_FLOOR`` × the noise floor of the
     all-cycle averages (``floor_all``), also from the start set the base fit began from with
     the effect at that fit's values (the base parameters then start free of the compensation
     for the missing effect they learnt in the base fit — on a zoo case this second start
@@ -838,7 +890,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
 
     recs = run(0)
     first = end_error(recs[0]) if recs else None
-    retry = floor_all is None or first is None or not first <= FINAL_RETRY_FLOOR * floor_all
+    retry = floor_all is None or first is None or not first <= RETRY_FLOOR * floor_all
     if retry:
         recs = recs + run(1)
     e0 = _ssr_against(prob, x0, condsAll)[0]
