@@ -22,10 +22,11 @@ Procedure (``discover``; docs/model.md, "Discovery")
    step (the fraction of it with the smallest forward error; nothing from any documented
    magnitude); the ones that pass on A and B (step 6) also on the conditions without C. A
    refit that lowers the BIC but leaves more than ``RETRY_FLOOR`` × the noise floor is run
-   again from the start set with the effect at its values (the base parameters then start
-   free of their compensation for the missing effect); the lower error wins, unless the
-   restart's base part alone beats the base fit (then the base fit was not at its optimum and
-   the gain is not the effect's: the first refit stands).
+   again, while no candidate of the round has reached that, from the start set with the
+   effect at its values (the base parameters then start free of their compensation for the
+   missing effect); the lower error wins, unless the restart's base part alone beats the base
+   fit (then the base fit was not at its optimum and the gain is not the effect's: the first
+   refit stands).
 6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
    its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
    base refitted on the same conditions). Candidates whose held-out errors differ by less
@@ -589,6 +590,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             c["params"], c["all_params"], c["ssr_fit"] = {pn: params[pn] for pn in e.param_names}, params, ssrA
             fitted_A.append(c)
         # a refit that explains something but stays far above the floor: again from the start set
+        # (only while no candidate of the round has reached the floor: then the data are explained
+        # and the choice among the candidates is the held-out tests')
+        if any(c["ssr_fit"] <= RETRY_FLOOR * floor for c in fitted_A):
+            retry = []
         if retry:
             labelsR = [(name, "A restart") for name, *_ in retry]
             startsR = [{**{k2: float(start_set[k2]) for k2 in FITTED}, **{pn: p[pn] for pn in EFFECTS[name].param_names}}
