@@ -848,8 +848,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     }
 
 
-
-
 def intervals_given(iv, names) -> bool:
     """Does ``iv`` hold a finite 95 % interval for every parameter in ``names``? (None or NaN
     ends: an analysis that gave none, e.g. at a fit that did not converge.)"""
