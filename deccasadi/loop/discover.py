@@ -596,8 +596,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             retry = []
         if retry:
             labelsR = [(name, "A restart") for name, *_ in retry]
-            startsR = [{**{k2: float(start_set[k2]) for k2 in FITTED}, **{pn: p[pn] for pn in EFFECTS[name].param_names}}
-                       for name, _, p, _ in retry]
+            startsR = [_from_start_set(start_set, FITTED, EFFECTS[name], p) for name, _, p, _ in retry]
             run(labelsR, [(probs[(name, "A")].to_spec(), s0) for (name, *_), s0 in zip(retry, startsR)],
                 f"refits_{names[0]}_restart.jsonl")
             for (name, c, _, ssr1), s0 in zip(retry, startsR):
@@ -633,9 +632,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             gainB = (ssrB0 - ssrB) / ssrB0 if ssrB0 > 0 else 0.0
             reducible = ssrA0 - floor
             explained = float(np.clip((ssrA0 - ssrA) / reducible, 0.0, 1.0)) if reducible > 0 else 0.0
-            c.update(params={pn: params[pn] for pn in e.param_names}, ssr_fit=ssrA, ssr_heldout=ssrB,
+            c.update(ssr_heldout=ssrB,
                      delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
-                     all_params=params, passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
+                     passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
                      heldout_condition_gain=None, heldout_condition_refit=False)
         # the held-out condition, for the candidates that pass on A and B
         labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"] and ic is not None]
@@ -848,6 +847,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     }
 
 
+def _from_start_set(start_set, fitted, effect, values) -> dict:
+    """The start of a second refit: the fitted base parameters at the start set the base fit
+    began from (free of the compensation for the missing effect it learnt), the effect's
+    parameters at ``values``."""
+    return {**{k: float(start_set[k]) for k in fitted}, **{pn: values[pn] for pn in effect.param_names}}
+
+
 def intervals_given(iv, names) -> bool:
     """Does ``iv`` hold a finite 95 % interval for every parameter in ``names``? (None or NaN
     ends: an analysis that gave none, e.g. at a fit that did not converge.)"""
@@ -871,7 +877,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     e = EFFECTS[name]
     prob = _problem(condsAll, base_params.replace(**e.null()), tuple(fitted) + e.param_names, (name,), cycles)
     x0 = {k: start[k] for k in prob.fitted}
-    x1 = {**{k: float(start_set[k]) for k in fitted}, **{pn: start[pn] for pn in e.param_names}}
+    x1 = _from_start_set(start_set, fitted, e, start)
     labels = [("final", "fitting cycles' estimate"), ("final", "start set with the effect's estimate")]
     # the first start sits next to its optimum (more cycles of the same conditions): single-shooting
     # Gauss-Newton with exact sensitivities finishes it in a few steps where the multiple-shooting
