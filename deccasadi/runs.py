@@ -171,6 +171,7 @@ def discovery_report_sections(res: dict, figs) -> list:
             f"{fin['objective_start']:.4g} at the fitting cycles' estimate → {fin['objective']:.4g}"
             + (f". {fin['note']}" if fin.get("note") else "")
             + (f". Intervals from {fin['intervals_from']}" if fin.get("intervals_from") else "")
+            + (f". No intervals: {fin['no_intervals']}" if fin.get("no_intervals") else "")
             + (". Not claimed: " + ", ".join(res["demoted"]["on_bound"]) + " on the bound of its range"
                if res.get("demoted") else "") + ".\n\n"
             + table(prow, ["parameter", "value (all data)", "fitting cycles' value", "95 % lower", "95 % upper"])), []))

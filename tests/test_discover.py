@@ -254,11 +254,17 @@ def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeyp
     assert res["after"]["objective"] == res["baseline"]["objective"]
 
 
-def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(monkeypatch):
+@pytest.mark.parametrize("moved", [False, True])
+def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(monkeypatch, moved):
     """When the final fit gives no intervals (NaN: it did not converge), the selected fit's
     on A are reported instead — the same as that candidate's, containing the truth — and
-    the result says where they come from."""
+    the result says where they come from. If the final estimate lies outside them (moved: its
+    τ_F 1.5× the fit on A's upper end — as when the fit on A was bent and the final fit moved
+    on), they say nothing about it: none is reported, and the result and report say why."""
     import deccasadi.loop.discover as D
+    from pathlib import Path
+
+    from deccasadi.runs import discovery_report_sections
 
     real = D._final_fit
 
@@ -270,12 +276,26 @@ def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(
     monkeypatch.setattr(D, "_final_fit", unconverged)
     tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
     trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
+    if moved:
+        def unconverged_moved(*a, **k):
+            out = unconverged(*a, **k)
+            out["params"]["tau_f"] = out["all_params"]["tau_f"] = 1.5 * tau  # outside the fit on A's interval
+            return out
+
+        monkeypatch.setattr(D, "_final_fit", unconverged_moved)
     res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False)
     assert res["selected"] == "force_lag"
     chosen = next(c for c in res["candidates"] if c["effect"] == "force_lag")
+    assert chosen["intervals"]["tau_f"][0] < tau < chosen["intervals"]["tau_f"][1]
     lo, hi = res["final"]["intervals"]["tau_f"]
-    assert [lo, hi] == chosen["intervals"]["tau_f"] and lo < tau < hi
-    assert "did not converge" in res["final"]["intervals_from"]
+    if not moved:
+        assert [lo, hi] == chosen["intervals"]["tau_f"]
+        assert "did not converge" in res["final"]["intervals_from"] and "no_intervals" not in res["final"]
+    else:
+        assert not D.intervals_given(res["final"]["intervals"], ["tau_f"])
+        assert "intervals_from" not in res["final"] and "do not contain its estimate" in res["final"]["no_intervals"]
+        text = "".join(body for _, body, _ in discovery_report_sections(res, [Path("a.png"), Path("b.png")]))
+        assert "No intervals: the final fit did not converge" in text
 
 
 def test_the_zoo_judges_an_interval_only_where_one_was_given():

@@ -739,10 +739,18 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         # cycles, so wider; at its own values), said so
         chosen = next((c for c in candidates if c["effect"] == after_effect), {})
         names = EFFECTS[after_effect].param_names
+        # — but only if they contain the reported estimate: an interval that excludes its own value
+        # says nothing about it (seen where the fit on A was bent, −16 % and −20 % off, and the
+        # unconverged final fit moved on to within 2 %)
         if not intervals_given(final.get("intervals"), names) and intervals_given(chosen.get("intervals"), names):
-            final["intervals"] = chosen["intervals"]
-            final["intervals_from"] = ("the fit on the fitting cycles (2, 4, 6, 8), at its values: the final fit did "
-                                       "not converge, so it gives none")
+            est = final.get("params") or {}
+            if all(pn in est and chosen["intervals"][pn][0] <= est[pn] <= chosen["intervals"][pn][1] for pn in names):
+                final["intervals"] = chosen["intervals"]
+                final["intervals_from"] = ("the fit on the fitting cycles (2, 4, 6, 8), at its values: the final fit "
+                                           "did not converge, so it gives none")
+            else:
+                final["no_intervals"] = ("the final fit did not converge, so it gives none, and the intervals of the "
+                                         "fit on the fitting cycles (at its values) do not contain its estimate")
         t = lap("final_estimate", t)
     # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
     # parameter on a bound of its range other than its null is standing in for something else
