@@ -259,8 +259,8 @@ def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(
     """When the final fit gives no intervals (NaN: it did not converge), the selected fit's
     on A are reported instead — the same as that candidate's, containing the truth — and
     the result says where they come from. If the final estimate lies outside them (moved: its
-    τ_F 1.5× the fit on A's upper end — as when the fit on A was bent and the final fit moved
-    on), they say nothing about it: none is reported, and the result and report say why."""
+    τ_F at 1.5× the truth, above the fit on A's interval — as when the fit on A was bent and the
+    final fit moved on), they say nothing about it: none is reported, and the result and report say why."""
     import deccasadi.loop.discover as D
     from pathlib import Path
 
