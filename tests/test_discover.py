@@ -267,22 +267,17 @@ def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(
     from deccasadi.runs import discovery_report_sections
 
     real = D._final_fit
+    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
 
     def unconverged(*a, **k):
         out = real(*a, **k)
         out["intervals"] = {pn: [float("nan"), float("nan")] for pn in out["params"]}
+        if moved:  # outside the fit on A's interval
+            out["params"]["tau_f"] = out["all_params"]["tau_f"] = 1.5 * tau
         return out
 
     monkeypatch.setattr(D, "_final_fit", unconverged)
-    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
     trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
-    if moved:
-        def unconverged_moved(*a, **k):
-            out = unconverged(*a, **k)
-            out["params"]["tau_f"] = out["all_params"]["tau_f"] = 1.5 * tau  # outside the fit on A's interval
-            return out
-
-        monkeypatch.setattr(D, "_final_fit", unconverged_moved)
     res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False)
     assert res["selected"] == "force_lag"
     chosen = next(c for c in res["candidates"] if c["effect"] == "force_lag")

@@ -736,12 +736,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
             after = {"objective": e1, "vaf": v1}
         # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
-        # cycles, so wider; at its own values), said so
+        # cycles, so wider; at its own values), said so — but only if they contain the reported
+        # estimate: an interval that excludes its own value says nothing about it (seen where the fit
+        # on A was bent, −16 % and −20 % off, and the unconverged final fit moved on to within 2 %)
         chosen = next((c for c in candidates if c["effect"] == after_effect), {})
         names = EFFECTS[after_effect].param_names
-        # — but only if they contain the reported estimate: an interval that excludes its own value
-        # says nothing about it (seen where the fit on A was bent, −16 % and −20 % off, and the
-        # unconverged final fit moved on to within 2 %)
         if not intervals_given(final.get("intervals"), names) and intervals_given(chosen.get("intervals"), names):
             est = final.get("params") or {}
             if all(pn in est and chosen["intervals"][pn][0] <= est[pn] <= chosen["intervals"][pn][1] for pn in names):
