@@ -186,6 +186,8 @@ def run_case(shared, index, payload) -> dict:
         rec["estimates"], rec["estimates_fit_cycles"] = est, c["params"]
         iv = fin.get("intervals") if fin.get("params") else c.get("intervals")
         rec["intervals"] = iv  # the 95 % intervals the discovery reports for the effect
+        if fin:  # did the final fit end at an optimum (after IPOPT continued an unconverged end)?
+            rec["final"] = {k: fin.get(k) for k in ("converged", "continued", "start", "second_start")}
         if res["selected"] == effect:
             rec["param_errors"] = {pn: est[pn] / eff[pn] - 1 if eff[pn] else None for pn in EFFECTS[effect].score}
             rec["param_errors_fit_cycles"] = {pn: c["params"][pn] / eff[pn] - 1 if eff[pn] else None

@@ -293,6 +293,29 @@ def test_a_final_fit_that_did_not_converge_reports_the_fitting_cycles_intervals(
         assert "No intervals: the final fit did not converge" in text
 
 
+def test_a_final_fit_that_ends_unconverged_is_continued_to_an_optimum_with_its_own_intervals(monkeypatch):
+    """The final fit's Gauss-Newton first start cut to one evaluation ends where it began, at
+    the fitting cycles' estimate, which is not an optimum on all the cycles: not converged.
+    IPOPT then continues from that end; its converged end is reported, with the intervals of the
+    reported estimate itself (containing the truth), not the fitting cycles' fallback."""
+    import deccasadi.loop.discover as D
+
+    monkeypatch.setattr(D, "FINAL_MAX_NFEV", 1)
+    tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
+    res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False)
+    assert res["selected"] == "force_lag"
+    fin = res["final"]
+    first = fin["starts"][0]
+    assert first["start"] == "fitting cycles' estimate" and not first["converged"]  # the premise
+    assert fin["continued"] and fin["start"] == "continued from the best end" and fin["converged"]
+    assert fin["objective"] <= fin["objective_start"] * (1 + 1e-3)  # the rule's "same point" (gaps)
+    lo, hi = fin["intervals"]["tau_f"]
+    assert lo < fin["params"]["tau_f"] < hi and lo < tau < hi
+    assert "intervals_from" not in fin and "no_intervals" not in fin
+    assert abs(fin["params"]["tau_f"] / tau - 1) < 0.05
+
+
 def test_the_zoo_judges_an_interval_only_where_one_was_given():
     """A named effect whose final fit did not converge has no interval ([None, None], or NaN
     before the record is written): not judged (the judge crashed on None and called NaN a miss);

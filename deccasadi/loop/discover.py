@@ -78,6 +78,8 @@ CONFIDENT = 0.75
 #: a refit (candidate on A, or the final fit) leaving more than this multiple of the noise floor
 #: is run again from the start set with the effect at its values (docs/model.md, "Discovery")
 RETRY_FLOOR = 1.5
+#: function evaluations of the final fit's Gauss-Newton first start (single shooting)
+FINAL_MAX_NFEV = 30
 #: known equivalences between library effects (in a limit of their parameters)
 EQUIVALENCES = [
     {"effects": ("torque_feedback", "integral_control"),
@@ -876,8 +878,9 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     all-cycle averages (``floor_all``), also from the start set the base fit began from with
     the effect at that fit's values (the base parameters then start free of the compensation
     for the missing effect they learnt in the base fit — on a zoo case this second start
-    reached the truth's error where the first stayed 13× above it). The lower error wins; its
-    values and 95 % intervals are reported."""
+    reached the truth's error where the first stayed 13× above it). The lower error wins; if
+    it did not converge, IPOPT continues from it (``continued``). Its values and 95 %
+    intervals are reported."""
     from ..fit.identifiability import analyze
     from ..fit.runner import run_tasks
 
@@ -893,9 +896,9 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     tasks = [(0, (prob.to_spec(), x0, "lsq_exact")), (1, (prob.to_spec(), x1, "ipopt"))]
 
     def run(i):
-        return run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": 30}, tasks[i:i + 1], workers=1,
-                         run_dir=run_dir,
-                         resume=resume, progress=progress, label="final fit", journal=f"final_{i}.jsonl")
+        return run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": FINAL_MAX_NFEV}, tasks[i:i + 1],
+                         workers=1, run_dir=run_dir, resume=resume, progress=progress, label="final fit",
+                         journal=f"final_{i}.jsonl")
 
     ends = {}  # index -> simulated error of the start's end (each simulated once)
 
@@ -904,24 +907,41 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
             ends[r["index"]] = _ssr_against(prob, r["params"], condsAll)[0] if r.get("params") else None
         return ends[r["index"]]
 
+    def choose(recs):
+        """The end with the lowest error; a converged end within 0.1 % of it is the same point
+        (the multiple-shooting optimum and the simulated error differ by the gaps) and is
+        preferred. Only ends within 0.1 % above the start count; None if there is none."""
+        ok = [r for r in recs if end_error(r) is not None and end_error(r) <= e0 * (1 + 1e-3)]
+        if not ok:
+            return None
+        low = min(end_error(r) for r in ok)
+        same = [r for r in ok if end_error(r) <= low * (1 + 1e-3)]
+        return min(same, key=lambda r: (not r.get("converged"), end_error(r)))
+
+    e0 = _ssr_against(prob, x0, condsAll)[0]
     recs = run(0)
     first = end_error(recs[0]) if recs else None
     retry = floor_all is None or first is None or not first <= RETRY_FLOOR * floor_all
     if retry:
         recs = recs + run(1)
-    e0 = _ssr_against(prob, x0, condsAll)[0]
+    best = choose(recs)
+    # the best end not converged (the first start's evaluations ran out on a bent valley, or IPOPT
+    # stopped): IPOPT continues from it — next to its optimum in a few iterations — so that the
+    # reported estimate is an optimum and its intervals are its own (unseen rounds: 2 of 12 library
+    # cases ended here unconverged, with no interval at the reported value)
+    continued = best is not None and not best.get("converged")
+    if continued:
+        tasks.append((2, (prob.to_spec(), {k: best["params"][k] for k in prob.fitted}, "ipopt")))
+        labels.append(("final", "continued from the best end"))
+        recs = recs + run(2)
+        best = choose(recs)
     out = {"effect": name, "data": "cycles 2-8 of every condition", "objective_start": e0,
            "params_start": {pn: x0[pn] for pn in e.param_names}, "starts": [], "noise_floor": floor_all,
-           "second_start": bool(retry)}
-    best, best_e = None, e0
+           "second_start": bool(retry), "continued": bool(continued)}
     for r in sorted(recs, key=lambda r: r["index"]):
-        ei = end_error(r)
-        out["starts"].append({"start": labels[r["index"]][1], "objective": ei, "status": r.get("status"),
+        out["starts"].append({"start": labels[r["index"]][1], "objective": end_error(r), "status": r.get("status"),
                               "converged": bool(r.get("converged")), "reason": r.get("reason")})
-        # a converged end a hair above its start is the same point (the multiple-shooting optimum and
-        # the simulated error differ by the gaps): within 0.1 % it is taken, and is stationary
-        if ei is not None and ei <= best_e * (1 + 1e-3) and (best is None or ei < best_e):
-            best, best_e = r, ei
+    best_e = e0 if best is None else end_error(best)
     if best is None:
         params, conv = x0, False
         out.update(note="no final start ended below the fitting cycles' estimate; the values are that estimate",
@@ -933,7 +953,8 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
                converged=conv)
     out["on_bound"] = on_bound(e, params)
     try:
-        ident = analyze(prob, params, converged=conv, reason="" if conv else "the final fits did not improve on it")
+        why = (best or {}).get("reason") or "no final start improved on the fitting cycles' estimate"
+        ident = analyze(prob, params, converged=conv, reason="" if conv else why)
         out["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
     except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
         out["intervals"] = {"error": str(ex)}
