@@ -98,11 +98,14 @@ def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path)
     # the final estimate on all the cycles: a fit of that error from the fitting cycles' estimate
     fin = res["final"]
     assert fin["effect"] == "force_lag" and fin["params_start"]["tau_f"] == chosen["params"]["tau_f"]
-    # the lower of the final fits' ends (no more than 0.1 % above the start point: the same point); the
-    # second start only when the first leaves more than 1.5x the noise floor
-    assert len(fin["starts"]) == (2 if fin["starts"][0]["objective"] > 1.5 * fin["noise_floor"] else 1)
-    assert fin["second_start"] == (len(fin["starts"]) == 2) and fin["start"] is not None
-    assert fin["objective"] == min(x["objective"] for x in fin["starts"])
+    # the lower of the final fits' ends (no more than 0.1 % above the start point: the same point; a
+    # converged end within 0.1 % of the lowest preferred); the second start only when the first leaves
+    # more than 1.5x the noise floor; a continuation from the chosen end only when that did not converge
+    assert fin["second_start"] == (fin["starts"][0]["objective"] > 1.5 * fin["noise_floor"])
+    assert len(fin["starts"]) == 1 + fin["second_start"] + fin["continued"] and fin["start"] is not None
+    low = min(x["objective"] for x in fin["starts"])
+    assert fin["objective"] <= low * (1 + 1e-3)
+    assert fin["converged"] or not any(x["converged"] and x["objective"] <= low * (1 + 1e-3) for x in fin["starts"])
     assert fin["objective"] <= fin["objective_start"] * (1 + 1e-3)
     assert abs(fin["params"]["tau_f"] / tau - 1) < 0.1 and res["params"]["tau_f"] == fin["params"]["tau_f"]
     lo, hi = fin["intervals"]["tau_f"]
