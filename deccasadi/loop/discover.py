@@ -953,7 +953,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
                converged=conv)
     out["on_bound"] = on_bound(e, params)
     try:
-        why = (best or {}).get("reason") or "no final start improved on the fitting cycles' estimate"
+        why = out["note"] if best is None else (best.get("reason") or "its end is not a stationary point")
         ident = analyze(prob, params, converged=conv, reason="" if conv else why)
         out["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
     except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
