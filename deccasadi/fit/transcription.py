@@ -44,8 +44,8 @@ from .layout import NLPLayout, dm_sparse
 from .lifted import LiftedMaps
 from .objective import BalRoomObjective, Objective
 from .parametrization import Parametrization
-from .solver import (GAP_TOL, IPOPT_SOLVED, STATIONARY_TOL, IterationRecorder, NLPSolution, ipopt_options,
-                     predicted_decrease, stationary_or_exact)
+from .solver import (GAP_TOL, IPOPT_SOLVED, IterationRecorder, NLPSolution, ipopt_options, predicted_decrease,
+                     stationary_or_exact)
 
 __all__ = ["FitCondition", "MultipleShooting", "NLPSolution", "Objective", "BalRoomObjective"]
 
@@ -331,13 +331,6 @@ class MultipleShooting:
     #: trf in natural variables puts a parameter whose effect is linear near zero on its bound
     #: in one step where log-space steps shrink it by a factor e each (6 evaluations).
     POLISH_STAGES = (("lm", "theta"), ("trf", "natural"))
-    #: a stage ends when a step lowers the objective by less than this fraction of it: 1 % of
-    #: ``STATIONARY_TOL`` (a point is converged when a Gauss–Newton step promises less than
-    #: that), i.e. about 0.01 of the cost rise of one standard error (1/N of the cost for N
-    #: residuals at the noise level, N ≈ 10⁴ here). Was 1e-10 (scipy's floor), measured
-    #: on the bench discovery: the stages crawled on at 1e-7-1e-8 per evaluation — a wrong
-    #: candidate's trf stage for 180 s (docs/model.md, "Convergence")
-    POLISH_FTOL = 1e-2 * STATIONARY_TOL
 
     def _polish(self, sol):
         """The end game of an unconverged solve: single-shooting Gauss–Newton (exact
@@ -357,7 +350,6 @@ class MultipleShooting:
             t_stage = time.perf_counter() - (rec.t_start or time.perf_counter())
             try:
                 out = single_shooting(self, sol.params, jac="exact", max_nfev=self.polish_nfev, method=method,
-                                      ftol=self.POLISH_FTOL,
                                       space=space)
             except Exception as e:  # noqa: BLE001 - the polish is optional: what stands, stands
                 sol.reason += f"; polish ({method}) failed ({type(e).__name__})"
