@@ -146,20 +146,23 @@ def test_an_unconverged_ipopt_solve_is_finished_by_the_single_shooting_end_game(
     """IPOPT cut off after 3 iterations is not converged; the polish (single-shooting
     Gauss-Newton from its point) must finish it: converged by the same stationarity test, its
     reported objective a forward simulation's, every parameter home. Without the polish the
-    same solve stays unconverged."""
+    same solve stays unconverged. A looser stage tolerance (``polish_ftol`` 1e-6, discovery's
+    refits from a converged base fit) must pass the same test with no more simulations."""
     prob = make_small_problem(FIT6, truth)
     start = {k: truth[k] * f for k, f in zip(FIT6, (1.2, 0.8, 1.25, 0.85, 1.15, 0.9))}
     out = {}
-    for polish in (False, True):
-        ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6, polish=polish)
-        out[polish] = ms.solve(params_start={**prob.base.values, **start}, ipopt_options={"max_iter": 3})
-    assert not out[False].converged and not out[False].polished
-    s = out[True]
-    assert s.polished and s.converged and s.status.endswith("+ polished"), (s.status, s.reason)
-    assert s.objective == pytest.approx(float(np.sum(ms.residual(s.theta) ** 2)), rel=1e-9)
-    assert s.objective < out[False].objective
-    for k in FIT6:
-        assert abs(s.params[k] / truth[k] - 1) < 0.01, k
+    for polish, ftol in ((False, 1e-10), (True, 1e-10), (True, 1e-6)):
+        ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6, polish=polish, polish_ftol=ftol)
+        out[polish, ftol] = ms.solve(params_start={**prob.base.values, **start}, ipopt_options={"max_iter": 3})
+    assert not out[False, 1e-10].converged and not out[False, 1e-10].polished
+    for ftol in (1e-10, 1e-6):
+        s = out[True, ftol]
+        assert s.polished and s.converged and s.status.endswith("+ polished"), (ftol, s.status, s.reason)
+        assert s.objective == pytest.approx(float(np.sum(ms.residual(s.theta) ** 2)), rel=1e-9)
+        assert s.objective < out[False, 1e-10].objective
+        for k in FIT6:
+            assert abs(s.params[k] / truth[k] - 1) < 0.01, (ftol, k)
+    assert out[True, 1e-6].iterations <= out[True, 1e-10].iterations
 
 
 @pytest.mark.parametrize("method,space", [("lm", "theta"), ("trf", "natural"), ("trf", "theta")])
@@ -374,3 +377,47 @@ def test_natural_variables_invert_and_their_derivative_is_right(make_small_probl
     np.testing.assert_allclose(par.dtheta_dnatural(z), fd, rtol=1e-6)
     # outside the bounds: projected
     assert np.all(par.theta_of_natural(par.natural_upper * 2 + 1) <= par.theta_upper + 1e-12)
+
+
+def test_a_second_minimum_as_good_as_the_fit_widens_its_interval():
+    """r(θ) = a (θ₁ − 1)(θ₁ − 3) + b (θ₂ − 2) + noise has two minima as good as each other
+    (θ₁ = 1 and 3). The linearisation at θ₁ = 1 calls θ₁ determined to 0.1 %; told of the
+    other converged point, the report must not: θ₁'s interval covers 3 and θ₁ is unreliable,
+    θ₂ (the same at both) stays identifiable. A point far worse than the threshold (θ₁ = 1.5)
+    changes nothing."""
+    rng = np.random.default_rng(0)
+    N = 400
+    a, b, e = rng.standard_normal(N), rng.standard_normal(N), 0.01 * rng.standard_normal(N)
+
+    def res(p):
+        return a * (p["t1"] - 1) * (p["t1"] - 3) + b * (p["t2"] - 2) + e
+
+    class Model:
+        param_names = ("t1", "t2")
+
+    class Stub:  # a transcription: forward residual at a parameter point
+        model, p_base = Model(), np.zeros(2)
+
+        def theta_from_params(self, v):
+            return dict(v)
+
+        def residual(self, th):
+            return res(th)
+
+    class Problem:
+        fitted = ("t1", "t2")
+
+        def transcription(self):
+            return Stub()
+
+    best = {"t1": 1.0, "t2": 2.0}
+    J = np.column_stack([-2 * a, b])
+    plain = analyze(Problem(), best, r=res(best), J=J, converged=True)
+    assert set(plain.identifiable) == {"t1", "t2"}
+    assert plain.ci95[0][1] < 1.01  # narrow about 1: the linearisation cannot see θ₁ = 3
+    two = analyze(Problem(), best, r=res(best), J=J, converged=True, alternatives=[{"t1": 3.0, "t2": 2.0}])
+    assert two.identifiable == ["t2"] and "t1" in two.unreliable
+    assert two.ci95[0][0] <= 1.0 and two.ci95[0][1] >= 3.0
+    far = analyze(Problem(), best, r=res(best), J=J, converged=True, alternatives=[{"t1": 1.5, "t2": 2.0}])
+    assert set(far.identifiable) == {"t1", "t2"}
+    np.testing.assert_allclose(far.ci95, plain.ci95)

@@ -19,6 +19,13 @@ Parameters in a weak direction, at a bound, or with a relative SE above 50 % are
 Lack of fit (the residual more than 2x the noise from the cycles): the residual is taken as
 the noise and nothing is called identifiable (docs/model.md, "Lack of fit").
 
+Other minima: a linearisation at one point cannot see a second, distant minimum. Given the
+other converged starts (``alternatives``), one whose cost lies within the 95 % likelihood-ratio
+threshold of this point for a parameter (χ²₁ · C_jj/(JᵀJ)⁻¹_jj, the profile's threshold,
+``fit/profile.py``) lies inside that parameter's profile-likelihood interval; where its value
+is outside the linearised interval, the interval is widened to cover it and the parameter is
+unreliable (never called identifiable).
+
 Weak directions: right singular vectors whose singular value is below 1e-3 of
 the largest; each is named in words by the parameters that dominate it.
 """
@@ -37,6 +44,8 @@ IDENTIFIABLE_REL_SE = 0.10
 LACK_OF_FIT = 2.0
 #: ... and above this fraction of the 0.1 % floor (below it, the residual is rounding of an exact fit)
 LACK_OF_FIT_MIN = 0.01
+#: χ²₁ at 95 %: the likelihood-ratio threshold of one parameter's interval
+CHI2_1_95 = 3.841
 
 
 def output_sensitivity(problem, params: dict):
@@ -182,7 +191,31 @@ def _sandwich_middle(Jrel, spectra):
     return M
 
 
-def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str = "") -> Identifiability:
+def _other_minima(problem, names, r, lr_scale, ci, alternatives) -> dict:
+    """{parameter: [values]} of the ``alternatives`` (other fitted {name: value} points) whose
+    cost at the fit's residual samples is within the 95 % likelihood-ratio threshold of
+    ``r``'s for that parameter and whose value is outside its interval ``ci``."""
+    ms = problem.transcription()
+    base = dict(zip(ms.model.param_names, ms.p_base))
+    f0 = float(r @ r)
+    out = {}
+    for alt in alternatives:
+        try:
+            ra = ms.residual(ms.theta_from_params({**base, **alt}))
+        except Exception:  # noqa: BLE001 - a point whose simulation fails is no competitor
+            continue
+        dE = float(ra @ ra) - f0
+        if not np.isfinite(dE):
+            continue
+        for j, n in enumerate(names):
+            v = float(alt[n])
+            if dE < CHI2_1_95 * lr_scale[j] and not (ci[j, 0] <= v <= ci[j, 1]):
+                out.setdefault(n, []).append(v)
+    return out
+
+
+def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str = "",
+            alternatives=()) -> Identifiability:
     """Identifiability report at ``params`` (a fitted {name: value} mapping).
 
     Standard errors come from the sandwich covariance (JᵀJ)⁺ Jᵀ Σ J (JᵀJ)⁺ with the noise
@@ -190,7 +223,9 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     (docs/model.md, "Identifiability"). A fit whose noise is below 0.1 % relative (a noise-free
     self-fit) is judged with white noise at that floor. With ``converged=False`` no intervals
     are given (the point is not an optimum: a linearisation there says nothing about the
-    uncertainty) and ``reason`` says why."""
+    uncertainty) and ``reason`` says why. ``alternatives``: the other converged starts' fitted
+    values; one as good as this point within a parameter's likelihood-ratio threshold but
+    outside its interval widens the interval and makes the parameter unreliable."""
     if r is None or J is None:
         r, J = output_sensitivity(problem, params)
     names = tuple(problem.fitted)
@@ -264,7 +299,11 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
         at_bound = set(_at_bound(names, vals, problem.bounds()))
     except (AttributeError, TypeError):
         at_bound = set()
-    unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5 or n in at_bound]
+    others = _other_minima(problem, names, r, lr_scale, ci, alternatives) if len(alternatives) else {}
+    for j, n in enumerate(names):  # the interval covers the other minima (the confidence set has parts)
+        if n in others:
+            ci[j] = [np.nanmin([ci[j, 0], *others[n]]), np.nanmax([ci[j, 1], *others[n]])]
+    unreliable = [n for n, s in zip(names, rel_se) if n in in_weak or s > 0.5 or n in at_bound or n in others]
     # identifiable: a small relative SE from a linearisation that can be trusted
     identifiable = [n for n, s in zip(names, rel_se) if s < IDENTIFIABLE_REL_SE and n not in unreliable]
     if lack_of_fit is not None:  # intervals at a point that does not fit the data say nothing about the truth
@@ -285,6 +324,11 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
         notes.append("linearised intervals unreliable (in a weak direction, at a bound, or relative SE above 50 %) for "
                      + ", ".join(unreliable) + ": their intervals are indicative only and none of them is called "
                      "identifiable (profile-likelihood intervals: ``deccasadi fit --profile``, fit/profile.py)")
+    if others:
+        notes.append("other converged starts fit as well within the 95 % likelihood-ratio threshold at values "
+                     "outside the linearised intervals (a second minimum the local linearisation cannot see): "
+                     + "; ".join(f"{n} at {', '.join(f'{v:.4g}' for v in vs)}" for n, vs in others.items())
+                     + "; their intervals are widened to cover them")
     if converged is False:
         ci = np.full_like(ci, np.nan)
         notes.insert(0, f"no intervals: the fit did not converge ({reason or 'not a stationary point'})")

@@ -172,12 +172,14 @@ class IdentificationProblem:
             self._sim = Simulator(self.spec)
         return self._sim
 
-    def transcription(self, threads: int = 2):
+    def transcription(self, threads: int = 2, **kw):
+        """The multiple-shooting NLP (built once; ``kw`` go to :class:`MultipleShooting` then,
+        e.g. ``polish_ftol``)."""
         if self._ms is None:
             from .transcription import MultipleShooting
 
             self._ms = MultipleShooting(self.simulator, self.objective(), self.base, self.fitted,
-                                        hessian=self.hessian, threads=threads)
+                                        hessian=self.hessian, threads=threads, **kw)
         return self._ms
 
     def objective(self):
@@ -259,7 +261,8 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
     try:
         prob = IdentificationProblem.from_spec(ps)
         if method == "ipopt":
-            ms = prob.transcription(threads=options.get("threads", 2))
+            ms = prob.transcription(threads=options.get("threads", 2),
+                                    **({"polish_ftol": options["polish_ftol"]} if "polish_ftol" in options else {}))
             sol = ms.solve(params_start={**dict(zip(ms.model.param_names, ms.p_base)), **start},
                            ipopt_options=options.get("ipopt"), verbose=options.get("verbose", False))
             params = sol.params

@@ -69,6 +69,9 @@ class MultipleShooting:
         Gauss–Newton from its parameters (``peers.single_shooting``, exact sensitivities:
         Levenberg–Marquardt, then trust-region in natural variables, at most ``polish_nfev``
         evaluations each; :attr:`POLISH_STAGES`); docs/model.md, "Convergence"
+    polish_ftol : a polish stage ends when a step lowers the objective by less than this
+        fraction of it (default 1e-10; discovery's candidate refits, which start at a
+        converged base fit and are judged by BIC and held-out errors, use 1e-6)
     formulation : "auto" (default), "lifted" or "condensed" (Gauss–Newton only)
     log : which fitted parameters live in log space ("auto": the positive gains,
         thresholds, delays, time constants; see ``parametrization.py``)
@@ -77,7 +80,7 @@ class MultipleShooting:
     def __init__(self, simulator, objective, base, fitted=None, cycles=8, skip=1, interval=None, weights=None,
                  relative=True, hessian="gauss-newton", threads=2, damping=1e-8, damping_rel=1e-1,
                  sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5, formulation="auto",
-                 log="auto", polish=True, polish_nfev=150):
+                 log="auto", polish=True, polish_nfev=150, polish_ftol=1e-10):
         from ..model.parameters import FITTED
 
         if not isinstance(objective, Objective):
@@ -94,7 +97,7 @@ class MultipleShooting:
         self.hessian, self.formulation, self.sensitivities = hessian, formulation, sensitivities
         self.damping, self.damping_rel = float(damping), float(damping_rel)
         self.stall_tol, self.stall_iter = float(stall_tol), int(stall_iter)
-        self.polish, self.polish_nfev = bool(polish), int(polish_nfev)
+        self.polish, self.polish_nfev, self.polish_ftol = bool(polish), int(polish_nfev), float(polish_ftol)
         self.threads = threads
         t0 = time.perf_counter()
         self.par = Parametrization(self.model, base, tuple(fitted or FITTED), log)
@@ -350,7 +353,7 @@ class MultipleShooting:
             t_stage = time.perf_counter() - (rec.t_start or time.perf_counter())
             try:
                 out = single_shooting(self, sol.params, jac="exact", max_nfev=self.polish_nfev, method=method,
-                                      space=space)
+                                      space=space, ftol=self.polish_ftol)
             except Exception as e:  # noqa: BLE001 - the polish is optional: what stands, stands
                 sol.reason += f"; polish ({method}) failed ({type(e).__name__})"
                 continue

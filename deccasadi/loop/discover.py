@@ -80,6 +80,14 @@ CONFIDENT = 0.75
 RETRY_FLOOR = 1.5
 #: function evaluations of the final fit's Gauss-Newton first start (single shooting)
 FINAL_MAX_NFEV = 30
+#: the options of a refit that starts at the converged base fit (with the candidate's score
+#: step): its polish stages end when a step gains less than 1e-6 of the objective (the
+#: package's 1e-10 elsewhere). Such a refit is judged by BIC (margin 10 on N log(ssr ratio),
+#: N ≈ 10⁴ residuals: a relative change of 1e-3) and held-out gains (10 %), orders above
+#: what the stages' crawl adds; measured on the bench discovery: 625 → 419 s, the same
+#: selection and final objective (docs/model.md, "Convergence"). Starts from afar (the
+#: restarts from the start set, the final fit) keep the package's tolerance.
+NEAR_START = {"polish_ftol": 1e-6}
 #: known equivalences between library effects (in a limit of their parameters)
 EQUIVALENCES = [
     {"effects": ("torque_feedback", "integral_control"),
@@ -306,9 +314,11 @@ def _refit_task(shared, index, payload):
     """One candidate's refit (runs in a worker process)."""
     from ..fit.identify import run_start
 
-    ps, start, *method = payload  # method: "ipopt" (default) or a peer for a start at the optimum
-    m = method[0] if method else "ipopt"
-    rec = run_start(ps, index, start, m, {"threads": shared.get("threads", 1), "max_nfev": shared.get("max_nfev", 100)})
+    # rest: the method ("ipopt", default, or a peer for a start at the optimum), then options
+    ps, start, *rest = payload
+    m = rest[0] if rest else "ipopt"
+    rec = run_start(ps, index, start, m, {"threads": shared.get("threads", 1), "max_nfev": shared.get("max_nfev", 100),
+                                          **(rest[1] if len(rest) > 1 else {})})
     rec["label"] = shared["labels"][index]
     return rec
 
@@ -535,11 +545,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             conds = condsA if tag == "A" else [condsA[i] for i in keepC]
             prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
             probs[(name, tag)] = prob
-            if tag == "A-C" and name in restarted:  # started as the refit on A that won
+            if tag == "A-C" and name in restarted:  # started as the refit on A that won (a far start)
                 return prob.to_spec(), restarted[name]
             d = next(x for x in ranking if x["effect"] == name)
             start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"], d.get("nuisance"))
-            return prob.to_spec(), _backtrack(prob, start, e, d["step"])
+            return prob.to_spec(), _backtrack(prob, start, e, d["step"]), "ipopt", NEAR_START
+
 
         def run(labels, specs, journal):
             if not labels:
@@ -559,7 +570,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         if ic is not None and not base_C:
             pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc)
             labels.append(("base", "A-C"))
-            specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}))
+            specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}, "ipopt", NEAR_START))
         run(labels, specs, f"refits_{names[0]}.jsonl")
         if ic is not None and not base_C:
             rb = fits.get(("base", "A-C"))
@@ -954,7 +965,8 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     out["on_bound"] = on_bound(e, params)
     try:
         why = out["note"] if best is None else (best.get("reason") or "its end is not a stationary point")
-        ident = analyze(prob, params, converged=conv, reason="" if conv else why)
+        others = [r["params"] for r in recs if r is not best and r.get("converged") and r.get("params")]
+        ident = analyze(prob, params, converged=conv, reason="" if conv else why, alternatives=others)
         out["intervals"] = {pn: list(ident.ci95[list(ident.names).index(pn)]) for pn in e.param_names}
     except Exception as ex:  # noqa: BLE001 - reported, never sinks the run
         out["intervals"] = {"error": str(ex)}
