@@ -84,8 +84,8 @@ FINAL_MAX_NFEV = 30
 #: step): its polish stages end when a step gains less than 1e-6 of the objective (the
 #: package's 1e-10 elsewhere). Such a refit is judged by BIC (margin 10 on N log(ssr ratio),
 #: N ≈ 10⁴ residuals: a relative change of 1e-3) and held-out gains (10 %), orders above
-#: what the stages' crawl adds; measured on the bench discovery: 625 → 419 s, the same
-#: selection and final objective (docs/model.md, "Convergence"). Starts from afar (the
+#: what the stages' crawl adds; measured on the bench discovery: 746 → 500 s, the same
+#: selection and after-error (docs/model.md, "Convergence"). Starts from afar (the
 #: restarts from the start set, the final fit) keep the package's tolerance.
 NEAR_START = {"polish_ftol": 1e-6}
 #: known equivalences between library effects (in a limit of their parameters)
@@ -550,7 +550,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             d = next(x for x in ranking if x["effect"] == name)
             start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"], d.get("nuisance"))
             return prob.to_spec(), _backtrack(prob, start, e, d["step"]), "ipopt", NEAR_START
-
 
         def run(labels, specs, journal):
             if not labels:
