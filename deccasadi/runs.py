@@ -48,10 +48,9 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
 
             try:
                 best = next((r for r in res["starts"] if r.get("index") == res.get("best_index")), {})
-                others = [r["params"] for r in res["starts"]
-                          if r is not best and r.get("success") and r.get("params")]  # other converged starts
                 ident = analyze(prob, res["params"], converged=bool(res.get("success")),
-                                reason=best.get("reason") or res.get("message", ""), alternatives=others)
+                                reason=best.get("reason") or res.get("message", ""),
+                                alternatives=res.other_converged())
                 result["identifiability"] = ident.to_json()
             except Exception as e:  # reported, never sinks the run
                 ident = None

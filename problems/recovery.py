@@ -91,9 +91,7 @@ def main(argv=None):
             rec["within_1pct"] = sum(abs(e) < 0.01 for e in err.values())
             rec["within_5pct"] = sum(abs(e) < 0.05 for e in err.values())
             if rec["converged"]:
-                others = [s["params"] for s in res["starts"]
-                          if s["index"] != res["best_index"] and s.get("success") and s.get("params")]
-                ident = analyze(prob, res["params"], converged=True, alternatives=others)
+                ident = analyze(prob, res["params"], converged=True, alternatives=res.other_converged())
                 rec["lack_of_fit"] = ident.lack_of_fit
                 rec["identifiable"] = ident.identifiable
                 rec["identifiable_within_1pct"] = all(abs(err[n]) < 0.01 for n in ident.identifiable)

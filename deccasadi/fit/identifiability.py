@@ -44,8 +44,9 @@ IDENTIFIABLE_REL_SE = 0.10
 LACK_OF_FIT = 2.0
 #: ... and above this fraction of the 0.1 % floor (below it, the residual is rounding of an exact fit)
 LACK_OF_FIT_MIN = 0.01
-#: χ²₁ at 95 %: the likelihood-ratio threshold of one parameter's interval
-CHI2_1_95 = 3.841
+#: χ²₁ quantiles: the likelihood-ratio threshold of one parameter's interval, by level
+#: (here and in the profile intervals, ``profile.py``)
+CHI2_1 = {0.68: 0.9889, 0.9: 2.7055, 0.95: 3.8415, 0.99: 6.6349}
 
 
 def output_sensitivity(problem, params: dict):
@@ -209,7 +210,7 @@ def _other_minima(problem, names, r, lr_scale, ci, alternatives) -> dict:
             continue
         for j, n in enumerate(names):
             v = float(alt[n])
-            if dE < CHI2_1_95 * lr_scale[j] and not (ci[j, 0] <= v <= ci[j, 1]):
+            if dE < CHI2_1[0.95] * lr_scale[j] and not (ci[j, 0] <= v <= ci[j, 1]):
                 out.setdefault(n, []).append(v)
     return out
 
@@ -299,7 +300,9 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
         at_bound = set(_at_bound(names, vals, problem.bounds()))
     except (AttributeError, TypeError):
         at_bound = set()
-    others = _other_minima(problem, names, r, lr_scale, ci, alternatives) if len(alternatives) else {}
+    # (at a point that is not an optimum no interval is given: nothing to compare)
+    others = _other_minima(problem, names, r, lr_scale, ci, alternatives) \
+        if len(alternatives) and converged is not False else {}
     for j, n in enumerate(names):  # the interval covers the other minima (the confidence set has parts)
         if n in others:
             ci[j] = [np.nanmin([ci[j, 0], *others[n]]), np.nanmax([ci[j, 1], *others[n]])]

@@ -248,6 +248,12 @@ class IdentificationResult(OptimizeResult):
                 "identifiability", "n_failed", "failures", "settings")
         return jsonable({k: self[k] for k in keys if k in self})
 
+    def other_converged(self) -> list:
+        """The fitted values of the converged starts other than the best (for
+        :func:`~deccasadi.fit.identifiability.analyze`'s ``alternatives``)."""
+        return [r["params"] for r in self.get("starts", [])
+                if r.get("index") != self.get("best_index") and r.get("success") and r.get("params")]
+
     def check_fitted(self):
         if not self.get("params"):
             raise NotFittedError("no successful start: nothing fitted")

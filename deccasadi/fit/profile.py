@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["profile_intervals"]
+from .identifiability import CHI2_1
 
-CHI2_1 = {0.68: 0.9889, 0.9: 2.7055, 0.95: 3.8415, 0.99: 6.6349}
+__all__ = ["profile_intervals"]
 
 
 def _sub_problem(problem, params: dict, name: str, value: float):
