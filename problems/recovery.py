@@ -9,7 +9,11 @@ are fitted from the ``start`` preset with ``--starts`` starts (each parameter in
 of its start value) by ``--method`` (the package's default ``ipopt``, or a peer such as
 ``lsq_exact``: the same truths, starts and convergence test, for comparing formulations). Per truth: whether the best start converged (``solver.py``), its lowest
 VAF, the parameters within 1 % and 5 % of the truth, and whether every parameter the
-identifiability report calls identifiable is within 1 %. ``--quick``: 2 truths, 2 starts,
+identifiability report calls identifiable is within 1 % and inside its 95 % interval, and how far
+the truth's noise-free cycles are from a periodic steady state (``loop.residuals.cycle_deviation``;
+a truth that oscillates or drifts by itself: its cycle-to-cycle change is exactly reproducible
+from rest at the truth, but a fit that ends elsewhere takes it for noise, and then the
+interval, not 1 %, is what the report promises; docs/model.md, "Are the cycles periodic?"). ``--quick``: 2 truths, 2 starts,
 8-s cycles, 4 cycles, two conditions (for the tests).
 """
 from __future__ import annotations
@@ -53,7 +57,8 @@ def main(argv=None):
                     help="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deccasadi.fit.identifiability import analyze
+    from deccasadi.fit.identifiability import REL_NOISE_FLOOR, analyze
+    from deccasadi.loop.residuals import cycle_deviation
     from deccasadi.data.io import ensure_writable_dir
     from deccasadi.model.dec import ModelSpec
     from deccasadi.plots import recovery_truths, save
@@ -96,23 +101,39 @@ def main(argv=None):
                 rec["identifiable"] = ident.identifiable
                 rec["identifiable_within_1pct"] = all(abs(err[n]) < 0.01 for n in ident.identifiable)
                 rec["identifiable_worst_error"] = max((abs(err[n]) for n in ident.identifiable), default=0.0)
+                ci = dict(zip(ident.names, ident.ci95))
+                rec["identifiable_in_interval"] = all(ci[n][0] <= tv[n] <= ci[n][1] for n in ident.identifiable)
             else:
                 rec["identifiable"] = None
                 rec["identifiable_within_1pct"] = None
+                rec["identifiable_in_interval"] = None
             rec["starts_converged"] = sum(bool(s.get("converged")) for s in res["starts"])
+        # noise-free data that are not a periodic steady state (the truth's own sustained oscillation
+        # or drift): a fit that does not reproduce it takes it for noise (docs/model.md, "Are the
+        # cycles periodic?")
+        devs = {f"{c.name}:{key}": cycle_deviation(c.cycles[key]) for c in prob.conditions for key in ("LS", "TS")}
+        rec["cycle_deviation"] = max(devs.values(), key=lambda d: d["relative"])
+        rec["not_periodic"] = [k for k, d in devs.items()  # a deviation above the floor that does not die out
+                               if d["relative"] >= REL_NOISE_FLOOR and (d["last_to_first"] or 0.0) >= 0.1]
+        rec["periodic"] = not rec["not_periodic"]
         results.append(rec)
         lof = rec.get("lack_of_fit")
         rows.append([k, rec["converged"], rec["status"],
                      f"{1 - rec['vaf_min']:.1e}" if rec["vaf_min"] is not None else None,
                      rec.get("within_1pct"), rec.get("within_5pct"),
                      len(rec.get("identifiable") or []), rec.get("identifiable_within_1pct"),
-                     rec.get("identifiable_worst_error"), f"{lof:.3g}" if lof else "-", rec.get("starts_converged")])
+                     rec.get("identifiable_worst_error"), rec.get("identifiable_in_interval"),
+                     f"{lof:.3g}" if lof else "-", rec.get("starts_converged"),
+                     f"{rec['cycle_deviation']['relative']:.1e}" + ("" if rec["periodic"] else " (sustained)")])
         print(f"truth {k}: converged {rec['converged']} ({rec['status']}), VAF {rec['vaf_min']}, within 1 % "
               f"{rec.get('within_1pct')}, 5 % {rec.get('within_5pct')}, identifiable {len(rec.get('identifiable') or [])} "
-              f"all within 1 %: {rec.get('identifiable_within_1pct')}", flush=True)
+              f"all within 1 %: {rec.get('identifiable_within_1pct')}, in their intervals: "
+              f"{rec.get('identifiable_in_interval')}; periodic {rec['periodic']}", flush=True)
     ok = [r for r in results if r["converged"] and (r["vaf_min"] or 0) >= 0.9999]
     summary = {"truths": n_truths, "converged_with_vaf_9999": len(ok),
                "identifiable_within_1pct": sum(bool(r.get("identifiable_within_1pct")) for r in results),
+               "identifiable_in_interval": sum(bool(r.get("identifiable_in_interval")) for r in results),
+               "periodic": sum(r["periodic"] for r in results),
                "median_within_1pct": float(np.median([r.get("within_1pct") or 0 for r in results])),
                "median_within_5pct": float(np.median([r.get("within_5pct") or 0 for r in results])),
                "wall_s": time.perf_counter() - t0}
@@ -121,10 +142,14 @@ def main(argv=None):
     write_report(out, f"Recovery from the start preset to random truths ({a.method})", [
         ("Summary", f"{summary['converged_with_vaf_9999']} of {n_truths} truths: the best start converged with VAF ≥ "
          f"99.99 %; for {summary['identifiable_within_1pct']} every parameter the identifiability report calls "
-         f"identifiable is within 1 %. Median parameters within 1 % / 5 %: {summary['median_within_1pct']:.0f} / "
-         f"{summary['median_within_5pct']:.0f} of 22.\n\n" +
+         f"identifiable is within 1 %, for {summary['identifiable_in_interval']} inside its 95 % interval. Median "
+         f"parameters within 1 % / 5 %: {summary['median_within_1pct']:.0f} / {summary['median_within_5pct']:.0f} of "
+         f"22. {summary['periodic']} of {n_truths} truths' noise-free cycles are a periodic steady state; the "
+         "others change from cycle to cycle by themselves (a sustained oscillation or drift of the truth: "
+         "reproducible from rest at the truth, taken for noise by a fit that ends elsewhere).\n\n" +
          table(rows, ["truth", "converged", "status", "1 − lowest VAF", "within 1 %", "within 5 %", "identifiable",
-                      "identifiable within 1 %", "worst identifiable error", "lack of fit", "starts converged"]),
+                      "identifiable within 1 %", "worst identifiable error", "identifiable in interval",
+                      "lack of fit", "starts converged", "cycle deviation"]),
          [fig.name]),
     ])
     print(f"{summary}; wrote {out / 'report.md'}")

@@ -239,6 +239,26 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
     assert cv["periodic"] is None and periodicity_caveat(cv) is None
 
 
+def test_cycle_deviation_tells_a_dying_transient_from_a_sustained_oscillation_without_noise():
+    """Noise-free cycles (no white-noise reference): a periodic response plus a transient from
+    rest (τ 1 s) dies out — the last cycle-to-cycle change is e^-96 of the first; plus a
+    2.85-Hz oscillation 0.1x the response's amplitude whose phase moves from cycle to cycle,
+    the change stays (ratio 1) and the deviation is about that amplitude ratio; identical
+    cycles do not deviate at all."""
+    from deccasadi.loop.residuals import cycle_deviation
+
+    t = np.arange(1600) * 0.01  # one 16-s cycle
+    resp = np.sin(2 * np.pi * t / 16) + 0.3 * np.sin(2 * np.pi * 5 * t / 16)
+    trans = np.array([resp + 0.1 * np.exp(-(t + 16 * k)) for k in range(7)])
+    osc = np.array([resp + 0.1 * np.sin(2 * np.pi * 2.85 * (t + 16 * k)) for k in range(7)])
+    d = cycle_deviation(trans)
+    assert d["last_to_first"] < 1e-12 and d["relative"] < 0.02, d
+    d = cycle_deviation(osc)
+    assert abs(d["last_to_first"] - 1) < 1e-6 and 0.05 < d["relative"] < 0.15, d
+    d = cycle_deviation(np.tile(resp, (7, 1)))
+    assert d["relative"] < 1e-12 and d["last_to_first"] is None, d
+
+
 def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeypatch):
     """The wiring of the bound rule: with force_lag's τ_F declared on a bound, the force-lag
     data that name it otherwise (the CLI test above) claim nothing, say why, record the

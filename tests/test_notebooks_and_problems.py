@@ -64,6 +64,7 @@ def test_recovery_script(tmp_path):
     res = _run("recovery.py", tmp=tmp_path)
     assert len(res["truths"]) == 2
     for t in res["truths"]:
+        assert isinstance(t["periodic"], bool) and t["cycle_deviation"]["relative"] >= 0
         if t["converged"]:  # a converged noise-free fit: identifiable parameters within 1 %
             assert t["vaf_min"] > 0.999 and t["identifiable_within_1pct"], t
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
+           "cycle_deviation",
            "periodicity_caveat", "INPUT_CHANNELS", "PERIODIC_RATIO"]
 
 INPUT_CHANNELS = {"FS": "FS", "VS": "VS", "F_h": "F_h", "F_s": "F_s", "a_b": "a_b"}
@@ -60,6 +61,20 @@ def cycle_deviation_power(x) -> np.ndarray:
     """Power of each cycle's deviation from the cycles' mean, per DFT line without the mean
     line: ``x`` is (cycles, samples per cycle); returns (cycles, lines)."""
     return np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)[:, 1:]) ** 2
+
+
+def cycle_deviation(x) -> dict:
+    """How far noise-free cycles are from a periodic steady state, where ``cycle_variation``'s
+    white-noise reference does not exist: ``x`` is (cycles, samples per cycle); ``relative`` is
+    the RMS of the cycles' deviation from their mean over the mean cycle's RMS;
+    ``last_to_first`` the RMS of the last cycle-to-cycle change over the first's (≈ 1: a
+    self-sustained oscillation or a drift; ≪ 1: a transient dying out)."""
+    x = np.asarray(x, float)
+    ref = float(np.sqrt(np.mean(x.mean(axis=0) ** 2)))
+    dev = float(np.sqrt(np.mean((x - x.mean(axis=0)) ** 2)))
+    step = np.sqrt(np.mean(np.diff(x, axis=0) ** 2, axis=1)) if len(x) > 1 else np.zeros(0)
+    return {"relative": dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0),
+            "last_to_first": float(step[-1] / step[0]) if len(step) and step[0] > 0 else None}
 
 
 def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
