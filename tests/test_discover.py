@@ -241,7 +241,7 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
 
 def test_cycle_deviation_tells_a_dying_transient_from_a_sustained_oscillation_without_noise():
     """Noise-free cycles (no white-noise reference): a periodic response plus a transient from
-    rest (τ 1 s) dies out — the last cycle-to-cycle change is e^-96 of the first; plus a
+    rest (τ 1 s) dies out — the last cycle-to-cycle change is e^-80 of the first; plus a
     2.85-Hz oscillation 0.1x the response's amplitude whose phase moves from cycle to cycle,
     the change stays (ratio 1) and the deviation is about that amplitude ratio; identical
     cycles do not deviate at all."""
