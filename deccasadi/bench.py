@@ -182,10 +182,14 @@ def bench_fit(quick: bool = False, repeats: int = 3, cold: bool = True) -> dict:
     out["fit_runs"] = runs
     if cold:
         old = os.environ.get("DECCASADI_CACHE")
+        from .sim.compile import compile_wait_s
+
         with tempfile.TemporaryDirectory() as tmp:
             os.environ["DECCASADI_CACHE"] = tmp
+            waited = compile_wait_s()
             try:
                 r = _run_method(ps, prob, truth, start, "ipopt", {})
+                out["compile_wait_s"] = round(compile_wait_s() - waited, 2)
             finally:
                 if old is None:
                     os.environ.pop("DECCASADI_CACHE")
@@ -258,8 +262,13 @@ def markdown_table(b: dict) -> str:
                     f"{b.get(f'params_within_1pct_{m}', '')} / {b.get(f'params_within_5pct_{m}', '')} | {status} |")
     extra = []
     if "compile_s" in b:
-        extra.append(f"Cold compile cache (first fit on a machine): time to target {b['time_to_target_ipopt_cold_s']:.1f} s, "
-                     f"of which about {b['compile_s']:.1f} s C compilation.")
+        if "compile_wait_s" in b:
+            extra.append(f"Cold compile cache (first fit on a machine): time to target {b['time_to_target_ipopt_cold_s']:.1f} s; "
+                         f"the solve waited {b['compile_wait_s']:.1f} s for C compilation (cold wall − warm median: "
+                         f"{b['compile_s']:.1f} s).")
+        else:
+            extra.append(f"Cold compile cache (first fit on a machine): time to target {b['time_to_target_ipopt_cold_s']:.1f} s, "
+                         f"of which about {b['compile_s']:.1f} s C compilation.")
     if "simulate_ms" in b:
         extra.append(f"One simulation of 3 conditions × 8 cycles: {b['simulate_ms']:.1f} ms (median of {b.get('repeats', '')}).")
     if "discover_s" in b:

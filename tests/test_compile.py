@@ -32,6 +32,23 @@ def test_different_functions_with_one_name_get_different_libraries(tmp_path, mon
     assert len(list(tmp_path.rglob("*.so"))) == 2
 
 
+def test_the_time_blocked_on_builds_is_counted_once_per_build(tmp_path, monkeypatch):
+    """A cold compile blocks for the gcc run (counted, and more than gcc's own start-up); the
+    same Function again is loaded from the cache and adds nothing."""
+    import time
+
+    from deccasadi.sim.compile import compile_wait_s
+
+    monkeypatch.setenv("DECCASADI_CACHE", str(tmp_path))
+    w0, t0 = compile_wait_s(), time.perf_counter()
+    compiled(_fn(5.0), key="probe-wait")
+    waited, wall = compile_wait_s() - w0, time.perf_counter() - t0
+    assert 0.01 < waited <= wall
+    w1 = compile_wait_s()
+    compiled(_fn(5.0), key="probe-wait")
+    assert compile_wait_s() == w1
+
+
 def test_an_explicit_key_names_the_library(tmp_path, monkeypatch):
     """A caller's key (hashed with the package source) replaces serialising the Function."""
     monkeypatch.setenv("DECCASADI_CACHE", str(tmp_path))

@@ -17,12 +17,13 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["compiled", "prefetch", "cache_dir", "have_compiler", "BufferedFunction"]
+__all__ = ["compiled", "prefetch", "cache_dir", "have_compiler", "compile_wait_s", "BufferedFunction"]
 
 
 def cache_dir() -> Path:
@@ -55,6 +56,14 @@ def source_digest() -> str:
 
 
 _PENDING = {}  # library path -> (gcc process, C file, temporary library): builds started by prefetch()
+_WAITED = [0.0]  # seconds :func:`compiled` has blocked on builds in this process (compile_wait_s)
+
+
+def compile_wait_s() -> float:
+    """Seconds this process has blocked on C builds (:func:`compiled` and the C generation of
+    :func:`prefetch`): what a cold cache costs the caller. A build started by ``prefetch``
+    counts only for the part it was still running when :func:`compiled` asked for it."""
+    return _WAITED[0]
 
 
 @atexit.register
@@ -120,7 +129,9 @@ def prefetch(fn: ca.Function, flags=("-O1",), key: str | None = None) -> None:
     so = _library(fn, flags, key)
     if so.exists() or so in _PENDING:
         return
-    build = _start_build(fn, so, flags, cc)
+    t0 = time.perf_counter()
+    build = _start_build(fn, so, flags, cc)  # the C generation blocks; gcc then runs on its own
+    _WAITED[0] += time.perf_counter() - t0
     if build is not None:
         _PENDING[so] = build
 
@@ -137,8 +148,11 @@ def compiled(fn: ca.Function, flags=("-O1",), key: str | None = None) -> ca.Func
         return fn
     so = _library(fn, flags, key)
     if not so.exists():
+        t0 = time.perf_counter()
         build = _PENDING.pop(so, None) or _start_build(fn, so, flags, cc)
-        if build is None or not _finish_build(build, so):
+        ok = build is not None and _finish_build(build, so)
+        _WAITED[0] += time.perf_counter() - t0
+        if not ok:
             return fn
     return ca.external(fn.name(), str(so))
 
