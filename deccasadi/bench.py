@@ -262,13 +262,11 @@ def markdown_table(b: dict) -> str:
                     f"{b.get(f'params_within_1pct_{m}', '')} / {b.get(f'params_within_5pct_{m}', '')} | {status} |")
     extra = []
     if "compile_s" in b:
-        if "compile_wait_s" in b:
-            extra.append(f"Cold compile cache (first fit on a machine): time to target {b['time_to_target_ipopt_cold_s']:.1f} s; "
-                         f"the solve waited {b['compile_wait_s']:.1f} s for C compilation (cold wall − warm median: "
-                         f"{b['compile_s']:.1f} s).")
-        else:
-            extra.append(f"Cold compile cache (first fit on a machine): time to target {b['time_to_target_ipopt_cold_s']:.1f} s, "
-                         f"of which about {b['compile_s']:.1f} s C compilation.")
+        compile_words = (f"; the solve waited {b['compile_wait_s']:.1f} s for C compilation (cold wall − warm median: "
+                         f"{b['compile_s']:.1f} s)" if "compile_wait_s" in b else
+                         f", of which about {b['compile_s']:.1f} s C compilation")
+        extra.append(f"Cold compile cache (first fit on a machine): time to target "
+                     f"{b['time_to_target_ipopt_cold_s']:.1f} s{compile_words}.")
     if "simulate_ms" in b:
         extra.append(f"One simulation of 3 conditions × 8 cycles: {b['simulate_ms']:.1f} ms (median of {b.get('repeats', '')}).")
     if "discover_s" in b:

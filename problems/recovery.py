@@ -57,7 +57,7 @@ def main(argv=None):
                     help="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
-    from deccasadi.fit.identifiability import REL_NOISE_FLOOR, analyze
+    from deccasadi.fit.identifiability import analyze
     from deccasadi.loop.residuals import cycle_deviation
     from deccasadi.data.io import ensure_writable_dir
     from deccasadi.model.dec import ModelSpec
@@ -113,8 +113,7 @@ def main(argv=None):
         # cycles periodic?")
         devs = {f"{c.name}:{key}": cycle_deviation(c.cycles[key]) for c in prob.conditions for key in ("LS", "TS")}
         rec["cycle_deviation"] = max(devs.values(), key=lambda d: d["relative"])
-        rec["not_periodic"] = [k for k, d in devs.items()  # a deviation above the floor that does not die out
-                               if d["relative"] >= REL_NOISE_FLOOR and (d["last_to_first"] or 0.0) >= 0.1]
+        rec["not_periodic"] = [k for k, d in devs.items() if d["sustained"]]
         rec["periodic"] = not rec["not_periodic"]
         results.append(rec)
         lof = rec.get("lack_of_fit")

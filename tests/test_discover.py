@@ -252,11 +252,11 @@ def test_cycle_deviation_tells_a_dying_transient_from_a_sustained_oscillation_wi
     trans = np.array([resp + 0.1 * np.exp(-(t + 16 * k)) for k in range(7)])
     osc = np.array([resp + 0.1 * np.sin(2 * np.pi * 2.85 * (t + 16 * k)) for k in range(7)])
     d = cycle_deviation(trans)
-    assert d["last_to_first"] < 1e-12 and d["relative"] < 0.02, d
+    assert d["last_to_first"] < 1e-12 and d["relative"] < 0.02 and not d["sustained"], d
     d = cycle_deviation(osc)
-    assert abs(d["last_to_first"] - 1) < 1e-6 and 0.05 < d["relative"] < 0.15, d
+    assert abs(d["last_to_first"] - 1) < 1e-6 and 0.05 < d["relative"] < 0.15 and d["sustained"], d
     d = cycle_deviation(np.tile(resp, (7, 1)))
-    assert d["relative"] < 1e-12 and d["last_to_first"] is None, d
+    assert d["relative"] < 1e-12 and d["last_to_first"] is None and not d["sustained"], d
 
 
 def test_a_selected_effect_whose_estimate_sits_on_a_bound_is_not_claimed(monkeypatch):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
-           "cycle_deviation",
+           "cycle_deviation", "SUSTAINED_RATIO",
            "periodicity_caveat", "INPUT_CHANNELS", "PERIODIC_RATIO"]
 
 INPUT_CHANNELS = {"FS": "FS", "VS": "VS", "F_h": "F_h", "F_s": "F_s", "a_b": "a_b"}
@@ -55,6 +55,9 @@ def attribute(residual, lines: dict, period: float, f_split: float = 0.5) -> dic
 
 #: cycles whose variation is at most this multiple of white measurement noise count as periodic
 PERIODIC_RATIO = 3.0
+#: noise-free cycles (``cycle_deviation``): a last cycle-to-cycle change at least this fraction
+#: of the first does not die out
+SUSTAINED_RATIO = 0.1
 
 
 def cycle_deviation_power(x) -> np.ndarray:
@@ -68,13 +71,20 @@ def cycle_deviation(x) -> dict:
     white-noise reference does not exist: ``x`` is (cycles, samples per cycle); ``relative`` is
     the RMS of the cycles' deviation from their mean over the mean cycle's RMS;
     ``last_to_first`` the RMS of the last cycle-to-cycle change over the first's (≈ 1: a
-    self-sustained oscillation or a drift; ≪ 1: a transient dying out)."""
+    self-sustained oscillation or a drift; ≪ 1: a transient dying out); ``sustained``: a
+    deviation above the identifiability report's 0.1 % floor whose change does not die out
+    (``last_to_first`` at least :data:`SUSTAINED_RATIO`)."""
+    from ..fit.identifiability import REL_NOISE_FLOOR
+
     x = np.asarray(x, float)
-    ref = float(np.sqrt(np.mean(x.mean(axis=0) ** 2)))
-    dev = float(np.sqrt(np.mean((x - x.mean(axis=0)) ** 2)))
+    mean = x.mean(axis=0)
+    ref = float(np.sqrt(np.mean(mean ** 2)))
+    dev = float(np.sqrt(np.mean((x - mean) ** 2)))
     step = np.sqrt(np.mean(np.diff(x, axis=0) ** 2, axis=1)) if len(x) > 1 else np.zeros(0)
-    return {"relative": dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0),
-            "last_to_first": float(step[-1] / step[0]) if len(step) and step[0] > 0 else None}
+    rel = dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0)
+    ratio = float(step[-1] / step[0]) if len(step) and step[0] > 0 else None
+    return {"relative": rel, "last_to_first": ratio,
+            "sustained": bool(rel >= REL_NOISE_FLOOR and (ratio or 0.0) >= SUSTAINED_RATIO)}
 
 
 def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:

@@ -56,7 +56,7 @@ def source_digest() -> str:
 
 
 _PENDING = {}  # library path -> (gcc process, C file, temporary library): builds started by prefetch()
-_WAITED = [0.0]  # seconds :func:`compiled` has blocked on builds in this process (compile_wait_s)
+_WAITED = [0.0]  # seconds this process has blocked on builds (compile_wait_s)
 
 
 def compile_wait_s() -> float:
