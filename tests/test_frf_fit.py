@@ -97,3 +97,47 @@ def test_a_strong_prior_holds_the_fit_at_its_centre_and_a_weak_one_lets_the_data
     weak = fit_frf(m, H, starts=[centre], n_random=0, max_iter=60, prior=(centre, np.full(m.par.n, 1e-6)))
     for k, v in truth.items():
         assert weak["params"][k] == pytest.approx(v, rel=0.005), k
+
+
+def test_cubic_describing_gain_of_a_sinusoid_is_three_quarters_of_its_amplitude_squared():
+    """Statistical linearisation of φ³ for φ = A sin ωt: Σφ⁴/Σφ² = (3/8 A⁴)/(1/2 A²) = 3A²/4,
+    the classic describing function of a cubic; zero signal: the small-signal gain 0."""
+    from deccasadi.model.linear import cubic_gain
+
+    t = np.arange(4000) * 0.01
+    for A in (0.003, 0.02):
+        assert cubic_gain(A * np.sin(2 * np.pi * 0.5 * t))[0] == pytest.approx(0.75 * A ** 2, rel=1e-9)
+    assert cubic_gain(np.zeros(10))[0] == 0.0
+
+
+def test_a_cubic_ankle_stiffness_is_recovered_from_the_two_amplitudes():
+    """The cubic ankle stiffness makes the tilt FRF amplitude dependent (a stiffer ankle at the
+    larger tilt; which way H(0.5°)/H(1°) moves depends on the loop); the search model carries it
+    through the describing gain of the recorded ankle angle. Truth: noise-free FRFs of the time-domain model with k3_a;
+    the fit from k3_a = 0 must find it and the amplitude ratio it implies."""
+    from deccasadi.data.frf import F_BINS
+
+    # the foot-space tilt pathway open and nearly linear at both amplitudes (κ_fs 0.98 / 0.99): the
+    # body stays near upright, the ankle angle follows the tilt, and little other amplitude dependence
+    base = ParameterSet.from_preset("start").replace(g_fs=1.5, t_fs=1e-4)
+    fitted = ("kp_a", "k3_a")
+    m = FRFModel("closed", fitted, base, effects=("ankle_stiffness_cubic",))
+    truth = {"kp_a": base["kp_a"] * 1.1, "k3_a": 8e5}
+    H = m.time_domain.model_frf({**m.params(np.zeros(m.par.n)), **truth})
+    H0 = m.time_domain.model_frf({**m.params(np.zeros(m.par.n)), "k3_a": 0.0, "kp_a": truth["kp_a"]})
+    low = F_BINS < 0.4
+
+    def ratio(h):
+        return np.mean(np.abs(h[("hip", 0.5)][low]) / np.abs(h[("hip", 1.0)][low]))
+
+    assert abs(ratio(H) - ratio(H0)) > 0.03  # the amplitude dependence the effect adds
+    start = m.par.theta({"kp_a": base["kp_a"], "k3_a": 0.0})
+    # the quasi-linear image holds κ at the recorded ankle angle, which shrinks as k3 stiffens the
+    # ankle, so it overstates k3's effect and the defect-correction rounds approach k3 from below,
+    # linearly (the error ×0.6 a round here): after the model's 8 rounds from k3 = 0, within 5 %
+    assert m.rounds == 8
+    res = fit_frf(m, H, starts=[start], n_random=0, max_iter=60)
+    assert res["frf_vaf"] > 0.9995
+    assert res["params"]["kp_a"] == pytest.approx(truth["kp_a"], rel=0.01)
+    assert res["params"]["k3_a"] == pytest.approx(truth["k3_a"], rel=0.05)
+    assert ratio(res["H"]) == pytest.approx(ratio(H), abs=0.005)

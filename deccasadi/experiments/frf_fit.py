@@ -31,7 +31,7 @@ from ..fit.least_squares import ipopt_least_squares
 from ..fit.parametrization import Parametrization
 from ..model.dec import INPUTS, ModelSpec
 from ..model.effects import EFFECTS
-from ..model.linear import PRE_GAIN, THRESHOLDS, LinearizedLoop, recorded_gain
+from ..model.linear import DESCRIBED, DESCRIBED_BY, PRE_GAIN, SMALL_SIGNAL, THRESHOLDS, LinearizedLoop, cubic_gain, recorded_gain
 from ..model.stimuli import freiburg_tilt
 from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgExperiment, FreiburgProblem, frf_vaf
 
@@ -44,9 +44,10 @@ GROUP_OPEN_START = {"g_fs": 1.5, "t_fs": 0.004}
 #: set"); the others keep their Table I / Table IIa "Start" values
 FRF_SEARCH_FITTED = ("g_ih", "g_gh", "g_ls", "t_ls", "g_ga", "g_pa", "g_ea", "g_fs", "t_fs", "td_h", "td_a",
                      "kp_a", "kd_a", "kp_h", "kd_h")
-#: effects a tilt FRF can show (no rod forces, no scene motion; a lean and a cubic stiffness
-#: leave the upright linearisation unchanged)
-FRF_EFFECTS = ("activation_lag", "torque_feedback", "integral_control", "tilt_scale")
+#: effects a tilt FRF can show (no rod forces, no scene motion; a lean leaves the quasi-linear
+#: loop unchanged; the cubic ankle stiffness enters through its describing gain, an amplitude
+#: dependence: docs/model.md, "Freiburg: closing the loop")
+FRF_EFFECTS = ("activation_lag", "torque_feedback", "integral_control", "tilt_scale", "ankle_stiffness_cubic")
 LINES = np.arange(1, 50, 2)  # the odd harmonics of 0.05 Hz the bins use
 TILT_SPEED = 0.444  # deg/s per deg peak-to-peak: the PRTS velocity magnitude (25 samples per state)
 
@@ -96,6 +97,11 @@ class FRFModel:
         self.base = base.replace(**{k: v for e in self.effects for k, v in EFFECTS[e].null().items()
                                     if k not in base.overrides})
         self.lin = LinearizedLoop(self.spec, wrt=fitted)
+        #: nonlinearities other than the dead zones that are on, described by a recorded gain
+        self.described = tuple(k for k, e in DESCRIBED_BY.items() if e in self.effects)
+        #: defect-correction rounds of a fit: an odd nonlinearity's distortion falls on the PRTS's
+        #: own (odd) lines, so its quasi-linear image is coarser and the rounds converge slower
+        self.rounds = 8 if self.described else 3
         self.model = self.lin.model
         self.par = Parametrization(self.model, self.base, fitted, log)
         self.fitted = self.par.names
@@ -139,14 +145,16 @@ class FRFModel:
     def gains(self, p, amp, tr, derivatives=False):
         """Describing gains of every dead zone for trial (amp, tr) at the parameter vector p,
         from the recorded input signals, and (with ``derivatives``) their derivatives w.r.t. the
-        fitted parameters (physical units), (len(THRESHOLDS), n). A dead zone whose gain and
-        threshold are both fixed has a constant gain (computed once per recording)."""
+        fitted parameters (physical units), (len(DESCRIBED), n). A dead zone whose gain and
+        threshold are both fixed has a constant gain (computed once per recording). With the
+        cubic ankle stiffness on, its describing gain κ = Σφ⁴/Σφ² of the recorded ankle angle
+        φ (held between recordings like the dead zones' input signals: no derivative)."""
         if self.signals is None:
             raise InputError("FRFModel: no recorded signals yet (call update_signals)")
         names = self.model.param_names
         sig = self.signals[(amp, tr)]
         const = self._const_gains.setdefault((amp, tr), {})
-        g, dg = {}, np.zeros((len(THRESHOLDS), len(self.fitted))) if derivatives else None
+        g, dg = {}, np.zeros((len(DESCRIBED), len(self.fitted))) if derivatives else None
         for j, thr in enumerate(THRESHOLDS):
             pre = PRE_GAIN[thr]
             varies = pre in self.fitted or thr in self.fitted
@@ -163,6 +171,8 @@ class FRFModel:
                     dg[j, self.fitted.index(pre)] = kg[0]
                 if thr in self.fitted:
                     dg[j, self.fitted.index(thr)] = kT[0]
+        for k, v in SMALL_SIGNAL.items():
+            g[k] = float(cubic_gain(sig[k])[0]) if k in sig else v
         return g, dg
 
     def pooled_gains(self, p, amp, derivatives=False):
@@ -174,7 +184,7 @@ class FRFModel:
             g, dg = self.gains(p, amp, tr, derivatives)
             gs.append(g)
             dgs.append(dg)
-        g = {k: float(np.mean([x[k] for x in gs])) for k in THRESHOLDS}
+        g = {k: float(np.mean([x[k] for x in gs])) for k in DESCRIBED}
         return g, (np.mean(dgs, axis=0) if derivatives else None)
 
     def H(self, theta, derivatives=False, amplitudes=None):
@@ -202,7 +212,10 @@ class FRFModel:
         p = self.full(theta)
         ex, dex = 0.0, np.zeros(self.par.n)
         cases = [self.pooled_gains(p, amp, derivatives) for amp in self.amplitudes]
-        cases.append(({k: 1.0 for k in THRESHOLDS}, np.zeros((len(THRESHOLDS), self.par.n)) if derivatives else None))
+        # large signals: every dead zone open; the cubic stiffness at small signals (inert), so
+        # that a loop stable only through it at these amplitudes counts as unstable
+        cases.append(({**{k: 1.0 for k in THRESHOLDS}, **SMALL_SIGNAL},
+                      np.zeros((len(DESCRIBED), self.par.n)) if derivatives else None))
         for g, dg in cases:
             e, de, _ = self.lin.stability(p, g, derivatives=derivatives, dgains=dg)
             ex += e
@@ -239,6 +252,8 @@ class FRFModel:
                 pre = PRE_GAIN[thr]
                 gv = ps[pre] if pre else 1.0
                 rec[thr] = Y[r, win] / gv if gv != 0 else np.zeros(len(range(2196, 6196, 2)))
+            if "cubic_a" in self.described:  # the ankle angle φ = LS − FS its cubic term sees
+                rec["cubic_a"] = (Y[0] - U[INPUTS.index("FS")])[win]
             sig[(amp, tr)] = rec
             ls, ts = marker_angles(Y[0], Y[1], ps["l_l"])
             x = prob.exp.stimulus_deg(amp)
@@ -303,13 +318,14 @@ def _cost(fun, theta):
 
 
 def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_random: int = 1,
-            spread: float = 0.5, max_iter: int = 40, rounds: int = 3, tol: float = 1e-6, prior=None) -> dict:
+            spread: float = 0.5, max_iter: int = 40, rounds: int | None = None, tol: float = 1e-6, prior=None) -> dict:
     """Fit ``model`` to the measured FRFs of ``keys`` (default all of ``measured``); every
     candidate is judged by its time-domain simulation.
 
     Starts: the given θ̃ ``starts`` (e.g. the group fit) and ``n_random`` more, each θ̃ moved by
     N(0, ``spread``²) around the first (log space), clipped to the bounds; each is fitted on the
-    quasi-linear model and the best one is simulated in time. Then up to ``rounds`` times
+    quasi-linear model and the best one is simulated in time. Then up to ``rounds`` times (default
+    ``model.rounds``: 3, or 8 with a described nonlinearity other than the dead zones)
     (defect correction): the dead zones' recorded signals are refreshed from that simulation,
     the search model's remaining error there, D = H_time − H_search, is subtracted from the
     data, and the fit continues on measured − D — so that at convergence the *time-domain*
@@ -320,6 +336,7 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     the convergence of the final fit."""
     from ..fit.least_squares import ipopt_least_squares
 
+    rounds = model.rounds if rounds is None else rounds
     keys = [k for k in (keys or measured) if k in measured]
     rng = rng or np.random.default_rng(0)
     lo, hi = model.par.theta_lower, model.par.theta_upper

@@ -115,7 +115,12 @@ def _int_update(ctx, e):
 def _cubic_passive(ctx, e):
     s, p, u = ctx.sig, ctx.p, ctx.u
     lf = s["LS"] - u["FS"]
-    s["T_pas_a"] = s["T_pas_a"] - p["k3_a"] * lf**3
+    if ctx.gains is not None and "cubic_a" in ctx.gains:
+        # the quasi-linear loop (model/linear.py): lf³ replaced by its describing gain κ·lf,
+        # κ = Σ lf⁴ / Σ lf² over the ankle angle that reaches it (statistical linearisation)
+        s["T_pas_a"] = s["T_pas_a"] - p["k3_a"] * ctx.gains["cubic_a"] * lf
+    else:
+        s["T_pas_a"] = s["T_pas_a"] - p["k3_a"] * lf**3
 
 
 # --- vestibular_bias ---------------------------------------------------------------------

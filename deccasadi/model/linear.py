@@ -31,10 +31,18 @@ from .dec import INPUTS, ModelSpec, build_model
 from .dec.context import DZ_INPUT
 from .parameters import REGISTRY
 
-__all__ = ["LinearizedLoop", "THRESHOLDS", "PRE_GAIN", "prts_gain", "recorded_gain", "statistical_gains"]
+__all__ = ["LinearizedLoop", "THRESHOLDS", "DESCRIBED", "DESCRIBED_BY", "SMALL_SIGNAL", "cubic_gain", "PRE_GAIN", "prts_gain", "recorded_gain", "statistical_gains"]
 
-#: the dead zones of the model, in the order of the gain vector
+#: the dead zones of the model, first in the order of the gain vector
 THRESHOLDS = tuple(DZ_INPUT)
+#: the other static nonlinearities a describing gain replaces, with their small-signal gain (the
+#: upright linearisation's, used where no gain is given): the cubic ankle stiffness
+#: (``ankle_stiffness_cubic``) k3·φ³ → k3·κ·φ, κ = Σ φ⁴ / Σ φ² over the ankle angle φ
+SMALL_SIGNAL = {"cubic_a": 0.0}
+#: the effect each of them belongs to
+DESCRIBED_BY = {"cubic_a": "ankle_stiffness_cubic"}
+#: the gain vector's entries: the dead zones, then the other nonlinearities
+DESCRIBED = THRESHOLDS + tuple(SMALL_SIGNAL)
 
 
 def prts_gain(g, T, v, spec: ModelSpec, name: str = "t_fs"):
@@ -83,6 +91,16 @@ def recorded_gain(s, g, T, spec: ModelSpec, name: str):
     return k, dk_dg, dk_dT
 
 
+def cubic_gain(phi) -> np.ndarray:
+    """Describing gain of φ³ for the recorded signal φ: κ = Σ φ⁴ / Σ φ² (the gain minimising
+    Σ (φ³ − κ φ)², statistical linearisation); ``phi`` may be (trials, samples), one κ per
+    trial; 0 for a zero signal (the small-signal gain)."""
+    phi = np.atleast_2d(np.asarray(phi, float))
+    num, den = np.sum(phi ** 4, axis=1), np.sum(phi ** 2, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, 0.0)
+
+
 def statistical_gains(sim_result, params, spec: ModelSpec, window=None) -> dict:
     """κ = Σ x·dz(x)/Σ x² of every dead zone over a simulated trial (``signals=True`` or the
     names of :data:`DZ_INPUT` recorded), optionally over the samples ``window`` (a slice);
@@ -121,11 +139,11 @@ class LinearizedLoop:
     def __init__(self, spec: ModelSpec, wrt=()):
         self.spec = spec
         self.model = m = build_model(spec)
-        core = build_model(spec, gains=THRESHOLDS)
+        core = build_model(spec, gains=DESCRIBED)
         self.wrt = tuple(wrt)
         n, nT, nu = m.n_core, len(m.reads), len(INPUTS)
         xc, T, u = ca.SX.sym("xc", n), ca.SX.sym("T", nT), ca.SX.sym("u", nu)
-        p, g = ca.SX.sym("p", m.np), ca.SX.sym("g", len(THRESHOLDS))
+        p, g = ca.SX.sym("p", m.np), ca.SX.sym("g", len(DESCRIBED))
         xn, y, uh, ua = core(xc, T, u, p, g)
         out = ca.vertcat(xn, y, uh, ua)
         J = ca.jacobian(out, ca.vertcat(xc, T, u))
@@ -148,7 +166,10 @@ class LinearizedLoop:
 
     def matrices(self, p, gains, derivatives=True):
         """(J0, w[, dJ0, dw, dJ0/dgains]) at the parameter vector ``p`` and gains (mapping or vector)."""
-        g = np.array([gains[k] for k in THRESHOLDS], float) if isinstance(gains, dict) else np.asarray(gains, float)
+        if isinstance(gains, dict):  # every dead zone's gain; the other nonlinearities' default to small signals
+            g = np.array([gains[k] for k in THRESHOLDS] + [gains.get(k, v) for k, v in SMALL_SIGNAL.items()], float)
+        else:
+            g = np.asarray(gains, float)
         key = (np.asarray(p, float).tobytes(), g.tobytes())
         if key != self._mkey:
             self._mval = [np.array(v) for v in self._lin_buf({0: np.asarray(p, float), 1: g})]
@@ -219,7 +240,7 @@ class LinearizedLoop:
         lamT, Ul = np.linalg.eig(Ak.T)
         dJ = res[2].reshape(J0.shape[0], J0.shape[1], npar, order="F")
         if dgains is not None:
-            dJg = res[4].reshape(J0.shape[0], J0.shape[1], len(THRESHOLDS), order="F")
+            dJg = res[4].reshape(J0.shape[0], J0.shape[1], len(DESCRIBED), order="F")
             dJ = dJ + np.einsum("abg,gq->abq", dJg, np.asarray(dgains, float))
         dw = res[3]
         A0 = self._assemble(J0, np.zeros_like(w))
@@ -253,7 +274,7 @@ class LinearizedLoop:
         default LS and TS) to the input direction ``U`` (callable z -> (n_inputs,) complex, or
         a fixed vector) at ``freqs`` (Hz). Returns H (len(freqs), k) complex and, with
         ``derivatives``, dH (len(freqs), k, len(wrt)) with respect to the ``wrt`` parameters;
-        ``dgains`` (len(THRESHOLDS), len(wrt)) carries gains that depend on them (κ_fs)."""
+        ``dgains`` (len(DESCRIBED), len(wrt)) carries gains that depend on them (κ_fs)."""
         m, n, nT = self.model, self.n, self.nT
         res = self.matrices(p, gains)
         J0, w = res[0], res[1].ravel()
@@ -273,7 +294,7 @@ class LinearizedLoop:
         if derivatives:
             dJ = res[2].reshape(J0.shape[0], J0.shape[1], npar, order="F")
             if dgains is not None:
-                dJg = res[4].reshape(J0.shape[0], J0.shape[1], len(THRESHOLDS), order="F")
+                dJg = res[4].reshape(J0.shape[0], J0.shape[1], len(DESCRIBED), order="F")
                 dJ = dJ + np.einsum("abg,gq->abq", dJg, np.asarray(dgains, float))
             dwp = res[3]
             dAx, dAT, dAu = dJ[:n, :n], dJ[:n, n:n + nT], dJ[:n, n + nT:]
