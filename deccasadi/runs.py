@@ -302,7 +302,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                                            f"(ceiling {r['ceiling']:.3f})"), d / f"bode_{r['subject']}_{r['eyes']}.png"))
     people = [{k: v for k, v in r.items() if k not in ("traceback",)} for r in res["people"]]
     write_result(d, {"people": people, "summary": S, "identifiability": res["identifiability"],
-                     "group": {e: {k: v for k, v in g.items()} for e, g in res["group"].items()}},
+                     "group": {e: {k: v for k, v in g.items()} for e, g in res["group"].items()},
+                     "population_effects": res.get("population_effects", [])},
                  options={"path": str(path), "eyes": list(eyes), "discover": discover, **(options or {})})
 
     def row(tag):
@@ -324,6 +325,20 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
     ptab = table([[k, v["n"], v["median_heldout_gain"], v["n_passing"], v["n_selected"], v["wilcoxon_p"]]
                   for k, v in pt.items()], ["effect", "people", "median held-out gain", "passing", "selected",
                                               "Wilcoxon p (gain > 0)"]) if pt else "not run"
+    pe = S.get("population_effects") or {}
+    perows = []
+    for e, by in pe.items():
+        for k, v in by.items():
+            w, wo = v["heldout_frf_vaf_with"], v["heldout_frf_vaf_without"]
+            perows.append([f"{k} (eyes {e})", v["n"], ", ".join(f"{pn} {x['median']:.3g}" for pn, x in v["values"].items()
+                                                             if x.get("n")),
+                           f"{wo['median']:.3f}" if wo.get("n") else "-", f"{w['median']:.3f}" if w.get("n") else "-",
+                           v["median_heldout_gain"], v["n_better"], v["wilcoxon_p"]])
+    if perows:
+        ptab += ("\n\nAt the population level (the effect's parameters at the median of the *other* people's fits on "
+                 "both amplitudes, held fixed; the base fitted on one amplitude predicts the other):\n\n"
+                 + table(perows, ["effect", "people", "value (median over people)", "held-out frf_vaf without",
+                                  "with", "median held-out gain", "people better", "Wilcoxon p (gain > 0)"]))
     pri = S.get("prior") or {}
     ml_med = (S.get("all") or {}).get("frf_vaf_ml", {}).get("median")
     prior_txt = (f" Every person's fits are MAP estimates under an empirical-Bayes population prior (centre and "

@@ -141,3 +141,28 @@ def test_a_cubic_ankle_stiffness_is_recovered_from_the_two_amplitudes():
     assert res["params"]["kp_a"] == pytest.approx(truth["kp_a"], rel=0.01)
     assert res["params"]["k3_a"] == pytest.approx(truth["k3_a"], rel=0.05)
     assert ratio(res["H"]) == pytest.approx(ratio(H), abs=0.005)
+
+
+def test_population_values_are_the_other_peoples_median_and_the_test_counts_gains():
+    from deccasadi.experiments.frf_fit import population_effect_tests, population_values
+
+    fits = {(f"P{i}", "closed"): {"k3_a": float(i)} for i in range(8)}
+    fits[("P0", "closed")] = {"k3_a": 1e9}  # the person's own fit must not move their value
+    fits[("P1", "open")] = {"k3_a": -5.0}  # nor another eye condition
+    assert population_values(fits, "P0", "closed") == {"k3_a": 4.0}  # median of 1..7
+    assert population_values(fits, "P0", "closed", min_people=8) is None
+    # held-out Σ|ΔH|² of the base (float amplitude keys, as fitted) against the effect's (string keys, as
+    # read back from a journal): gains (b − w)/b averaged over the two directions
+    recs = [{"subject": f"P{i}", "eyes": "closed", "success": True,
+             "heldout": {0.5: {"heldout_sse": 1.0, "heldout_frf_vaf": 0.7}, 1.0: {"heldout_sse": 2.0, "heldout_frf_vaf": 0.8}}}
+            for i in range(8)]
+    prec = [{"subject": f"P{i}", "eyes": "closed", "effect": "ankle_stiffness_cubic", "success": True,
+             "values": {"k3_a": 1.0},
+             "heldout": {"0.5": {"heldout_sse": 0.8 if i < 7 else 1.2, "heldout_frf_vaf": 0.75},
+                         "1.0": {"heldout_sse": 1.6 if i < 7 else 2.4, "heldout_frf_vaf": 0.85}}} for i in range(8)]
+    out = population_effect_tests(recs, prec)["ankle_stiffness_cubic"]
+    assert out["n"] == 8 and out["n_better"] == 7
+    assert out["median_heldout_gain"] == pytest.approx(0.2)
+    assert out["wilcoxon_p"] < 0.05
+    assert out["heldout_frf_vaf_with"]["median"] == pytest.approx(0.8)
+    assert out["heldout_frf_vaf_without"]["median"] == pytest.approx(0.75)

@@ -121,3 +121,14 @@ def test_freiburg_script(tmp_path, freiburg_dir):
     S = res["summary"]
     assert S["group_frf_vaf_before_closed"] > 0.9
     assert set(S["all"]) >= {"ceiling", "loo_group_mean", "frf_vaf_before", "frf_vaf_after", "heldout_frf_vaf"}
+    # the population test of the cubic ankle stiffness: each person's value is the median of the
+    # *other* people's first-pass fits (never their own), and all three people are tested
+    import numpy as np
+
+    first = [json.loads(line) for line in (tmp_path / "prior.jsonl").read_text().splitlines()]
+    k3 = {r["subject"]: r["population_fits"]["ankle_stiffness_cubic"]["params"]["k3_a"] for r in first}
+    pe = res["population_effects"]
+    assert len(pe) == 3 and all(p["success"] for p in pe)
+    for p in pe:
+        assert p["values"]["k3_a"] == pytest.approx(np.median([v for s, v in k3.items() if s != p["subject"]]))
+    assert S["population_effects"]["closed"]["ankle_stiffness_cubic"]["n"] == 3

@@ -8,7 +8,8 @@ the describing-function linearisation of the same step Function the simulator ru
 (``model/linear.py``): the PRTS tilt velocity has one magnitude v, so the foot-space tilt
 dead zone is an exact gain κ_fs = dz(g_fs v)/(g_fs v) (which carries the DEC's amplitude
 dependence), and the other dead zones' gains come from a time-domain simulation of the six
-trials by statistical linearisation, refreshed between fits. A bin's FRF is the average of
+trials by statistical linearisation, refreshed between fits (and, with the cubic ankle
+stiffness on, its describing gain Σφ⁴/Σφ² of the recorded ankle angle). A bin's FRF is the average of
 the line FRFs weighted by the stimulus power at those lines (the lab's H1 on a periodic
 steady state), and a pooled FRF the mean over its trials (the lab's complex pooling). An
 evaluation with exact derivatives takes milliseconds, so each person gets several starts.
@@ -36,7 +37,7 @@ from ..model.stimuli import freiburg_tilt
 from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgExperiment, FreiburgProblem, frf_vaf
 
 __all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "FRF_EFFECTS",
-           "held_out_amplitudes"]
+           "FRF_POPULATION_EFFECTS", "held_out_amplitudes", "population_effect_tests"]
 
 #: the second start of the group fits: the foot-space tilt pathway open at both amplitudes
 GROUP_OPEN_START = {"g_fs": 1.5, "t_fs": 0.004}
@@ -48,6 +49,11 @@ FRF_SEARCH_FITTED = ("g_ih", "g_gh", "g_ls", "t_ls", "g_ga", "g_pa", "g_ea", "g_
 #: loop unchanged; the cubic ankle stiffness enters through its describing gain, an amplitude
 #: dependence: docs/model.md, "Freiburg: closing the loop")
 FRF_EFFECTS = ("activation_lag", "torque_feedback", "integral_control", "tilt_scale", "ankle_stiffness_cubic")
+#: effects whose parameters one amplitude cannot tell from the base's (an amplitude dependence:
+#: at one amplitude the cubic stiffness is one more linear stiffness), so the loop also tests
+#: them at the population level: the value from the *other* people's fits on both amplitudes,
+#: held fixed, must predict a person's held-out amplitude (:func:`population_effect_task`)
+FRF_POPULATION_EFFECTS = ("ankle_stiffness_cubic",)
 LINES = np.arange(1, 50, 2)  # the odd harmonics of 0.05 Hz the bins use
 TILT_SPEED = 0.444  # deg/s per deg peak-to-peak: the PRTS velocity magnitude (25 samples per state)
 
@@ -770,7 +776,8 @@ def person_noise_sd(data: dict, subject: str, eyes: str, fallback: float) -> flo
 
 def ml_task(shared, index, payload) -> dict:
     """First pass of the population: one person's maximum-likelihood fit on both amplitudes
-    (the data of the empirical-Bayes prior); never raises."""
+    (the data of the empirical-Bayes prior), and one with each population effect (the data of
+    the other people's population test, :func:`population_effect_task`); never raises."""
     subject, eyes, measured = payload
     rec = {"index": index, "subject": subject, "eyes": eyes}
     try:
@@ -783,7 +790,17 @@ def ml_task(shared, index, payload) -> dict:
         if tuple(amps) != m.amplitudes:
             m = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]), amplitudes=amps)
         r = fit_frf(m, measured, starts=[np.zeros(m.par.n)], n_random=0, max_iter=shared.get("max_iter", 40))
-        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"])
+        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"], population_fits={})
+        for name in shared.get("population_effects", ()):  # their values feed the other people's test
+            try:
+                me = FRFModel(eyes, tuple(shared["fitted"][eyes]) + EFFECTS[name].param_names,
+                              shared["base"].replace(**shared["group"][eyes]), (name,), amplitudes=amps)
+                st = np.r_[r["theta"], me.par.theta({**me.params(np.zeros(me.par.n)), **EFFECTS[name].null()})[m.par.n:]]
+                re = fit_frf(me, measured, starts=[st], n_random=0, max_iter=shared.get("max_iter", 40))
+                rec["population_fits"][name] = {"params": {pn: re["params"][pn] for pn in EFFECTS[name].param_names},
+                                                "frf_vaf": re["frf_vaf"]}
+            except (FallError, InputError) as ex:
+                rec["population_fits"][name] = {"reason": str(ex)[:200]}
     except Exception as e:  # noqa: BLE001 - recorded; the person gets no prior contribution
         rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
     return rec
@@ -814,6 +831,78 @@ def person_task(shared, index, payload) -> dict:
     return rec
 
 
+def population_values(fits: dict, subject: str, eyes: str, min_people: int = PRIOR_MIN_PEOPLE):
+    """The value of a population effect's parameters for ``subject``: per parameter the median
+    of the *other* people's fits with the same eye condition (``fits``: {(subject, eyes):
+    {name: value}}), or None with fewer than ``min_people`` of them."""
+    others = [v for (s, e), v in fits.items() if e == eyes and s != subject]
+    if len(others) < min_people:
+        return None
+    return {pn: float(np.median([v[pn] for v in others])) for pn in others[0]}
+
+
+def population_effect_task(shared, index, payload) -> dict:
+    """Third pass of the loop, one person and one population effect: the effect's parameters
+    fixed at the median of the *other* people's fits on both amplitudes (same eye condition),
+    the base fitted on each amplitude alone under the person's prior (as the base's held-out
+    fits), the other amplitude predicted in time; never raises."""
+    subject, eyes, measured, name, values = payload
+    rec = {"index": index, "subject": subject, "eyes": eyes, "effect": name, "values": values}
+    try:
+        gbase = shared["base"].replace(**shared["group"][eyes]).replace(**values)
+        amps = sorted({a for _, a in measured})
+        mh = FRFModel(eyes, shared["fitted"][eyes], gbase, (name,), amplitudes=amps)
+        pr = shared.get("priors", {}).get((subject, eyes))
+        th_p = np.zeros(mh.par.n) if pr is None else np.asarray(pr[0], float)
+        prior = None if pr is None else tuple(pr[:2])
+        keys = list(measured)
+        ho = {}
+        for a in amps:
+            fk = [k for k in keys if k[1] == a]
+            ok = [k for k in keys if k[1] != a]
+            res = fit_frf(mh, measured, fk, starts=[th_p], n_random=0, max_iter=shared.get("max_iter", 40), prior=prior)
+            H = mh.time_domain.model_frf(res["params"])
+            ho[str(a)] = {"heldout_sse": _sse(H, measured, ok), "heldout_frf_vaf": frf_vaf(H, measured, ok)}
+        rec.update(success=True, heldout=ho)
+    except Exception as e:  # noqa: BLE001 - recorded; the population run goes on
+        rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
+    return rec
+
+
+def population_effect_tests(records: list, prec: list) -> dict:
+    """Per population effect: each person's held-out gain (Σ|ΔH|² of the base's held-out
+    prediction against the one with the effect at the others' value, relative, averaged over
+    the two directions), its median, how many people it helps, the one-sided Wilcoxon test that
+    it helps, and the median held-out frf_vaf with and without it."""
+    from scipy.stats import wilcoxon
+
+    base = {(r["subject"], r["eyes"]): r for r in records if r.get("success") and r.get("heldout")}
+    out = {}
+    for name in sorted({p["effect"] for p in prec}):
+        gains, v_with, v_without, vals = [], [], [], []
+        for p in prec:
+            r = base.get((p["subject"], p["eyes"]))
+            if p["effect"] != name or not p.get("success") or r is None:
+                continue
+            b = {str(k): v for k, v in r["heldout"].items()}
+            common = [a for a in p["heldout"] if a in b]
+            if not common:
+                continue
+            gains.append(float(np.mean([(b[a]["heldout_sse"] - p["heldout"][a]["heldout_sse"]) / b[a]["heldout_sse"]
+                                        for a in common])))
+            v_with.append(float(np.mean([p["heldout"][a]["heldout_frf_vaf"] for a in common])))
+            v_without.append(float(np.mean([b[a]["heldout_frf_vaf"] for a in common])))
+            vals.append(p["values"])
+        g = np.array(gains)
+        pv = float(wilcoxon(g, alternative="greater").pvalue) if len(g) >= 6 and np.any(g != 0) else float("nan")
+        pnames = sorted({k for v in vals for k in v})
+        out[name] = {"n": len(g), "median_heldout_gain": float(np.median(g)) if len(g) else None,
+                     "n_better": int(np.sum(g > 0)), "wilcoxon_p": pv,
+                     "heldout_frf_vaf_with": _summary_stats(v_with), "heldout_frf_vaf_without": _summary_stats(v_without),
+                     "values": {pn: _summary_stats(v[pn] for v in vals) for pn in pnames}}
+    return out
+
+
 def group_mean(data: dict, eyes: str) -> dict:
     """The complex mean FRF of every person with eye condition ``eyes`` (bins missing for some
     people are averaged over those who have them)."""
@@ -833,7 +922,7 @@ def _summary_stats(x) -> dict:
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
-              prior_people=None) -> dict:
+              prior_people=None, population_effects=FRF_POPULATION_EFFECTS) -> dict:
     """The whole FRF analysis of a data set (``load_freiburg`` form): group fits, the fitted set
     decided by the data, per-person fits with held-out amplitudes and the loop, baselines and
     population tests. ``subjects`` limits the per-person fits (the group fits and the
@@ -883,8 +972,10 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     keys = sorted(k for k in data if k[1] in eyes and (subjects is None or k[0] in subjects))
     tasks = [(i, (s, e, data[(s, e)])) for i, (s, e) in enumerate(keys)]
     workers = workers or max(1, min(len(tasks), os.cpu_count() or 1))
+    population_effects = tuple(population_effects) if discover else ()
     shared = {"base": base, "group": {e: group[e]["params"] for e in eyes}, "fitted": fitted_by_eyes,
-              "effects": tuple(effects), "discover": discover, "max_iter": max_iter}
+              "effects": tuple(effects), "discover": discover, "max_iter": max_iter,
+              "population_effects": population_effects}
     priors, ml, ml_vaf, n_prior = {}, {}, {}, {}
     if prior:
         pkeys = []
@@ -896,6 +987,9 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         mrecs = run_tasks(ml_task, shared, mtasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                           executor=executor, scheduler=scheduler, label="prior fits", journal="prior.jsonl",
                           persistent=True)
+        pop_fits = {name: {(r["subject"], r["eyes"]): r["population_fits"][name]["params"] for r in mrecs
+                           if r.get("success") and "params" in (r.get("population_fits") or {}).get(name, {})}
+                    for name in population_effects}
         for r in mrecs:
             if r.get("success"):
                 ml[(r["subject"], r["eyes"])] = np.asarray(r["theta"], float)
@@ -913,6 +1007,21 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     recs = run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                      executor=executor, scheduler=scheduler, label="people", journal="people.jsonl", persistent=True)
     recs = sorted(recs, key=lambda r: r["index"])
+    prec = []
+    if population_effects and prior:
+        # third pass: each population effect at the median of the other people's maximum-likelihood
+        # fits with it (same eye condition; the first pass's people, like the prior)
+        ptasks = []
+        for name in population_effects:
+            for r in recs:
+                s, e = r["subject"], r["eyes"]
+                values = population_values(pop_fits[name], s, e)
+                if r.get("success") and values is not None:
+                    ptasks.append((len(ptasks), (s, e, data[(s, e)], name, values)))
+        if ptasks:
+            prec = run_tasks(population_effect_task, shared, ptasks, workers=workers, run_dir=run_dir, resume=resume,
+                             progress=progress, executor=executor, scheduler=scheduler, label="population effects",
+                             journal="population_effects.jsonl", persistent=True)
     for r in recs:  # baselines (need everybody's data)
         s, e = r["subject"], r["eyes"]
         r["frf_vaf_ml"] = ml_vaf.get((s, e))  # the first pass's fit without the prior
@@ -976,4 +1085,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         summary[f"unexplained_{e}"] = un
     if discover:
         summary["population_tests"] = population_tests(ok, effects)
-    return {"people": recs, "group": group, "identifiability": ident, "summary": summary}
+    if prec:
+        summary["population_effects"] = {e: population_effect_tests(ok, [p for p in prec if p["eyes"] == e])
+                                         for e in eyes}
+    return {"people": recs, "group": group, "identifiability": ident, "summary": summary,
+            "population_effects": prec}

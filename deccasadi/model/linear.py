@@ -16,7 +16,9 @@ one velocity magnitude v, so the foot-space tilt dead zone acts on g·FS_dot = �
 κ_fs = dz(g v)/(g v) exactly (ANCHORS.md: "a velocity dead zone of width T acts as an
 exact gain 1 − T/v"); the other dead zones' gains come from a time-domain simulation by
 statistical linearisation, κ = Σ x·dz(x) / Σ x² over the signal x that reaches them
-(:func:`statistical_gains`). The Freiburg FRF fits use this model to search (milliseconds
+(:func:`statistical_gains`). The cubic ankle stiffness, where it is on, gets the same
+treatment: k3·φ³ → k3·κ·φ with κ = Σφ⁴/Σφ² of the recorded ankle angle (:func:`cubic_gain`;
+``DESCRIBED`` lists the gain vector's entries). The Freiburg FRF fits use this model to search (milliseconds
 per evaluation with exact derivatives) and the time-domain simulation with the lab's
 estimator to report (``experiments/freiburg.py``; docs/model.md, "Freiburg: the
 quasi-linear search model").
