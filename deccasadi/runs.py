@@ -330,8 +330,10 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
     for e, by in pe.items():
         for k, v in by.items():
             w, wo = v["heldout_frf_vaf_with"], v["heldout_frf_vaf_without"]
-            perows.append([f"{k} (eyes {e})", v["n"], ", ".join(f"{pn} {x['median']:.3g}" for pn, x in v["values"].items()
-                                                             if x.get("n")),
+            vals = ", ".join(f"{pn} {x['median']:.3g}" for pn, x in v["values"].items() if x.get("n") and v["n"])
+            if v.get("n_at_null"):
+                vals += ("; " if vals else "") + f"the null for {v['n_at_null']} (not tested)"
+            perows.append([f"{k} (eyes {e})", v["n"], vals,
                            f"{wo['median']:.3f}" if wo.get("n") else "-", f"{w['median']:.3f}" if w.get("n") else "-",
                            v["median_heldout_gain"], v["n_better"], v["wilcoxon_p"]])
     if perows:

@@ -122,13 +122,17 @@ def test_freiburg_script(tmp_path, freiburg_dir):
     assert S["group_frf_vaf_before_closed"] > 0.9
     assert set(S["all"]) >= {"ceiling", "loo_group_mean", "frf_vaf_before", "frf_vaf_after", "heldout_frf_vaf"}
     # the population test of the cubic ankle stiffness: each person's value is the median of the
-    # *other* people's first-pass fits (never their own), and all three people are tested
+    # *other* people's first-pass fits (never their own); a person whose value is the null (k3 = 0:
+    # the effect's model is then the base) is counted, not tested; every person is one or the other
     import numpy as np
 
     first = [json.loads(line) for line in (tmp_path / "prior.jsonl").read_text().splitlines()]
     k3 = {r["subject"]: r["population_fits"]["ankle_stiffness_cubic"]["params"]["k3_a"] for r in first}
+    loo = {p["subject"]: float(np.median([v for s, v in k3.items() if s != p["subject"]])) for p in people}
     pe = res["population_effects"]
-    assert len(pe) == 3 and all(p["success"] for p in pe)
+    assert all(p["success"] for p in pe)
+    assert {p["subject"] for p in pe} == {s for s, v in loo.items() if v != 0.0}
     for p in pe:
-        assert p["values"]["k3_a"] == pytest.approx(np.median([v for s, v in k3.items() if s != p["subject"]]))
-    assert S["population_effects"]["closed"]["ankle_stiffness_cubic"]["n"] == 3
+        assert p["values"]["k3_a"] == pytest.approx(loo[p["subject"]])
+    cub = S["population_effects"]["closed"]["ankle_stiffness_cubic"]
+    assert cub["n"] == len(pe) and cub["n"] + cub.get("n_at_null", 0) == 3

@@ -1011,12 +1011,20 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
         # fits with it (same eye condition; the first pass's people, like the prior)
-        ptasks = []
+        # fits, except where the others' median is the effect's null: the model with the effect is
+        # then the base model, and a test would compare two fits of one model (its gains the fits'
+        # numerical noise); those people are counted, not tested
+        ptasks, at_null = [], {}
         for name in population_effects:
+            null = EFFECTS[name].null()
             for r in recs:
                 s, e = r["subject"], r["eyes"]
                 values = population_values(pop_fits[name], s, e)
-                if r.get("success") and values is not None:
+                if not r.get("success") or values is None:
+                    continue
+                if all(v == null[pn] for pn, v in values.items()):
+                    at_null.setdefault(e, {}).setdefault(name, []).append(s)
+                else:
                     ptasks.append((len(ptasks), (s, e, data[(s, e)], name, values)))
         if ptasks:
             prec = run_tasks(population_effect_task, shared, ptasks, workers=workers, run_dir=run_dir, resume=resume,
@@ -1085,8 +1093,16 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         summary[f"unexplained_{e}"] = un
     if discover:
         summary["population_tests"] = population_tests(ok, effects)
-    if prec:
-        summary["population_effects"] = {e: population_effect_tests(ok, [p for p in prec if p["eyes"] == e])
-                                         for e in eyes}
+    if population_effects and prior:
+        summary["population_effects"] = {}
+        for e in eyes:
+            by = population_effect_tests(ok, [p for p in prec if p["eyes"] == e])
+            for name, people in at_null.get(e, {}).items():
+                by.setdefault(name, {"n": 0, "median_heldout_gain": None, "n_better": 0, "wilcoxon_p": float("nan"),
+                                     "heldout_frf_vaf_with": {"n": 0}, "heldout_frf_vaf_without": {"n": 0},
+                                     "values": {pn: {"n": len(people), "median": v}
+                                                for pn, v in EFFECTS[name].null().items()}})
+                by[name]["n_at_null"] = len(people)
+            summary["population_effects"][e] = by
     return {"people": recs, "group": group, "identifiability": ident, "summary": summary,
             "population_effects": prec}
