@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from deccasadi.experiments.frf_fit import (FRFModel, fit_frf, loo_group_mean, noise_ceiling, population_prior,
-                                           PRIOR_MIN_PEOPLE)
+from deccasadi.experiments.frf_fit import (FRFModel, fit_frf, loo_group_mean, noise_ceiling, other_amplitude,
+                                           population_prior, PRIOR_MIN_PEOPLE)
 from deccasadi.experiments.freiburg import frf_vaf
 from deccasadi.model.parameters import ParameterSet
 
@@ -53,6 +53,19 @@ def test_leave_one_out_group_mean_is_perfect_for_identical_people_and_excludes_t
     assert loo_group_mean(data, "P0", "open") == pytest.approx(1.0)
     data[("P0", "open")] = {k: 2 * v for k, v in H.items()}  # the person themself must not count
     assert loo_group_mean(data, "P0", "open") == pytest.approx(frf_vaf(H, data[("P0", "open")]))
+
+
+def test_the_other_amplitude_baseline_scales_the_persons_own_frf_by_the_other_peoples_ratio():
+    # noise-free people with one amplitude ratio: the person's other amplitude times the group's
+    # ratio is exact, whatever the person's own shape
+    data, _, _ = _population(8, 0.0, np.random.default_rng(4))
+    assert other_amplitude(data, "P0", "closed") == pytest.approx(1.0)
+    # a person whose 0.5° FRF is twice what the ratio says: 0.5° predicted from 1° misses by
+    # half of it (frf_vaf 1 − 1/4), 1° predicted from 0.5° is twice the truth (frf_vaf 0): mean 3/8
+    me = data[("P0", "closed")]
+    data[("P0", "closed")] = {(s, a): (2 * v if a == 0.5 else v) for (s, a), v in me.items()}
+    # (exactly so only because the person's own FRFs stay out of the group's ratio)
+    assert other_amplitude(data, "P0", "closed") == pytest.approx(0.375)
 
 
 def test_population_prior_comes_from_the_other_people_only():

@@ -120,7 +120,8 @@ def test_freiburg_script(tmp_path, freiburg_dir):
         assert p["heldout_frf_vaf"] > 0.5
     S = res["summary"]
     assert S["group_frf_vaf_before_closed"] > 0.9
-    assert set(S["all"]) >= {"ceiling", "loo_group_mean", "frf_vaf_before", "frf_vaf_after", "heldout_frf_vaf"}
+    assert set(S["all"]) >= {"ceiling", "loo_group_mean", "other_amplitude", "frf_vaf_before", "frf_vaf_after",
+                             "heldout_frf_vaf"}
     # the population test of the cubic ankle stiffness: each person's value is the median of the
     # *other* people's first-pass fits (never their own); a person whose value is the null (k3 = 0:
     # the effect's model is then the base) is counted, not tested; every person is one or the other

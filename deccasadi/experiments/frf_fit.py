@@ -19,7 +19,7 @@ simulation of the experiment with the lab's estimator (``FreiburgProblem.model_f
 Objective = reported metric: the residual is H_model − H_meas (real and imaginary parts)
 at every measured bin, unweighted, so ‖r‖² = Σ|ΔH|² and frf_vaf = 1 − ‖r‖²/Σ|H|².
 
-Baselines (:func:`noise_ceiling`, :func:`loo_group_mean`) are documented with their
+Baselines (:func:`noise_ceiling`, :func:`loo_group_mean`, :func:`other_amplitude`) are documented with their
 assumptions in docs/model.md, "Freiburg: baselines".
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from ..model.linear import DESCRIBED, DESCRIBED_BY, PRE_GAIN, SMALL_SIGNAL, THRE
 from ..model.stimuli import freiburg_tilt
 from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgExperiment, FreiburgProblem, frf_vaf
 
-__all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "FRF_EFFECTS",
+__all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "other_amplitude", "FRF_EFFECTS",
            "FRF_POPULATION_EFFECTS", "held_out_amplitudes", "population_effect_tests"]
 
 #: the second start of the group fits: the foot-space tilt pathway open at both amplitudes
@@ -444,6 +444,26 @@ def loo_group_mean(data: dict, subject: str, eyes: str) -> float:
         return float("nan")
     pred = {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in me}
     return frf_vaf(pred, me)
+
+
+def other_amplitude(data: dict, subject: str, eyes: str) -> float:
+    """frf_vaf of the naive prediction of each amplitude from the person's own FRF at the other
+    one, times the *other* people's complex ratio G_A/G_B (same eye condition), averaged over
+    the two directions: the baseline of the held-out amplitude (:func:`person_fit`'s
+    ``heldout_frf_vaf``) that uses the person's own data and nothing of a model."""
+    me = data[(subject, eyes)]
+    amps = sorted({a for _, a in me})
+    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
+    if len(amps) < 2 or not others:
+        return float("nan")
+    G = {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in me}
+    out = []
+    for tgt, src in ((amps[0], amps[-1]), (amps[-1], amps[0])):
+        pred = {(seg, tgt): G[(seg, tgt)] / G[(seg, src)] * me[(seg, src)]
+                for seg in SEGMENTS if (seg, tgt) in me and (seg, src) in me}
+        if pred:
+            out.append(frf_vaf(pred, me, list(pred)))
+    return float(np.mean(out)) if out else float("nan")
 
 
 def noise_ceiling(data: dict, subject: str, eyes: str, remnant: str = "constant") -> float:
@@ -1036,6 +1056,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         r["ceiling"] = noise_ceiling(data, s, e)
         r["ceiling_equal_noise"] = noise_ceiling(data, s, e, remnant="equal")
         r["loo_group_mean"] = loo_group_mean(data, s, e)
+        r["other_amplitude"] = other_amplitude(data, s, e)
         if r.get("success"):
             r["fraction_of_ceiling"] = r["frf_vaf"] / r["ceiling"] if r["ceiling"] > 0 else None
             r["overfit"] = bool(r["frf_vaf"] > r["ceiling"] + 0.03)
@@ -1047,6 +1068,10 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     for tag, sub in [("all", ok)] + [(e, [r for r in ok if r["eyes"] == e]) for e in eyes]:
         summary[tag] = {"ceiling": _summary_stats(r["ceiling"] for r in sub),
                         "loo_group_mean": _summary_stats(r["loo_group_mean"] for r in sub),
+                        "other_amplitude": _summary_stats(r["other_amplitude"] for r in sub),
+                        "heldout_beats_other_amplitude": float(np.mean([r.get("heldout_frf_vaf") is not None and
+                                                                        r["heldout_frf_vaf"] > r["other_amplitude"]
+                                                                        for r in sub])) if sub else None,
                         "frf_vaf_before": _summary_stats(r["frf_vaf"] for r in sub),
                         "frf_vaf_ml": _summary_stats(r.get("frf_vaf_ml") for r in sub),
                         "frf_vaf_after": _summary_stats(r["frf_vaf_after"] for r in sub),
