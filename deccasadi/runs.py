@@ -316,11 +316,13 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
         return [tag, x.get("frf_vaf_before", {}).get("n", 0), med("ceiling"), med("loo_group_mean"),
                 med("frf_vaf_before"), med("frf_vaf_after"), med("heldout_frf_vaf"), med("other_amplitude"),
                 f"{100 * x['beats_loo']:.0f} %" if x.get("beats_loo") is not None else "-",
+                f"{100 * x['heldout_beats_loo']:.0f} %" if x.get("heldout_beats_loo") is not None else "-",
                 ", ".join(f"{k} {v}" for k, v in (x.get("selected") or {}).items())]
 
     tab = table([row(t) for t in ("all", *[e for e in eyes if e in S])],
                 ["", "n", "ceiling", "leave-one-out group mean", "frf_vaf before", "after", "held-out amplitude",
-                 "own other amplitude × group ratio", "beats group mean", "selected"])
+                 "own other amplitude × group ratio", "beats group mean in sample",
+                 "held-out beats group mean", "selected"])
     pt = S.get("population_tests") or {}
     ptab = table([[k, v["n"], v["median_heldout_gain"], v["n_passing"], v["n_selected"], v["wilcoxon_p"]]
                   for k, v in pt.items()], ["effect", "people", "median held-out gain", "passing", "selected",

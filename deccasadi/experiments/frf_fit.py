@@ -1078,6 +1078,9 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                         "heldout_frf_vaf": _summary_stats(r.get("heldout_frf_vaf") for r in sub),
                         "fraction_of_ceiling": _summary_stats(r.get("fraction_of_ceiling") for r in sub),
                         "beats_loo": float(np.mean([r["beats_loo"] for r in sub])) if sub else None,
+                        "heldout_beats_loo": float(np.mean([r.get("heldout_frf_vaf") is not None and
+                                                            r["heldout_frf_vaf"] > r["loo_group_mean"]
+                                                            for r in sub])) if sub else None,
                         "n_overfit": int(sum(r["overfit"] for r in sub)),
                         "selected": {k: sum((r.get("selected") or "none") == k for r in sub)
                                      for k in sorted({r.get("selected") or "none" for r in sub})}}
