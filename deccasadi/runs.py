@@ -351,6 +351,13 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                  + f"{pri.get('people_with_prior')} person-eye fits had one); the maximum-likelihood fits themselves score a "
                  f"median in-sample frf_vaf of {ml_med:.3f}." if pri.get("used") and ml_med is not None else
                  " Maximum-likelihood person fits (no population prior).")
+    sy = S.get("systematic_heldout") or {}
+    sytxt = ("What of the held-out amplitude's error the people share (each person's prediction times the *other* "
+             "people's least-squares complex factor per signal and bin, systematic_heldout): "
+             + "; ".join(f"eyes {e}: held-out frf_vaf {v['heldout_frf_vaf']['median']:.3f} → {v['corrected']['median']:.3f} "
+                         f"(median gain {v['median_gain']:+.3f}, {v['n_better']} of {v['n']} better)" for e, v in sy.items())
+             + ". A small gain bounds what any mechanism shared by the population could add to the held-out "
+               "prediction." if sy else "")
     unex = "\n\n".join(f"eyes {e}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in (S.get(f"unexplained_{e}") or {}).items()
                                                if v is not None) for e in eyes)
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
@@ -366,6 +373,6 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                    for e in eyes), [f.name for f in figs[1:]]),
         ("The loop", ptab, []),
         ("What stays unexplained", "Residual power relative to the measured FRF power, per segment and band:\n\n"
-         + unex, []),
+         + unex + ("\n\n" + sytxt if sytxt else ""), []),
     ])
     return res

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from deccasadi.experiments.frf_fit import (FRFModel, fit_frf, loo_group_mean, noise_ceiling, other_amplitude,
-                                           population_prior, PRIOR_MIN_PEOPLE)
+                                           population_prior, systematic_heldout, PRIOR_MIN_PEOPLE)
 from deccasadi.experiments.freiburg import frf_vaf
 from deccasadi.model.parameters import ParameterSet
 
@@ -66,6 +66,39 @@ def test_the_other_amplitude_baseline_scales_the_persons_own_frf_by_the_other_pe
     data[("P0", "closed")] = {(s, a): (2 * v if a == 0.5 else v) for (s, a), v in me.items()}
     # (exactly so only because the person's own FRFs stay out of the group's ratio)
     assert other_amplitude(data, "P0", "closed") == pytest.approx(0.375)
+
+
+def _heldout_records(data, predict):
+    """Person records as person_fit writes them, the held-out prediction of each amplitude
+    (fitted on the other) ``predict(person, key, measured)``."""
+    recs = []
+    for (s, e), me in data.items():
+        ho = {a: {"H": {f"{k[0]}_{k[1]}": predict(s, k, me[k]) for k in me if k[1] != a}} for a in (0.5, 1.0)}
+        recs.append({"subject": s, "eyes": e, "success": True, "heldout": ho})
+    return recs
+
+
+def test_systematic_heldout_finds_a_misprediction_the_people_share_and_only_that():
+    data, _, _ = _population(12, 0.0, np.random.default_rng(5))
+    rng = np.random.default_rng(6)
+    # every prediction of the 0.5° FRFs 20 % low and 30° late: a shared misprediction, which the
+    # other people's factor removes exactly (K = 1.25·e^{+30°i} at the 0.5° signals, 1 at 1°)
+    shared = systematic_heldout(_heldout_records(
+        data, lambda s, k, m: m * (0.8 * np.exp(-1j * np.pi / 6) if k[1] == 0.5 else 1.0)), data)["closed"]
+    assert shared["heldout_frf_vaf"]["median"] < 0.9
+    assert shared["corrected"]["median"] == pytest.approx(1.0)
+    assert shared["n_better"] == 12
+    np.testing.assert_allclose(shared["factor"]["hip_0.5"]["gain"], 1.25)
+    np.testing.assert_allclose(shared["factor"]["hip_0.5"]["phase_deg"], 30.0, atol=1e-6)
+    np.testing.assert_allclose(shared["factor"]["shoulder_1.0"]["gain"], 1.0)
+    # person-specific errors of zero mean: the others' factor is ≈ 1 and cannot help the person
+    errs = {s: 1 + 0.3 * (rng.normal(size=11) + 1j * rng.normal(size=11)) for s, _ in data}
+    own = systematic_heldout(_heldout_records(data, lambda s, k, m: m * errs[s]), data)["closed"]
+    assert abs(own["median_gain"]) < 0.02
+    assert own["corrected"]["median"] < 0.97
+    # too few people: nothing said
+    few = {k: v for k, v in list(data.items())[:PRIOR_MIN_PEOPLE]}
+    assert systematic_heldout(_heldout_records(few, lambda s, k, m: m), few) == {}
 
 
 def test_population_prior_comes_from_the_other_people_only():

@@ -617,7 +617,8 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
         res = fit_frf(mh, measured, fk, starts=[th_p], rng=rng, n_random=0, max_iter=max_iter, prior=prior)
         H = mh.time_domain.model_frf(res["params"])
         ho[a] = {"fit_frf_vaf": frf_vaf(H, measured, fk), "heldout_frf_vaf": frf_vaf(H, measured, ok),
-                 "heldout_sse": _sse(H, measured, ok)}
+                 "heldout_sse": _sse(H, measured, ok), "params": res["params"],
+                 "H": {f"{k[0]}_{k[1]}": H[k] for k in ok}}  # the prediction itself (systematic_heldout)
         ho_theta[a] = res["theta"]
     rec["heldout"] = ho
     rec["heldout_frf_vaf"] = float(np.mean([v["heldout_frf_vaf"] for v in ho.values()])) if ho else None
@@ -671,6 +672,60 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
             rec.update(selected=best["effect"], frf_vaf_after=res["frf_vaf"], params_after=res["params"],
                        H_after={f"{k[0]}_{k[1]}": res["H"][k] for k in res["H"]})
     return rec
+
+
+def systematic_heldout(records: list, data: dict, min_people: int | None = None) -> dict:
+    """How much of the held-out amplitude's error is common to the population: the bound on what
+    any mechanism shared by the people (an amplitude dependence the model lacks, a filter, a
+    scale) could add to the held-out prediction.
+
+    Per eye condition, per held-out signal (segment, amplitude) and bin, the complex factor K that
+    best maps the *other* people's held-out predictions P onto their measurements M (least
+    squares, K = Σ conj(P)·M / Σ|P|², leave-one-out) multiplies the person's own prediction; the
+    person's held-out frf_vaf with it (averaged over the directions, as ``heldout_frf_vaf``)
+    against without. A gain near 0 says the held-out error is the person's own (noise, their
+    parameters); a large one says the population shares a misprediction, and K (all people,
+    ``factor``: gain and phase per bin) says at which amplitude, segment and frequency."""
+    def _pred(r):
+        out = {}
+        for a, v in (r.get("heldout") or {}).items():
+            for key, h in (v.get("H") or {}).items():
+                seg, amp = key.rsplit("_", 1)
+                out[(seg, float(amp))] = as_complex(h)
+        return out
+
+    def _ratio(n, d):  # K per bin; 1 where no other person measured the bin
+        n, d = np.asarray(n, complex), np.asarray(d, float)
+        return np.where(d > 0, n / np.where(d > 0, d, 1.0), 1.0)
+
+    min_people = PRIOR_MIN_PEOPLE if min_people is None else min_people
+    out = {}
+    for eyes in sorted({r["eyes"] for r in records}):
+        pred = {r["subject"]: _pred(r) for r in records if r["eyes"] == eyes and r.get("success")}
+        pred = {s: p for s, p in pred.items() if p}
+        if len(pred) <= min_people:
+            continue
+        keys = sorted({k for p in pred.values() for k in p})
+        num = {k: {s: np.where(np.isfinite(data[(s, eyes)][k]), np.conj(p[k]) * data[(s, eyes)][k], 0)
+                   for s, p in pred.items() if k in p} for k in keys}
+        den = {k: {s: np.where(np.isfinite(data[(s, eyes)][k]), np.abs(p[k]) ** 2, 0)
+                   for s, p in pred.items() if k in p} for k in keys}
+        before, after = [], []
+        for s, p in pred.items():
+            me = data[(s, eyes)]
+            K = {k: _ratio(sum(v for ss, v in num[k].items() if ss != s), sum(v for ss, v in den[k].items() if ss != s))
+                 for k in p}
+            by_amp = sorted({a for _, a in p})
+            before.append(float(np.mean([frf_vaf(p, me, [k for k in p if k[1] == a]) for a in by_amp])))
+            after.append(float(np.mean([frf_vaf({k: K[k] * p[k] for k in p}, me, [k for k in p if k[1] == a])
+                                        for a in by_amp])))
+        b, a_ = np.array(before), np.array(after)
+        factor = {f"{k[0]}_{k[1]}": _ratio(sum(num[k].values()), sum(den[k].values())) for k in keys}
+        out[eyes] = {"n": len(b), "heldout_frf_vaf": _summary_stats(b), "corrected": _summary_stats(a_),
+                     "median_gain": float(np.median(a_ - b)), "n_better": int(np.sum(a_ > b)),
+                     "factor": {k: {"gain": np.abs(v).tolist(), "phase_deg": np.degrees(np.angle(v)).tolist()}
+                                for k, v in factor.items()}}
+    return out
 
 
 def population_tests(records: list, effects=FRF_EFFECTS) -> dict:
@@ -1119,6 +1174,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                             den += float(np.sum(np.abs(meas[ok_]) ** 2))
                 un[f"{seg} {bname}"] = num / den if den else None
         summary[f"unexplained_{e}"] = un
+    summary["systematic_heldout"] = systematic_heldout(ok, data)
     if discover:
         summary["population_tests"] = population_tests(ok, effects)
     if population_effects and prior:
