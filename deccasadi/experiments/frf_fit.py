@@ -1086,18 +1086,20 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
         # fits with it (same eye condition; the first pass's people, like the prior)
-        # fits, except where the others' median is the effect's null: the model with the effect is
+        # fits, except where the others' median is the effect's null (to a millionth of the
+        # parameter's range: a fit at its bound stops that close): the model with the effect is
         # then the base model, and a test would compare two fits of one model (its gains the fits'
         # numerical noise); those people are counted, not tested
         ptasks, at_null = [], {}
         for name in population_effects:
             null = EFFECTS[name].null()
+            tol = {p.name: 1e-6 * (p.upper - p.lower) for p in EFFECTS[name].params}
             for r in recs:
                 s, e = r["subject"], r["eyes"]
                 values = population_values(pop_fits[name], s, e)
                 if not r.get("success") or values is None:
                     continue
-                if all(v == null[pn] for pn, v in values.items()):
+                if all(abs(v - null[pn]) <= tol[pn] for pn, v in values.items()):
                     at_null.setdefault(e, {}).setdefault(name, []).append(s)
                 else:
                     ptasks.append((len(ptasks), (s, e, data[(s, e)], name, values)))
