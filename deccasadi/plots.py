@@ -104,11 +104,12 @@ def residual_spectrum(spectra: dict, title="Residual spectrum by perturbation", 
     return _finish(fig, axes, title, legend_size=7)
 
 
-def bode(curves: list, title="Tilt FRF", keys=None):
+def bode(curves: list, title="Tilt FRF", keys=None, gain_label="gain (deg/deg)"):
     """Gain and phase of FRFs against frequency.
 
     ``curves``: list of (label, {(segment, amplitude): complex H (11,)}, style); bins that are
-    NaN (not measured) are left out. One colour per amplitude.
+    NaN (not measured) are left out. One colour per amplitude. ``gain_label``: the gain axis'
+    label (a ratio of FRFs is dimensionless).
     """
     from .data.frf import F_BINS
 
@@ -132,7 +133,7 @@ def bode(curves: list, title="Tilt FRF", keys=None):
                 axes[1, j].semilogx(F_BINS[ok], ph, **kw)
         name = "leg in space (hip marker)" if seg == "hip" else "trunk in space (shoulder - hip)"
         axes[0, j].set_title(name, fontsize=10)
-        axes[0, j].set_ylabel("gain (deg/deg)")
+        axes[0, j].set_ylabel(gain_label)
         axes[1, j].set_ylabel("phase (deg)")
         axes[1, j].set_xlabel("frequency (Hz)")
         for ax in axes[:, j]:

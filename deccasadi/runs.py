@@ -300,6 +300,16 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                   ("fit", {k: as_complex(r["H"][f"{k[0]}_{k[1]}"]) for k in m}, {"ls": "--"})]
         figs.append(save(bode(curves, title=f"{r['subject']}, eyes {r['eyes']}: frf_vaf {r['frf_vaf']:.3f} "
                                            f"(ceiling {r['ceiling']:.3f})"), d / f"bode_{r['subject']}_{r['eyes']}.png"))
+    shared_fig = []
+    if S.get("systematic_heldout"):
+        def _factor(by):
+            return {(k.rsplit("_", 1)[0], float(k.rsplit("_", 1)[1])):
+                    np.asarray(v["gain"]) * np.exp(1j * np.radians(v["phase_deg"])) for k, v in by["factor"].items()}
+
+        styles = {"closed": {"ls": "-", "marker": "o", "ms": 3}, "open": {"ls": "--", "marker": "s", "ms": 3}}
+        curves = [(f"eyes {e}, held out", _factor(v), styles.get(e, {})) for e, v in S["systematic_heldout"].items()]
+        shared_fig = [save(bode(curves, title="Held-out amplitude: the misprediction the people share (measured / predicted; 1 = none)",
+                                gain_label="factor K"), d / "shared_misprediction.png")]
     people = [{k: v for k, v in r.items() if k not in ("traceback",)} for r in res["people"]]
     write_result(d, {"people": people, "summary": S, "identifiability": res["identifiability"],
                      "group": {e: {k: v for k, v in g.items()} for e, g in res["group"].items()},
@@ -373,6 +383,6 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                    for e in eyes), [f.name for f in figs[1:]]),
         ("The loop", ptab, []),
         ("What stays unexplained", "Residual power relative to the measured FRF power, per segment and band:\n\n"
-         + unex + ("\n\n" + sytxt if sytxt else ""), []),
+         + unex + ("\n\n" + sytxt if sytxt else ""), [f.name for f in shared_fig]),
     ])
     return res
