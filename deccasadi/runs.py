@@ -367,7 +367,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
              + "; ".join(f"eyes {e}: held-out frf_vaf {v['heldout_frf_vaf']['median']:.3f} → {v['corrected']['median']:.3f} "
                          f"(median gain {v['median_gain']:+.3f}, {v['n_better']} of {v['n']} better)" for e, v in sy.items())
              + ". A small gain bounds what any mechanism shared by the population could add to the held-out "
-               "prediction." if sy else "")
+               "prediction (with few people the others' factor carries their noise and the gain can be negative)."
+             if sy else "")
     unex = "\n\n".join(f"eyes {e}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in (S.get(f"unexplained_{e}") or {}).items()
                                                if v is not None) for e in eyes)
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
