@@ -1085,11 +1085,11 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     prec = []
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
-        # fits with it (same eye condition; the first pass's people, like the prior)
-        # fits, except where the others' median is the effect's null (to a millionth of the
-        # parameter's range: a fit at its bound stops that close): the model with the effect is
-        # then the base model, and a test would compare two fits of one model (its gains the fits'
-        # numerical noise); those people are counted, not tested
+        # fits with it (same eye condition; the first pass's people, like the prior), except where
+        # that median is the effect's null (to a millionth of the parameter's range: a fit at its
+        # bound stops that close): the model with the effect is then the base model, and a test
+        # would compare two fits of one model (its gains the fits' numerical noise); those people
+        # are counted, not tested
         ptasks, at_null = [], {}
         for name in population_effects:
             null = EFFECTS[name].null()
