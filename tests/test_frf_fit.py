@@ -212,3 +212,13 @@ def test_population_values_are_the_other_peoples_median_and_the_test_counts_gain
     assert out["wilcoxon_p"] < 0.05
     assert out["heldout_frf_vaf_with"]["median"] == pytest.approx(0.8)
     assert out["heldout_frf_vaf_without"]["median"] == pytest.approx(0.75)
+
+
+def test_held_out_shares_count_only_people_with_both_figures():
+    from deccasadi.experiments.frf_fit import _share_above
+
+    recs = [{"heldout_frf_vaf": 0.8, "loo_group_mean": 0.7}, {"heldout_frf_vaf": 0.6, "loo_group_mean": 0.7},
+            {"heldout_frf_vaf": None, "loo_group_mean": 0.7},  # one amplitude: nothing held out
+            {"heldout_frf_vaf": 0.9, "loo_group_mean": float("nan")}]
+    assert _share_above(recs, "heldout_frf_vaf", "loo_group_mean") == 0.5
+    assert _share_above(recs[2:], "heldout_frf_vaf", "loo_group_mean") is None

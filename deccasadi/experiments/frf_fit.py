@@ -994,6 +994,14 @@ def _summary_stats(x) -> dict:
                                                                     float(np.percentile(x, 75))]}
 
 
+def _share_above(records, key, baseline):
+    """The fraction of ``records`` whose ``key`` exceeds their ``baseline``, over those where
+    both are numbers (a single-amplitude person has no held-out figure); None if none has both."""
+    pairs = [(r.get(key), r.get(baseline)) for r in records]
+    pairs = [(a, b) for a, b in pairs if a is not None and b is not None and np.isfinite(a) and np.isfinite(b)]
+    return float(np.mean([a > b for a, b in pairs])) if pairs else None
+
+
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
@@ -1126,18 +1134,14 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         summary[tag] = {"ceiling": _summary_stats(r["ceiling"] for r in sub),
                         "loo_group_mean": _summary_stats(r["loo_group_mean"] for r in sub),
                         "other_amplitude": _summary_stats(r["other_amplitude"] for r in sub),
-                        "heldout_beats_other_amplitude": float(np.mean([r.get("heldout_frf_vaf") is not None and
-                                                                        r["heldout_frf_vaf"] > r["other_amplitude"]
-                                                                        for r in sub])) if sub else None,
+                        "heldout_beats_other_amplitude": _share_above(sub, "heldout_frf_vaf", "other_amplitude"),
                         "frf_vaf_before": _summary_stats(r["frf_vaf"] for r in sub),
                         "frf_vaf_ml": _summary_stats(r.get("frf_vaf_ml") for r in sub),
                         "frf_vaf_after": _summary_stats(r["frf_vaf_after"] for r in sub),
                         "heldout_frf_vaf": _summary_stats(r.get("heldout_frf_vaf") for r in sub),
                         "fraction_of_ceiling": _summary_stats(r.get("fraction_of_ceiling") for r in sub),
                         "beats_loo": float(np.mean([r["beats_loo"] for r in sub])) if sub else None,
-                        "heldout_beats_loo": float(np.mean([r.get("heldout_frf_vaf") is not None and
-                                                            r["heldout_frf_vaf"] > r["loo_group_mean"]
-                                                            for r in sub])) if sub else None,
+                        "heldout_beats_loo": _share_above(sub, "heldout_frf_vaf", "loo_group_mean"),
                         "n_overfit": int(sum(r["overfit"] for r in sub)),
                         "selected": {k: sum((r.get("selected") or "none") == k for r in sub)
                                      for k in sorted({r.get("selected") or "none" for r in sub})}}
