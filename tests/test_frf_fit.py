@@ -212,6 +212,15 @@ def test_population_values_are_the_other_peoples_median_and_the_test_counts_gain
     assert out["wilcoxon_p"] < 0.05
     assert out["heldout_frf_vaf_with"]["median"] == pytest.approx(0.8)
     assert out["heldout_frf_vaf_without"]["median"] == pytest.approx(0.75)
+    # people whose value is the null (to 1e-6 of k3's range of 5e6) are counted, not tested
+    from deccasadi.model.effects import EFFECTS
+
+    cubic = EFFECTS["ankle_stiffness_cubic"]
+    assert cubic.at_null({"k3_a": 4.0}) and not cubic.at_null({"k3_a": 6.0})
+    both = population_effect_tests(recs, prec, {"ankle_stiffness_cubic": ["Q0", "Q1"]})["ankle_stiffness_cubic"]
+    assert both["n"] == 8 and both["n_at_null"] == 2 and both["values"]["k3_a"]["median"] == 1.0
+    none = population_effect_tests(recs, [], {"ankle_stiffness_cubic": ["Q0"]})["ankle_stiffness_cubic"]
+    assert none["n"] == 0 and none["n_at_null"] == 1 and none["values"] == {"k3_a": {"n": 1, "median": 0.0}}
 
 
 def test_held_out_shares_count_only_people_with_both_figures():

@@ -435,15 +435,21 @@ def held_out_amplitudes(model_factory, measured: dict, start_theta=None, **kw) -
 
 
 # --- baselines ------------------------------------------------------------------------------
+def _others_mean(data: dict, subject: str, eyes: str):
+    """The complex mean FRF of the *other* people with eye condition ``eyes``, for every signal
+    ``subject`` has (bins missing for some are averaged over those who have them), or None if
+    there is nobody else."""
+    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
+    if not others:
+        return None
+    return {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in data[(subject, eyes)]}
+
+
 def loo_group_mean(data: dict, subject: str, eyes: str) -> float:
     """frf_vaf of the complex mean FRF of the *other* people (same eye condition) as the
     prediction of this person's FRFs: the predictor with no per-person parameter."""
-    me = data[(subject, eyes)]
-    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
-    if not others:
-        return float("nan")
-    pred = {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in me}
-    return frf_vaf(pred, me)
+    pred = _others_mean(data, subject, eyes)
+    return float("nan") if pred is None else frf_vaf(pred, data[(subject, eyes)])
 
 
 def other_amplitude(data: dict, subject: str, eyes: str) -> float:
@@ -453,10 +459,9 @@ def other_amplitude(data: dict, subject: str, eyes: str) -> float:
     ``heldout_frf_vaf``) that uses the person's own data and nothing of a model."""
     me = data[(subject, eyes)]
     amps = sorted({a for _, a in me})
-    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
-    if len(amps) < 2 or not others:
+    G = _others_mean(data, subject, eyes)
+    if len(amps) < 2 or G is None:
         return float("nan")
-    G = {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in me}
     out = []
     for tgt, src in ((amps[0], amps[-1]), (amps[-1], amps[0])):
         pred = {(seg, tgt): G[(seg, tgt)] / G[(seg, src)] * me[(seg, src)]
@@ -484,7 +489,7 @@ def noise_ceiling(data: dict, subject: str, eyes: str, remnant: str = "constant"
     if len(amps) < 2:
         return float("nan")
     A, B = amps[0], amps[-1]
-    others = [v for (s, e), v in data.items() if e == eyes and s != subject]
+    G = _others_mean(data, subject, eyes)
     noise, total = 0.0, 0.0
     rho = (B / A) if remnant == "constant" else 1.0
     for seg in SEGMENTS:
@@ -492,10 +497,7 @@ def noise_ceiling(data: dict, subject: str, eyes: str, remnant: str = "constant"
             continue
         ha, hb = me[(seg, A)], me[(seg, B)]
         ok = np.isfinite(ha) & np.isfinite(hb)
-        if others:
-            R = np.nanmean([o[(seg, A)] for o in others], axis=0) / np.nanmean([o[(seg, B)] for o in others], axis=0)
-        else:
-            R = np.ones(len(ha))
+        R = G[(seg, A)] / G[(seg, B)] if G is not None else np.ones(len(ha))
         x = (R * hb)[ok]
         y = ha[ok]
         n = len(y)
@@ -710,17 +712,18 @@ def systematic_heldout(records: list, data: dict, min_people: int | None = None)
                    for s, p in pred.items() if k in p} for k in keys}
         den = {k: {s: np.where(np.isfinite(data[(s, eyes)][k]), np.abs(p[k]) ** 2, 0)
                    for s, p in pred.items() if k in p} for k in keys}
+        num_all = {k: sum(v.values()) for k, v in num.items()}
+        den_all = {k: sum(v.values()) for k, v in den.items()}
         before, after = [], []
         for s, p in pred.items():
             me = data[(s, eyes)]
-            K = {k: _ratio(sum(v for ss, v in num[k].items() if ss != s), sum(v for ss, v in den[k].items() if ss != s))
-                 for k in p}
+            K = {k: _ratio(num_all[k] - num[k][s], den_all[k] - den[k][s]) for k in p}  # the others' sums
             by_amp = sorted({a for _, a in p})
             before.append(float(np.mean([frf_vaf(p, me, [k for k in p if k[1] == a]) for a in by_amp])))
             after.append(float(np.mean([frf_vaf({k: K[k] * p[k] for k in p}, me, [k for k in p if k[1] == a])
                                         for a in by_amp])))
         b, a_ = np.array(before), np.array(after)
-        factor = {f"{k[0]}_{k[1]}": _ratio(sum(num[k].values()), sum(den[k].values())) for k in keys}
+        factor = {f"{k[0]}_{k[1]}": _ratio(num_all[k], den_all[k]) for k in keys}
         out[eyes] = {"n": len(b), "heldout_frf_vaf": _summary_stats(b), "corrected": _summary_stats(a_),
                      "median_gain": float(np.median(a_ - b)), "n_better": int(np.sum(a_ > b)),
                      "factor": {k: {"gain": np.abs(v).tolist(), "phase_deg": np.degrees(np.angle(v)).tolist()}
@@ -944,16 +947,18 @@ def population_effect_task(shared, index, payload) -> dict:
     return rec
 
 
-def population_effect_tests(records: list, prec: list) -> dict:
+def population_effect_tests(records: list, prec: list, at_null: dict | None = None) -> dict:
     """Per population effect: each person's held-out gain (Σ|ΔH|² of the base's held-out
     prediction against the one with the effect at the others' value, relative, averaged over
     the two directions), its median, how many people it helps, the one-sided Wilcoxon test that
-    it helps, and the median held-out frf_vaf with and without it."""
+    it helps, and the median held-out frf_vaf with and without it. ``at_null``: {effect: the
+    people whose value was the null, not tested}, counted as ``n_at_null``."""
     from scipy.stats import wilcoxon
 
+    at_null = at_null or {}
     base = {(r["subject"], r["eyes"]): r for r in records if r.get("success") and r.get("heldout")}
     out = {}
-    for name in sorted({p["effect"] for p in prec}):
+    for name in sorted({p["effect"] for p in prec} | set(at_null)):
         gains, v_with, v_without, vals = [], [], [], []
         for p in prec:
             r = base.get((p["subject"], p["eyes"]))
@@ -975,6 +980,10 @@ def population_effect_tests(records: list, prec: list) -> dict:
                      "n_better": int(np.sum(g > 0)), "wilcoxon_p": pv,
                      "heldout_frf_vaf_with": _summary_stats(v_with), "heldout_frf_vaf_without": _summary_stats(v_without),
                      "values": {pn: _summary_stats(v[pn] for v in vals) for pn in pnames}}
+        if name in at_null:
+            out[name]["n_at_null"] = len(at_null[name])
+            if not vals:  # nobody tested: the value every counted person had
+                out[name]["values"] = {pn: {"n": len(at_null[name]), "median": v} for pn, v in EFFECTS[name].null().items()}
     return out
 
 
@@ -1100,14 +1109,12 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         # are counted, not tested
         ptasks, at_null = [], {}
         for name in population_effects:
-            null = EFFECTS[name].null()
-            tol = {p.name: 1e-6 * (p.upper - p.lower) for p in EFFECTS[name].params}
             for r in recs:
                 s, e = r["subject"], r["eyes"]
                 values = population_values(pop_fits[name], s, e)
                 if not r.get("success") or values is None:
                     continue
-                if all(abs(v - null[pn]) <= tol[pn] for pn, v in values.items()):
+                if EFFECTS[name].at_null(values):
                     at_null.setdefault(e, {}).setdefault(name, []).append(s)
                 else:
                     ptasks.append((len(ptasks), (s, e, data[(s, e)], name, values)))
@@ -1184,15 +1191,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     if discover:
         summary["population_tests"] = population_tests(ok, effects)
     if population_effects and prior:
-        summary["population_effects"] = {}
-        for e in eyes:
-            by = population_effect_tests(ok, [p for p in prec if p["eyes"] == e])
-            for name, people in at_null.get(e, {}).items():
-                by.setdefault(name, {"n": 0, "median_heldout_gain": None, "n_better": 0, "wilcoxon_p": float("nan"),
-                                     "heldout_frf_vaf_with": {"n": 0}, "heldout_frf_vaf_without": {"n": 0},
-                                     "values": {pn: {"n": len(people), "median": v}
-                                                for pn, v in EFFECTS[name].null().items()}})
-                by[name]["n_at_null"] = len(people)
-            summary["population_effects"][e] = by
+        summary["population_effects"] = {e: population_effect_tests(ok, [p for p in prec if p["eyes"] == e],
+                                                                    at_null.get(e))
+                                         for e in eyes}
     return {"people": recs, "group": group, "identifiability": ident, "summary": summary,
             "population_effects": prec}

@@ -60,6 +60,12 @@ class Effect:
     def null(self) -> dict:
         return {p.name: p.default for p in self.params}
 
+    def at_null(self, values: dict, rel: float = 1e-6) -> bool:
+        """Whether ``values`` (some of this effect's parameters) sit at the null, to ``rel`` of
+        each parameter's range (a fit at its bound stops that close): the model with the effect
+        is then the base model."""
+        return all(abs(values[p.name] - p.default) <= rel * (p.upper - p.lower) for p in self.params if p.name in values)
+
 
 def _par(effect, name, symbol, unit, null, lower, upper, meaning, kind="effect"):
     p = Parameter(name, symbol, unit, "effect", null, lower, upper, meaning, kind, effect=effect)
