@@ -137,3 +137,20 @@ def test_freiburg_script(tmp_path, freiburg_dir):
         assert p["values"]["k3_a"] == pytest.approx(loo[p["subject"]])
     cub = S["population_effects"]["closed"]["ankle_stiffness_cubic"]
     assert cub["n"] == len(pe) and cub["n"] + cub.get("n_at_null", 0) == 3
+
+
+def test_freiburg_amplitude_scan_script(tmp_path, freiburg_dir):
+    res = _run("freiburg_amplitude_scan.py", "--data", str(freiburg_dir), tmp=tmp_path)
+    scan = res["scans"]["closed"]
+    cands = scan["candidates"]
+    assert {c["parameter"] for c in cands} | set(scan["failed"]) == {"g_fs", "g_ls", "kp_a"}
+    red = [c["reduction"] for c in cands]
+    assert red == sorted(red, reverse=True)  # ranked by the error removed
+    for c in cands:  # a nested split can only remove error from the shared fit it starts from
+        assert 0.0 <= c["p_adjusted"] <= 1.0 and c["p_adjusted"] >= c["p"]
+        assert c["sse"] <= scan["shared"]["sse"] * (1 + 1e-9)
+        assert c["reduction"] == pytest.approx(1 - c["sse"] / scan["shared"]["sse"])
+    assert set(scan["significant"]) <= {c["parameter"] for c in cands}
+    assert set(scan["indistinguishable"]) <= set(scan["significant"])
+    m = scan["measured_gain_ratio"]["hip"]
+    assert 1.0 < m < 1.6  # the data: smaller stimuli, larger relative sway below 0.4 Hz

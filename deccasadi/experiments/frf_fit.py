@@ -995,6 +995,32 @@ def group_mean(data: dict, eyes: str) -> dict:
     return {k: np.nanmean([v[k] for v in sub if k in v], axis=0) for k in keys}
 
 
+def fit_group(data: dict, eyes: str, base, fitted=FRF_SEARCH_FITTED, max_iter: int = 160, n_random: int = 0,
+              seed: int = 0) -> dict:
+    """The fit of ``fitted`` to the group mean FRFs of eye condition ``eyes`` (:func:`group_mean`)
+    from two starts: ``base`` (the thesis' Start set), and the same with the foot-space tilt
+    pathway open (:data:`GROUP_OPEN_START`: the Start set's T_fs = 0.099 rad/s is 25× the PRTS
+    tilt speed, so κ_fs ≈ 0 and there is no gradient); the better one by time-domain frf_vaf.
+    Returns params (the open start's values included where it won), frf_vaf, H, measured,
+    status, converged. Raises FallError if both fall."""
+    G = group_mean(data, eyes)
+    amps = sorted({a for _, a in G})
+    g = None
+    for over in ({}, GROUP_OPEN_START):
+        gm = FRFModel(eyes, fitted, base.replace(**over), amplitudes=amps)
+        try:
+            gi = fit_frf(gm, G, n_random=n_random, max_iter=max_iter, rng=np.random.default_rng(seed))
+        except FallError:
+            continue
+        gi["params"] = {**over, **gi["params"]}
+        if g is None or gi["frf_vaf"] > g["frf_vaf"]:
+            g = gi
+    if g is None:
+        raise FallError(f"FRF study: every group fit for eyes {eyes} falls")
+    return {"params": g["params"], "frf_vaf": g["frf_vaf"], "H": g["H"], "measured": G,
+            "status": g["status"], "converged": g["converged"]}
+
+
 def _summary_stats(x) -> dict:
     x = np.array([v for v in x if v is not None and np.isfinite(v)], float)
     if not len(x):
@@ -1036,24 +1062,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         raise InputError("FRF study: no person has the requested eye condition")
     group, fitted_by_eyes, ident = {}, {}, {}
     for e in eyes:
-        G = group_mean(data, e)
-        amps_e = sorted({a for _, a in G})
-        g = None
-        # starts: the thesis' Start set, and the same with the foot-space tilt pathway open (the
-        # Start set's T_fs = 0.099 rad/s is 25× the PRTS tilt speed: κ_fs ≈ 0 and no gradient)
-        for over in ({}, GROUP_OPEN_START):
-            gm = FRFModel(e, FRF_SEARCH_FITTED, base.replace(**over), amplitudes=amps_e)
-            try:
-                gi = fit_frf(gm, G, n_random=group_starts - 2, max_iter=4 * max_iter, rng=np.random.default_rng(seed))
-            except FallError:
-                continue
-            gi["params"] = {**over, **gi["params"]}
-            if g is None or gi["frf_vaf"] > g["frf_vaf"]:
-                g = gi
-        if g is None:
-            raise FallError(f"FRF study: every group fit for eyes {e} falls")
-        group[e] = {"params": g["params"], "frf_vaf": g["frf_vaf"], "H": g["H"], "measured": G,
-                    "status": g["status"], "converged": g["converged"]}
+        group[e] = fit_group(data, e, base, max_iter=4 * max_iter, n_random=group_starts - 2, seed=seed)
+        g = group[e]
         nv = noise_variance(data, e)
         if fitted is not None:
             fitted_by_eyes[e] = tuple(fitted)

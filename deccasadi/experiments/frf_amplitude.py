@@ -1,0 +1,289 @@
+"""Which parameter carries the amplitude dependence of the tilt FRFs.
+
+The DEC makes the Freiburg FRFs amplitude dependent through its dead zones (and, when on, the
+cubic ankle stiffness); the measured group FRFs are more amplitude dependent than that (the
+0.5° hip gain below 0.4 Hz is 1.24× the 1° one eyes closed, 1.28× eyes open, the group fit
+1.13× / 1.18×). A researcher's next question is *where* the rest enters: which gain or time
+constant would have to differ between the amplitudes — a sensory reweighting in the DEC's
+terms if it is a sensory gain, a changed motor command if it is a PD gain.
+
+:func:`amplitude_scan` answers it on the group mean FRFs by a nested comparison: the model
+with every fitted parameter shared by the amplitudes against, for each candidate X in turn,
+the same model with X free per amplitude (:class:`AmplitudeSplit`, one parameter more per
+extra amplitude). Both are fitted from the shared fit, with the same defect-correction rounds
+(time-domain errors, :func:`~.frf_fit.fit_frf`), and ranked by the error the split removes. An
+F test on the nested sums of squares (Bonferroni over the candidates) says whether a split is
+more than a parameter's worth of fitting noise; as with every F test on a misspecified model
+it counts the remaining misfit as noise, so the ranking and the error removed, not the p
+value alone, are the result (docs/model.md, "Freiburg: where the amplitude dependence enters").
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..data.frf import F_BINS
+from ..errors import InputError
+from .freiburg import SEGMENTS, TRANSLATIONS
+from .frf_fit import FRF_SEARCH_FITTED, FRFModel, _sse, as_complex, fit_frf, fit_group, group_mean
+
+__all__ = ["AmplitudeSplit", "amplitude_scan", "gain_ratio_low"]
+
+#: bands of the error report (Hz)
+BANDS = {"below 0.3 Hz": (0.0, 0.3), "0.3-1 Hz": (0.3, 1.0), "above 1 Hz": (1.0, np.inf)}
+
+
+class _SplitPar:
+    """θ̃ bounds of an :class:`AmplitudeSplit`: the shared model's, then the split parameter's
+    once more per extra amplitude."""
+
+    def __init__(self, par, j, k):
+        self.base, self.j, self.k = par, j, k
+
+    @property
+    def n(self) -> int:
+        return self.base.n + self.k
+
+    @property
+    def theta_lower(self):
+        return np.r_[self.base.theta_lower, np.repeat(self.base.theta_lower[self.j], self.k)]
+
+    @property
+    def theta_upper(self):
+        return np.r_[self.base.theta_upper, np.repeat(self.base.theta_upper[self.j], self.k)]
+
+    def clip(self, theta):
+        return np.clip(np.asarray(theta, float), self.theta_lower, self.theta_upper)
+
+
+class AmplitudeSplit:
+    """The FRF search model of several amplitudes with every fitted parameter shared except
+    ``split``, which takes its own value at each amplitude. θ̃ = [θ̃ of the shared model (``split``
+    at the first amplitude), ``split``'s θ̃ at the second amplitude, …]. Duck-types
+    :class:`~.frf_fit.FRFModel` for :func:`~.frf_fit.fit_frf` (search FRFs with exact
+    derivatives, stability, the time-domain simulation and its defect correction)."""
+
+    def __init__(self, eyes, fitted, base, split, amplitudes=(0.5, 1.0), effects=(), translations=TRANSLATIONS):
+        amps = tuple(sorted(set(float(a) for a in amplitudes)))
+        if len(amps) < 2:
+            raise InputError(f"amplitude split: needs two amplitudes or more, got {amps}")
+        if split not in fitted:
+            raise InputError(f"amplitude split: {split!r} is not among the fitted parameters")
+        self.amplitudes, self.split = amps, split
+        self.models = [FRFModel(eyes, fitted, base, effects, amplitudes=(a,), translations=translations) for a in amps]
+        m0 = self.models[0]
+        self.j = m0.fitted.index(split)
+        self.n0 = m0.par.n
+        self.par = _SplitPar(m0.par, self.j, len(amps) - 1)
+        self.rounds = m0.rounds
+        self.fitted = m0.fitted + tuple(f"{split}@{a:g}" for a in amps[1:])
+        self.signals_theta = None
+
+    def _theta(self, theta, i):
+        th = np.array(theta[:self.n0], float)
+        if i:
+            th[self.j] = theta[self.n0 + i - 1]
+        return th
+
+    def _col(self, i):
+        """The column of the split θ̃ that amplitude i's own split parameter is."""
+        return self.j if i == 0 else self.n0 + i - 1
+
+    def theta(self, shared_theta, split_theta=None) -> np.ndarray:
+        """θ̃ of a shared model's θ̃, the split parameter at ``split_theta`` (one per extra
+        amplitude; default: the shared value at every amplitude)."""
+        th = np.asarray(shared_theta, float)
+        extra = np.repeat(th[self.j], len(self.amplitudes) - 1) if split_theta is None else np.asarray(split_theta, float)
+        return np.r_[th, extra]
+
+    @property
+    def signals(self):
+        return None if any(m.signals is None for m in self.models) else True
+
+    def params(self, theta) -> dict:
+        out = self.models[0].params(self._theta(theta, 0))
+        for i, a in enumerate(self.amplitudes[1:], 1):
+            out[f"{self.split}@{a:g}"] = self.models[i].params(self._theta(theta, i))[self.split]
+        return out
+
+    def values(self, theta) -> dict:
+        """{amplitude: the split parameter's physical value there}."""
+        return {a: self.models[i].params(self._theta(theta, i))[self.split] for i, a in enumerate(self.amplitudes)}
+
+    def _widen(self, d, i):
+        """Derivatives w.r.t. amplitude i's model θ̃ (last axis n0) → w.r.t. the split θ̃."""
+        out = np.zeros(d.shape[:-1] + (self.par.n,), d.dtype)
+        out[..., :self.n0] = d
+        if i:
+            out[..., self.j] = 0.0
+            out[..., self._col(i)] = d[..., self.j]
+        return out
+
+    def H(self, theta, derivatives=False, amplitudes=None):
+        out, dout = {}, {}
+        for i, (a, m) in enumerate(zip(self.amplitudes, self.models)):
+            if amplitudes is not None and a not in amplitudes:
+                continue
+            res = m.H(self._theta(theta, i), derivatives=derivatives)
+            H, dH = res if derivatives else (res, {})
+            out.update(H)
+            dout.update({k: self._widen(v, i) for k, v in dH.items()})
+        return (out, dout) if derivatives else out
+
+    def stability(self, theta, derivatives=False):
+        ex, dex = 0.0, np.zeros(self.par.n)
+        for i, m in enumerate(self.models):
+            e, de = m.stability(self._theta(theta, i), derivatives=derivatives)
+            ex += e
+            if derivatives:
+                dex += self._widen(de, i)
+        return (ex, dex) if derivatives else (ex, None)
+
+    def update_signals(self, theta) -> dict:
+        H = {}
+        for i, m in enumerate(self.models):
+            H.update(m.update_signals(self._theta(theta, i)))
+        self.signals_theta = np.array(theta, float)
+        return H
+
+
+def gain_ratio_low(H: dict, amplitudes, f_max: float = 0.4) -> dict:
+    """{segment: mean over the bins below ``f_max`` of |H(smallest amplitude)| / |H(largest)|}."""
+    low = F_BINS < f_max
+    A, B = min(amplitudes), max(amplitudes)
+    return {seg: float(np.nanmean(np.abs(H[(seg, A)][low]) / np.abs(H[(seg, B)][low])))
+            for seg in SEGMENTS if (seg, A) in H and (seg, B) in H}
+
+
+def _band_sse(H, measured, keys) -> dict:
+    """{"segment band": Σ|ΔH|² over the measured bins of that segment and band}."""
+    out = {}
+    for seg in SEGMENTS:
+        for name, (lo, hi) in BANDS.items():
+            band = (F_BINS >= lo) & (F_BINS < hi)
+            out[f"{seg} {name}"] = sum(float(np.sum(np.abs(H[k] - measured[k])[band & np.isfinite(measured[k])] ** 2))
+                                       for k in keys if k[0] == seg)
+    return out
+
+
+#: two non-nested splits are told apart when Vuong's z of their per-bin losses exceeds this
+#: (two-sided 5 %)
+VUONG_Z = 1.96
+
+
+def _bin_losses(H, measured, keys) -> np.ndarray:
+    """|ΔH|² at every measured bin of ``keys`` (H in a record's JSON-able form or complex)."""
+    out = []
+    for k in keys:
+        h = as_complex(H[f"{k[0]}_{k[1]:g}"])
+        ok = np.isfinite(measured[k])
+        out.append(np.abs(h[ok] - measured[k][ok]) ** 2)
+    return np.concatenate(out)
+
+
+def _vuong_z(loss, loss_best) -> float:
+    """Vuong's (1989) statistic for two non-nested models fitted to the same data: the mean
+    per-bin loss difference over its standard error (≥ 0 against the best; below
+    :data:`VUONG_Z` the data do not prefer the best)."""
+    d = np.asarray(loss, float) - np.asarray(loss_best, float)
+    sd = float(np.std(d, ddof=1)) if d.size > 1 else 0.0
+    if sd == 0.0:
+        return 0.0 if not np.any(d) else float("inf")
+    return float(np.sum(d) / (np.sqrt(d.size) * sd))
+
+
+def _n_residuals(measured, keys) -> int:
+    return 2 * sum(int(np.sum(np.isfinite(measured[k]))) for k in keys)
+
+
+def split_task(shared, index, payload) -> dict:
+    """One candidate of :func:`amplitude_scan` (a :func:`~..fit.runner.run_tasks` task)."""
+    from scipy.stats import f as f_dist
+
+    name = payload
+    G, keys = shared["measured"], shared["keys"]
+    sm = AmplitudeSplit(shared["eyes"], shared["fitted"], shared["base"], name, shared["amplitudes"],
+                        effects=shared["effects"])
+    th = sm.theta(shared["theta"])
+    res = fit_frf(sm, G, keys, starts=[th], n_random=0, max_iter=shared["max_iter"])
+    sse0, sse1 = shared["sse"], _sse(res["H"], G, keys)
+    n, p = shared["n_residuals"], sm.par.n
+    k = sm.par.k
+    dof = n - p
+    F = max(sse0 - sse1, 0.0) / k / (sse1 / dof) if sse1 > 0 and dof > 0 else float("inf")
+    pval = float(f_dist.sf(F, k, dof)) if dof > 0 else float("nan")
+    vals = sm.values(res["theta"])
+    bands = _band_sse(res["H"], G, keys)
+    return {"index": index, "success": True, "parameter": name, "values": {f"{a:g}": v for a, v in vals.items()},
+            "ratio": float(vals[sm.amplitudes[0]] / vals[sm.amplitudes[-1]]) if vals[sm.amplitudes[-1]] else None,
+            "sse": sse1, "frf_vaf": res["frf_vaf"], "reduction": 1.0 - sse1 / sse0 if sse0 > 0 else 0.0,
+            "F": F, "p": pval, "gain_ratio": gain_ratio_low(res["H"], sm.amplitudes),
+            "band_reduction": {b: (1.0 - v / shared["bands"][b]) if shared["bands"][b] > 0 else None
+                               for b, v in bands.items()},
+            "status": res["status"], "converged": res["converged"], "params": res["params"],
+            "H": {f"{k[0]}_{k[1]:g}": res["H"][k] for k in keys}}
+
+
+def amplitude_scan(data: dict, eyes: str, base=None, group=None, candidates=None, fitted=FRF_SEARCH_FITTED,
+                   effects=(), max_iter: int = 80, alpha: float = 0.05, workers: int = 1, run_dir=None,
+                   resume: bool = False, progress: bool = False) -> dict:
+    """Where the amplitude dependence of the group mean FRFs of ``eyes`` enters (module doc).
+
+    ``data``: people's FRFs (:func:`~.freiburg.load_freiburg` form), at least two amplitudes.
+    ``group``: a group fit (:func:`~.frf_fit.fit_group`; fitted here if not given) whose
+    parameters are the starting point; the shared model is refitted from it with the same
+    iterations and rounds as every split, so the two are compared alike. ``candidates``:
+    the parameters tried free per amplitude (default all of ``fitted``).
+
+    Returns the shared fit (frf_vaf, sse, gain ratios below 0.4 Hz of data and model), the
+    candidates ranked by the fraction of the shared fit's error their split removes, each with
+    its values per amplitude, F, p and the Bonferroni-adjusted p, the error removed per band;
+    ``significant`` (adjusted p < ``alpha``, in rank order) and ``indistinguishable``: the
+    significant splits the data cannot tell from the best one (Vuong's z of the per-bin errors
+    below :data:`VUONG_Z`; the best one included) — report them together."""
+    from ..fit.runner import run_tasks
+    from ..model.parameters import ParameterSet
+
+    base = base or ParameterSet.from_preset("start")
+    G = group_mean(data, eyes)
+    if not G:
+        raise InputError(f"amplitude scan: nobody has eye condition {eyes!r}")
+    amps = sorted({a for _, a in G})
+    if len(amps) < 2:
+        raise InputError(f"amplitude scan: the {eyes}-eyes data hold one amplitude ({amps}); two are needed")
+    candidates = tuple(fitted if candidates is None else candidates)
+    bad = [c for c in candidates if c not in fitted]
+    if bad:
+        raise InputError(f"amplitude scan: candidate {bad[0]!r} is not among the fitted parameters")
+    if group is None:
+        group = fit_group(data, eyes, base, fitted, max_iter=2 * max_iter)
+    b = base.replace(**group["params"])
+    keys = sorted(G)
+    m = FRFModel(eyes, fitted, b, effects, amplitudes=amps)
+    th0 = m.par.theta({n: b[n] for n in m.fitted})
+    res0 = fit_frf(m, G, keys, starts=[th0], n_random=0, max_iter=max_iter)
+    b = b.replace(**res0["params"])
+    sse0 = _sse(res0["H"], G, keys)
+    shared = {"measured": G, "keys": keys, "eyes": eyes, "fitted": tuple(fitted), "base": b, "amplitudes": amps,
+              "effects": tuple(effects), "theta": m.par.theta({n: b[n] for n in m.fitted}), "max_iter": max_iter,
+              "sse": sse0, "n_residuals": _n_residuals(G, keys), "bands": _band_sse(res0["H"], G, keys)}
+    recs = run_tasks(split_task, shared, list(enumerate(candidates)), workers=workers, run_dir=run_dir, resume=resume,
+                     progress=progress, label=f"amplitude splits ({eyes})", journal=f"splits_{eyes}.jsonl", persistent=True)
+    ok = sorted((r for r in recs if r.get("success")), key=lambda r: -r["reduction"])
+    for r in ok:
+        r["p_adjusted"] = min(1.0, r["p"] * len(candidates))
+    significant = [r for r in ok if r["p_adjusted"] < alpha]
+    if significant:  # which of the significant splits the data cannot tell from the best (Vuong)
+        lb = _bin_losses(significant[0]["H"], G, keys)
+        significant[0]["vuong_z"] = 0.0
+        for r in significant[1:]:
+            r["vuong_z"] = _vuong_z(_bin_losses(r["H"], G, keys), lb)
+    return {"eyes": eyes, "amplitudes": amps, "n_people": sum(1 for _, e in data if e == eyes),
+            "shared": {"frf_vaf": res0["frf_vaf"], "sse": sse0, "n_residuals": shared["n_residuals"],
+                       "n_parameters": m.par.n, "params": res0["params"],
+                       "gain_ratio": gain_ratio_low(res0["H"], amps), "bands": shared["bands"],
+                       "H": {f"{k[0]}_{k[1]:g}": res0["H"][k] for k in keys}},
+            "measured_gain_ratio": gain_ratio_low(G, amps),
+            "candidates": ok, "failed": [r for r in recs if not r.get("success")],
+            "significant": [r["parameter"] for r in significant], "alpha": alpha,
+            "indistinguishable": [r["parameter"] for r in significant if r["vuong_z"] < VUONG_Z],
+            "shared_converged": bool(res0["converged"])}
