@@ -1,18 +1,19 @@
-"""Where the Freiburg tilt FRFs' amplitude dependence enters the DEC: each fitted parameter in
-turn free per amplitude, on the group mean FRFs.
+"""Where the Freiburg tilt FRFs' amplitude dependence enters the DEC: each fitted parameter (and
+each passive stiffness and damping) in turn free per amplitude, on the group mean FRFs.
 
     python problems/freiburg_amplitude_scan.py [--data DIR] [--eyes open|closed|both]
                                                [--candidates a,b,...] [--quick] [--workers N]
                                                [--resume] --out RUN_DIR
 
 The measured 0.5° FRFs are more than the DEC's dead zones make them larger than the 1° ones
-(hip below 0.4 Hz: 1.24× measured eyes closed, 1.13× the group fit). Per eye condition: the
+(hip below 0.4 Hz: 1.24× measured eyes closed, 1.11× the group fit). Per eye condition: the
 group fit (``frf_study``'s), the shared model refitted from it, and for each candidate X the
 model with X free per amplitude fitted from there (``experiments.frf_amplitude``). Ranked by
 the share of the shared fit's error the split removes; an F test (Bonferroni) says whether it
 is more than a parameter's worth of fitting, Vuong's z which of the significant splits the
-data cannot tell from the best. Writes RUN_DIR/result.json, report.md, amplitude_scan.png and
-one journal per eye condition (``--resume`` continues an interrupted run). Data:
+data cannot tell from the best. Writes RUN_DIR/result.json, report.md, amplitude_scan.png, the
+group fits and one journal per eye condition and stage (``--resume`` continues an interrupted
+run). Data:
 ../shared/data/freiburg (see its README). ``--quick``: eyes closed, three candidates, few
 iterations (a smoke run for the tests).
 """
@@ -29,13 +30,17 @@ from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
 
 QUICK_CANDIDATES = ("g_fs", "g_ls", "kp_a")
+#: the search model's 15 fitted parameters and the passive ankle and hip stiffness and damping
+#: (the entry point "passive torque"; muscle short-range stiffness depends on the movement's
+#: size), which the shared fit then fits as well
+PASSIVE = ("kpas_a", "bpas_a", "kpas_h", "bpas_h")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(default_data_dir()))
     ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
-    ap.add_argument("--candidates", default=None, help="comma-separated parameters (default: every fitted one)")
+    ap.add_argument("--candidates", default=None, help="comma-separated parameters (default: the 15 fitted ones and the 4 passive ones)")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--resume", action="store_true")
@@ -64,7 +69,9 @@ def run(args):
     eyes = ("closed", "open") if args.eyes == "both" else (args.eyes,)
     if args.quick and args.eyes == "both":
         eyes = ("closed",)
-    cands = (QUICK_CANDIDATES if args.quick else None) if args.candidates is None else \
+    from deccasadi.experiments.frf_fit import FRF_SEARCH_FITTED
+
+    cands = (QUICK_CANDIDATES if args.quick else FRF_SEARCH_FITTED + PASSIVE) if args.candidates is None else \
         tuple(c.strip() for c in args.candidates.split(",") if c.strip())
     max_iter = 10 if args.quick else 80
     workers = args.workers or max(1, min(2, os.cpu_count() or 1))
@@ -112,8 +119,12 @@ def _section(s) -> str:
 
     mg, sg = s["measured_gain_ratio"], s["shared"]["gain_ratio"]
     head = (f"{s['n_people']} people; group mean FRFs at {', '.join(f'{a:g}°' for a in s['amplitudes'])}. "
-            f"Group fit frf_vaf {s['group_frf_vaf']:.4f}, the shared model refitted {s['shared']['frf_vaf']:.4f} "
-            f"({'converged' if s['shared_converged'] else 'not converged'}). Gain ratio |H(0.5°)|/|H(1°)| below 0.4 Hz: "
+            f"Group fit frf_vaf {s['group_frf_vaf']:.4f}, the shared model ({s['shared']['n_parameters']} parameters) "
+            f"refitted {s['stages'][0]['frf_vaf']:.4f} "
+            f"({'converged' if s['shared_converged'] else 'not converged'})"
+            + "".join(f"; better shared fit {st['frf_vaf']:.4f} from the {st['from']}, the splits again from there"
+                      for st in s["stages"][1:])
+            + f". Gain ratio |H(0.5°)|/|H(1°)| below 0.4 Hz: "
             f"hip {mg['hip']:.3f} measured, {sg['hip']:.3f} shared model; shoulder {mg['shoulder']:.3f}, {sg['shoulder']:.3f}.\n\n"
             f"**{_verdict(s)}.**\n\n")
     a = sorted(s["amplitudes"])

@@ -22,7 +22,7 @@ def _data(split=None, factor=1.0, noise=0.01, seed=1):
         m = FRFModel("closed", FITTED, BASE, amplitudes=(a,))
         t = {**m.params(np.zeros(m.par.n)), **SHARED}
         if split:
-            t[split] *= f
+            t[split] = t.get(split, BASE[split]) * f
         for k, v in m.time_domain.model_frf(t).items():
             H[k] = v + noise * np.abs(v).mean() / a * (rng.normal(size=v.shape) + 1j * rng.normal(size=v.shape))
     return {("S1", "closed"): H}
@@ -51,6 +51,20 @@ def test_split_derivatives_match_finite_differences():
     assert np.any(dH[("hip", 0.5)][:, j] != 0) and np.any(dH[("hip", 1.0)][:, e] != 0)
 
 
+def test_the_split_starts_at_the_shared_point_whatever_its_base():
+    """θ̃ is relative to a model's base: the split model's start at a point is that point (its
+    FRFs are the shared model's there), also when the point is not the split model's base."""
+    b = BASE.replace(kp_a=BASE["kp_a"] * 1.2, g_ls=BASE["g_ls"] * 0.8)
+    sm = AmplitudeSplit("closed", FITTED, BASE, "g_ls")
+    th = sm.start(b)
+    assert sm.params(th)["kp_a"] == pytest.approx(b["kp_a"]) and sm.params(th)["g_ls@1"] == pytest.approx(b["g_ls"])
+    m = FRFModel("closed", FITTED, b)
+    H0 = m.update_signals(np.zeros(m.par.n))
+    H1 = sm.update_signals(th)
+    for k in H0:
+        np.testing.assert_allclose(H1[k], H0[k], rtol=1e-9, atol=1e-12)
+
+
 def test_the_scan_names_the_parameter_that_differs_between_the_amplitudes_and_its_ratio():
     res = _scan(_data("g_ls", 1.15))
     best = res["candidates"][0]
@@ -62,6 +76,18 @@ def test_the_scan_names_the_parameter_that_differs_between_the_amplitudes_and_it
     assert res["indistinguishable"] == ["g_ls"]
     for c in res["candidates"]:
         assert 0.0 <= c["p_adjusted"] <= 1.0 and c["reduction"] <= best["reduction"]
+
+
+def test_a_candidate_outside_the_fitted_set_is_fitted_shared_and_found():
+    """A passive ankle stiffness 1.3× larger at 0.5° (short-range stiffness is larger for smaller
+    movements): the scan adds kpas_a to the shared fit and names its split. (A small change of
+    the FRFs: 0.2 % noise, so that it stands well above it.)"""
+    res = amplitude_scan(_data("kpas_a", 1.3, noise=0.002), "closed", base=BASE, group={"params": {}}, fitted=FITTED,
+                         candidates=("kpas_a", "kp_a", "g_ls"), max_iter=40)
+    assert "kpas_a" in res["shared"]["params"]
+    best = res["candidates"][0]
+    assert best["parameter"] == "kpas_a" and best["ratio"] == pytest.approx(1.3, rel=0.02)
+    assert best["reduction"] > 0.8 and res["indistinguishable"] == ["kpas_a"]
 
 
 def test_the_scan_claims_nothing_when_every_parameter_is_shared():
@@ -82,7 +108,7 @@ def test_bad_input_gets_one_line_errors():
     one = {("S1", "closed"): {k: v for k, v in _data(noise=0.0)[("S1", "closed")].items() if k[1] == 1.0}}
     with pytest.raises(InputError, match="one amplitude"):
         _scan(one)
-    with pytest.raises(InputError, match="not among the fitted"):
-        amplitude_scan(_data(noise=0.0), "closed", base=BASE, group={"params": {}}, fitted=FITTED, candidates=("t_ih",))
+    with pytest.raises(InputError, match="'k_xx' is not a model parameter"):
+        amplitude_scan(_data(noise=0.0), "closed", base=BASE, group={"params": {}}, fitted=FITTED, candidates=("k_xx",))
     with pytest.raises(InputError, match="nobody has eye condition"):
         amplitude_scan(_data(noise=0.0), "open", base=BASE, group={"params": {}}, fitted=FITTED)

@@ -24,7 +24,7 @@ import numpy as np
 from ..data.frf import F_BINS
 from ..errors import InputError
 from .freiburg import SEGMENTS, TRANSLATIONS
-from .frf_fit import FRF_SEARCH_FITTED, FRFModel, _sse, as_complex, fit_frf, fit_group, group_mean
+from .frf_fit import FRF_SEARCH_FITTED, FRFModel, _sse, as_complex, fit_frf, fit_group, frf_vaf, group_mean
 
 __all__ = ["AmplitudeSplit", "amplitude_scan", "gain_ratio_low"]
 
@@ -94,6 +94,14 @@ class AmplitudeSplit:
         th = np.asarray(shared_theta, float)
         extra = np.repeat(th[self.j], len(self.amplitudes) - 1) if split_theta is None else np.asarray(split_theta, float)
         return np.r_[th, extra]
+
+    def start(self, values) -> np.ndarray:
+        """θ̃ of the split model at the fitted parameters' ``values`` (a ParameterSet or dict),
+        the split parameter at its value there at every amplitude. θ̃ is relative to the
+        model's own base (:class:`~..fit.parametrization.Parametrization`), so it is computed
+        by the model's own map, never carried over from another model's θ̃."""
+        m0 = self.models[0]
+        return self.theta(m0.par.theta({n: values[n] for n in m0.fitted}))
 
     @property
     def signals(self):
@@ -195,6 +203,68 @@ def _n_residuals(measured, keys) -> int:
     return 2 * sum(int(np.sum(np.isfinite(measured[k]))) for k in keys)
 
 
+#: trust regions (in θ̃, log units for most parameters) of the successive passes of
+#: :func:`_fit_until_stalled`: a pass that does not improve is retried in the next smaller one
+TRUST = (None, 0.3, 0.1, 0.03)
+
+
+def _fit_until_stalled(model, G, keys, theta, max_iter, passes=6) -> dict:
+    """:func:`~.frf_fit.fit_frf` from ``theta``, defect-corrected from the start, continued from
+    its end (fresh dead-zone signals, new rounds) while the time-domain frf_vaf rises by 1e-5;
+    a pass that does not improve is retried within the next smaller trust region
+    (:data:`TRUST`), up to ``passes`` passes. The corrected search model is exact only where
+    its correction was taken: a long step can end worse in time than it started (fit_frf then
+    keeps the start), a short one goes on improving. The shared model and every split are
+    fitted alike, so their errors compare."""
+    res, t = None, 0
+    for _ in range(passes):
+        nxt = fit_frf(model, G, keys, starts=[theta if res is None else res["theta"]], n_random=0,
+                      max_iter=max_iter, correct_start=True, trust=TRUST[t])
+        if res is None or nxt["frf_vaf"] > res["frf_vaf"] + 1e-5:
+            res = nxt
+        elif t + 1 < len(TRUST):
+            t += 1
+        else:
+            break
+    return res
+
+
+#: at most this many rounds of splits; another one only if a collapsed split beats the shared
+#: fit by more than STAGE_GAIN of its error
+MAX_STAGES, STAGE_GAIN = 3, 1e-3
+
+
+def _collapsed_best(m, G, keys, recs, b, max_iter):
+    """The best shared-model point among the splits collapsed — each split fit with its split
+    parameter set to its value at one amplitude, for every amplitude, simulated in time and
+    continued by :func:`_fit_until_stalled` from the best — or None. The shared model's own fit
+    can stall where a split, started at the same point, moves on: then a collapsed split is a
+    better shared fit, and the nested comparison must be against it."""
+    from ..errors import FallError
+
+    best = None
+    for r in recs:
+        for a, v in r["values"].items():
+            p = {n: r["params"][n] for n in m.fitted if n in r["params"]}
+            p[r["parameter"]] = v
+            th = m.par.theta({n: p.get(n, b[n]) for n in m.fitted})
+            try:
+                H = m.update_signals(th)
+            except FallError:
+                continue
+            sse = _sse(H, G, keys)
+            if best is None or sse < best[0]:
+                best = (sse, th, H, f"{r['parameter']} split collapsed to its {a}° value")
+    if best is None:
+        return None
+    sse, th, H, how = best
+    res = _fit_until_stalled(m, G, keys, th, max_iter)
+    if _sse(res["H"], G, keys) >= sse:  # the continuation ended worse: keep the collapsed point
+        res = {"theta": th, "params": m.params(th), "H": H, "frf_vaf": frf_vaf(H, G, keys), "converged": False,
+               "status": "collapsed split"}
+    return {**res, "sse": _sse(res["H"], G, keys), "from": how}
+
+
 def split_task(shared, index, payload) -> dict:
     """One candidate of :func:`amplitude_scan` (a :func:`~..fit.runner.run_tasks` task)."""
     from scipy.stats import f as f_dist
@@ -203,9 +273,14 @@ def split_task(shared, index, payload) -> dict:
     G, keys = shared["measured"], shared["keys"]
     sm = AmplitudeSplit(shared["eyes"], shared["fitted"], shared["base"], name, shared["amplitudes"],
                         effects=shared["effects"])
-    th = sm.theta(shared["theta"])
-    res = fit_frf(sm, G, keys, starts=[th], n_random=0, max_iter=shared["max_iter"])
+    th = sm.start(shared["base"])
+    res = _fit_until_stalled(sm, G, keys, th, shared["max_iter"])
     sse0, sse1 = shared["sse"], _sse(res["H"], G, keys)
+    kept = sse1 > sse0  # the start (the shared fit) is a point of the split model: never report worse
+    if kept:
+        res = {**res, "theta": th, "H": shared["H"], "frf_vaf": shared["frf_vaf"], "params": sm.params(th),
+               "status": f"the shared fit kept (the split's own fit ended worse: {res['status']})"}
+        sse1 = sse0
     n, p = shared["n_residuals"], sm.par.n
     k = sm.par.k
     dof = n - p
@@ -219,7 +294,7 @@ def split_task(shared, index, payload) -> dict:
             "F": F, "p": pval, "gain_ratio": gain_ratio_low(res["H"], sm.amplitudes),
             "band_reduction": {b: (1.0 - v / shared["bands"][b]) if shared["bands"][b] > 0 else None
                                for b, v in bands.items()},
-            "status": res["status"], "converged": res["converged"], "params": res["params"],
+            "status": res["status"], "converged": res["converged"], "kept_shared": kept, "params": res["params"],
             "H": {f"{k[0]}_{k[1]:g}": res["H"][k] for k in keys}}
 
 
@@ -230,9 +305,12 @@ def amplitude_scan(data: dict, eyes: str, base=None, group=None, candidates=None
 
     ``data``: people's FRFs (:func:`~.freiburg.load_freiburg` form), at least two amplitudes.
     ``group``: a group fit (:func:`~.frf_fit.fit_group`; fitted here if not given) whose
-    parameters are the starting point; the shared model is refitted from it with the same
-    iterations and rounds as every split, so the two are compared alike. ``candidates``:
-    the parameters tried free per amplitude (default all of ``fitted``).
+    parameters are the starting point; the shared model is refitted from it until it stalls
+    (:func:`_fit_until_stalled`) and every split starts at its end, fitted alike; a split whose own
+    fit ends worse than that start keeps the start (``kept_shared``: the shared fit is a point
+    of every split model, so no split is reported worse than it). ``candidates``:
+    the parameters tried free per amplitude (default all of ``fitted``; one outside it is
+    added to the shared fit).
 
     Returns the shared fit (frf_vaf, sse, gain ratios below 0.4 Hz of data and model), the
     candidates ranked by the fraction of the shared fit's error their split removes, each with
@@ -250,24 +328,40 @@ def amplitude_scan(data: dict, eyes: str, base=None, group=None, candidates=None
     amps = sorted({a for _, a in G})
     if len(amps) < 2:
         raise InputError(f"amplitude scan: the {eyes}-eyes data hold one amplitude ({amps}); two are needed")
+    from ..model.parameters import REGISTRY
+
     candidates = tuple(fitted if candidates is None else candidates)
-    bad = [c for c in candidates if c not in fitted]
+    bad = [c for c in candidates if c not in REGISTRY]
     if bad:
-        raise InputError(f"amplitude scan: candidate {bad[0]!r} is not among the fitted parameters")
+        raise InputError(f"amplitude scan: candidate {bad[0]!r} is not a model parameter")
+    # a candidate outside the fitted set (e.g. a passive stiffness) is fitted shared as well, so
+    # that its split is nested in the shared model
+    fitted = tuple(fitted) + tuple(c for c in candidates if c not in fitted)
     if group is None:
         group = fit_group(data, eyes, base, fitted, max_iter=2 * max_iter)
     b = base.replace(**group["params"])
     keys = sorted(G)
     m = FRFModel(eyes, fitted, b, effects, amplitudes=amps)
     th0 = m.par.theta({n: b[n] for n in m.fitted})
-    res0 = fit_frf(m, G, keys, starts=[th0], n_random=0, max_iter=max_iter)
-    b = b.replace(**res0["params"])
-    sse0 = _sse(res0["H"], G, keys)
-    shared = {"measured": G, "keys": keys, "eyes": eyes, "fitted": tuple(fitted), "base": b, "amplitudes": amps,
-              "effects": tuple(effects), "theta": m.par.theta({n: b[n] for n in m.fitted}), "max_iter": max_iter,
-              "sse": sse0, "n_residuals": _n_residuals(G, keys), "bands": _band_sse(res0["H"], G, keys)}
-    recs = run_tasks(split_task, shared, list(enumerate(candidates)), workers=workers, run_dir=run_dir, resume=resume,
-                     progress=progress, label=f"amplitude splits ({eyes})", journal=f"splits_{eyes}.jsonl", persistent=True)
+    # fitted until it stalls: every split starts at its end, and a shared fit stopped short
+    # would credit each split with the rest of it
+    res0 = _fit_until_stalled(m, G, keys, th0, max_iter)
+    n_res, stages = _n_residuals(G, keys), []
+    for stage in range(MAX_STAGES):
+        b = b.replace(**res0["params"])
+        sse0 = _sse(res0["H"], G, keys)
+        stages.append({"sse": sse0, "frf_vaf": res0["frf_vaf"], "from": res0.get("from", "group fit")})
+        shared = {"measured": G, "keys": keys, "eyes": eyes, "fitted": tuple(fitted), "base": b, "amplitudes": amps,
+                  "effects": tuple(effects), "max_iter": max_iter,
+                  "sse": sse0, "n_residuals": n_res, "bands": _band_sse(res0["H"], G, keys),
+                  "H": res0["H"], "frf_vaf": res0["frf_vaf"]}
+        recs = run_tasks(split_task, shared, list(enumerate(candidates)), workers=workers, run_dir=run_dir,
+                         resume=resume, progress=progress, label=f"amplitude splits ({eyes}, stage {stage + 1})",
+                         journal=f"splits_{eyes}_{stage + 1}.jsonl", persistent=True)
+        better = _collapsed_best(m, G, keys, [r for r in recs if r.get("success")], b, max_iter)
+        if better is None or better["sse"] >= sse0 * (1 - STAGE_GAIN):
+            break
+        res0 = better  # a shared-model point better than the shared fit: the splits again from there
     ok = sorted((r for r in recs if r.get("success")), key=lambda r: -r["reduction"])
     for r in ok:
         r["p_adjusted"] = min(1.0, r["p"] * len(candidates))
@@ -286,4 +380,4 @@ def amplitude_scan(data: dict, eyes: str, base=None, group=None, candidates=None
             "candidates": ok, "failed": [r for r in recs if not r.get("success")],
             "significant": [r["parameter"] for r in significant], "alpha": alpha,
             "indistinguishable": [r["parameter"] for r in significant if r["vuong_z"] < VUONG_Z],
-            "shared_converged": bool(res0["converged"])}
+            "shared_converged": bool(res0["converged"]), "stages": stages}

@@ -324,7 +324,8 @@ def _cost(fun, theta):
 
 
 def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_random: int = 1,
-            spread: float = 0.5, max_iter: int = 40, rounds: int | None = None, tol: float = 1e-6, prior=None) -> dict:
+            spread: float = 0.5, max_iter: int = 40, rounds: int | None = None, tol: float = 1e-6, prior=None,
+            correct_start: bool = False, trust: float | None = None) -> dict:
     """Fit ``model`` to the measured FRFs of ``keys`` (default all of ``measured``); every
     candidate is judged by its time-domain simulation.
 
@@ -339,7 +340,15 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     (relative to the data's power) or the time-domain frf_vaf no longer improves. The result
     is the round with the best time-domain frf_vaf (a round whose simulation falls is
     skipped). Returns θ̃, params, the time-domain FRFs and frf_vaf, the search model's, and
-    the convergence of the final fit."""
+    the convergence of the final fit.
+
+    ``correct_start``: the first fit already on measured − D of the first start (its
+    simulation against its search model) instead of on the measured FRFs. For a start that is
+    itself a good time-domain fit (a refit, a nested model started at the simpler one's fit):
+    an uncorrected first fit heads for the search model's optimum, which can be worse in time
+    than the start, and the rounds then stop at once. ``trust``: every θ̃ kept within ± trust
+    of the first start (a trust region for the search model, whose defect correction is exact
+    only at the point it was taken)."""
     from ..fit.least_squares import ipopt_least_squares
 
     rounds = model.rounds if rounds is None else rounds
@@ -347,6 +356,8 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     rng = rng or np.random.default_rng(0)
     lo, hi = model.par.theta_lower, model.par.theta_upper
     starts = [model.par.clip(np.asarray(s, float)) for s in starts] or [np.zeros(model.par.n)]
+    if trust is not None:
+        lo, hi = np.maximum(lo, starts[0] - trust), np.minimum(hi, starts[0] + trust)
     pts = list(starts) + [np.clip(starts[0] + rng.normal(0, spread, model.par.n), lo, hi) for _ in range(n_random)]
     # the search model's signals come from the first start that stands (a start may fall)
     H0 = None
@@ -364,7 +375,13 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         th0, w = (np.asarray(v, float) for v in prior)
         pad = model.par.n - len(w)
         prior = (np.r_[th0, np.zeros(pad)], np.r_[w, np.zeros(pad)])
-    fun = _residual(model, measured, keys, prior=prior)
+    if correct_start:
+        if H0 is None:
+            H0 = model.update_signals(starts[0])
+        Hs0 = model.H(starts[0], amplitudes=tuple(sorted({a for _, a in keys})))
+        fun = _residual(model, {**measured, **{k: measured[k] - (H0[k] - Hs0[k]) for k in keys}}, keys, prior=prior)
+    else:
+        fun = _residual(model, measured, keys, prior=prior)
     best, recs = None, []
     for s in pts:
         try:
