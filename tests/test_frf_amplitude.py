@@ -112,3 +112,20 @@ def test_bad_input_gets_one_line_errors():
         amplitude_scan(_data(noise=0.0), "closed", base=BASE, group={"params": {}}, fitted=FITTED, candidates=("k_xx",))
     with pytest.raises(InputError, match="nobody has eye condition"):
         amplitude_scan(_data(noise=0.0), "open", base=BASE, group={"params": {}}, fitted=FITTED)
+
+
+def test_fit_frf_trust_region_and_corrected_start():
+    """``trust`` keeps every θ̃ within the box around the start; ``correct_start`` makes the
+    start a candidate the fit can only improve on (its time-domain frf_vaf is never lower)."""
+    from deccasadi.experiments.frf_fit import fit_frf, frf_vaf
+
+    G = _data("g_ls", 1.15)[("S1", "closed")]
+    m = FRFModel("closed", FITTED, BASE)
+    th0 = np.zeros(m.par.n)
+    v0 = frf_vaf(m.update_signals(th0), G)
+    m = FRFModel("closed", FITTED, BASE)
+    res = fit_frf(m, G, starts=[th0], n_random=0, max_iter=20, trust=0.02, correct_start=True)
+    assert np.all(np.abs(res["theta"] - th0) <= 0.02 + 1e-9)
+    assert res["frf_vaf"] >= v0 - 1e-12
+    free = fit_frf(FRFModel("closed", FITTED, BASE), G, starts=[th0], n_random=0, max_iter=20, correct_start=True)
+    assert np.max(np.abs(free["theta"] - th0)) > 0.02 and free["frf_vaf"] > res["frf_vaf"]
