@@ -154,3 +154,25 @@ def test_freiburg_amplitude_scan_script(tmp_path, freiburg_dir):
     assert set(scan["indistinguishable"]) <= set(scan["significant"])
     m = scan["measured_gain_ratio"]["hip"]
     assert 1.0 < m < 1.6  # the data: smaller stimuli, larger relative sway below 0.4 Hz
+
+
+def test_freiburg_amplitude_law_script(tmp_path, freiburg_dir):
+    """A quick study, then the law on it: each person's 'before' is the study's own held-out
+    prediction (recomputed, to 1e-6), the factors are learnt from the other people only."""
+    study = tmp_path / "study"
+    _run("freiburg_frf.py", "--data", str(freiburg_dir), "--no-discover", tmp=study)
+    out = tmp_path / "law"
+    res = _run("freiburg_amplitude_law.py", "--data", str(freiburg_dir), "--study", str(study), tmp=out)
+    r = res["law"]["closed"]["g_ls"]
+    people = {p["subject"]: p for p in json.loads((study / "result.json").read_text())["people"]}
+    assert r["n"] == 3
+    for s, v in r["people"].items():
+        assert v["before"] == pytest.approx(people[s]["heldout_frf_vaf"], abs=1e-6)
+    factors = [json.loads(line) for line in (out / "law_factors.jsonl").read_text().splitlines()]
+    preds = [json.loads(line) for line in (out / "law_predictions.jsonl").read_text().splitlines()]
+    import numpy as np
+
+    for p in preds:  # the factor applied to a person is the median of the others' in that direction
+        others = [f["factor"] for f in factors if f["subject"] != p["subject"] and (f["a"], f["b"]) == (p["a"], p["b"])]
+        assert p["factor"] == pytest.approx(float(np.median(others)))
+    assert not r["supported"]  # three people: no test (Wilcoxon needs six)

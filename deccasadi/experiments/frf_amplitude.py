@@ -24,9 +24,10 @@ import numpy as np
 from ..data.frf import F_BINS
 from ..errors import InputError
 from .freiburg import SEGMENTS, TRANSLATIONS
-from .frf_fit import FRF_SEARCH_FITTED, FRFModel, _sse, as_complex, fit_frf, fit_group, frf_vaf, group_mean
+from .frf_fit import (FRF_SEARCH_FITTED, FRFModel, _sse, _summary_stats, as_complex, fit_frf, fit_group, frf_vaf,
+                      group_mean)
 
-__all__ = ["AmplitudeSplit", "amplitude_scan", "gain_ratio_low"]
+__all__ = ["AmplitudeSplit", "amplitude_scan", "amplitude_law", "gain_ratio_low"]
 
 #: bands of the error report (Hz)
 BANDS = {"below 0.3 Hz": (0.0, 0.3), "0.3-1 Hz": (0.3, 1.0), "above 1 Hz": (1.0, np.inf)}
@@ -381,3 +382,223 @@ def amplitude_scan(data: dict, eyes: str, base=None, group=None, candidates=None
             "significant": [r["parameter"] for r in significant], "alpha": alpha,
             "indistinguishable": [r["parameter"] for r in significant if r["vuong_z"] < VUONG_Z],
             "shared_converged": bool(res0["converged"]), "stages": stages}
+
+
+# --- the amplitude law on the people ----------------------------------------------------------
+#: a person's factor is searched within [1/LAW_RANGE, LAW_RANGE] (and the parameter's bounds)
+LAW_RANGE = 10.0
+#: defect-correction rounds of a person's factor search (the time-domain simulation at the
+#: current factor corrects the quasi-linear model, then the factor is searched again)
+LAW_ROUNDS = 3
+
+
+def _law_model(shared, eyes, name, params_a, b):
+    """The one-parameter search model of amplitude ``b`` at a person's fit ``params_a`` (the
+    held-out fit on the other amplitude), and that fit's value of ``name``."""
+    base = shared["base"].replace(**shared["group"][eyes]).replace(**params_a)
+    m = FRFModel(eyes, (name,), base, shared.get("effects", ()), amplitudes=(b,))
+    x0 = float(base[name])
+    if not x0 > 0:
+        raise InputError(f"amplitude law: {name} is {x0:g} in the fit at the other amplitude; a factor on it is not defined")
+    return m, x0
+
+
+def _factor_theta(m, t: float) -> np.ndarray:
+    """θ̃ of the one-parameter model at factor ``t`` on its base value."""
+    return np.array([np.log(t) if m.par.log[0] else t])
+
+
+def _local_min(f, u0: float, lo: float, hi: float, w: float = 0.4, moves: int = 8) -> float:
+    """The minimum of f nearest u0 within [lo, hi]: a bounded Brent search in the window
+    u0 ± w, the window moved to the minimum while that lies at the window's edge (a search over
+    the whole range lands in whichever valley it samples first: the factor's error has several,
+    and instability plateaus between them)."""
+    from scipy.optimize import minimize_scalar
+
+    u = u0
+    for _ in range(moves):
+        a, b = max(lo, u - w), min(hi, u + w)
+        u = float(minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-4}).x)
+        if not ((u - a < 0.02 * w and a > lo) or (b - u < 0.02 * w and b < hi)):
+            break
+    return u
+
+
+def law_factor_task(shared, index, payload) -> dict:
+    """First pass of :func:`amplitude_law`, one person, parameter X and direction a → b: the
+    factor on X that, applied to the person's fit on amplitude a alone (frf_study's held-out
+    fit), best predicts the person's measured FRFs at b. Searched on the quasi-linear model
+    corrected by the time-domain simulation at the current factor (:data:`LAW_ROUNDS` rounds);
+    the errors reported are time-domain. Never raises (a failure is recorded)."""
+    from ..errors import FallError
+
+    subject, eyes, measured, name, a, b, params_a = payload
+    rec = {"index": index, "subject": subject, "eyes": eyes, "parameter": name, "a": a, "b": b}
+    try:
+        m, x0 = _law_model(shared, eyes, name, params_a, b)
+        keys = [k for k in measured if k[1] == b]
+        lo = max(1.0 / LAW_RANGE, m.par.lower[0] / x0)
+        hi = min(LAW_RANGE, m.par.upper[0] / x0)
+        H = m.update_signals(_factor_theta(m, 1.0))
+        sse1 = _sse(H, measured, keys)
+        best = (sse1, 1.0)
+        t = 1.0
+        for _ in range(LAW_ROUNDS):
+            q0 = m.H(_factor_theta(m, t))
+            corr = {k: H[k] - q0[k] for k in keys}
+
+            def f(u):
+                th = _factor_theta(m, float(np.exp(u)))
+                if m.stability(th)[0] > 0:  # an unstable loop: its quasi-linear FRF means nothing
+                    return 1e3 * sse1
+                q = m.H(th)
+                return _sse({k: q[k] + corr[k] for k in keys}, measured, keys)
+
+            t_new = float(np.exp(_local_min(f, np.log(t), np.log(lo), np.log(hi))))
+            try:
+                H = m.update_signals(_factor_theta(m, t_new))
+            except FallError:
+                break
+            sse = _sse(H, measured, keys)
+            if sse < best[0]:
+                best = (sse, t_new)
+            if abs(np.log(t_new / t)) < 1e-3:
+                break
+            t = t_new
+        rec.update(success=True, factor=best[1], sse_at_1=sse1, sse=best[0], value_at_a=x0,
+                   at_bound=bool(min(abs(np.log(best[1] / lo)), abs(np.log(best[1] / hi))) < 1e-2))
+    except Exception as e:  # noqa: BLE001 - recorded; the run goes on
+        rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
+    return rec
+
+
+def law_predict_task(shared, index, payload) -> dict:
+    """Second pass of :func:`amplitude_law`: the person's amplitude b predicted in time from
+    the fit on a with X times the *other* people's median factor. Never raises."""
+    subject, eyes, measured, name, a, b, params_a, factor = payload
+    rec = {"index": index, "subject": subject, "eyes": eyes, "parameter": name, "a": a, "b": b, "factor": factor}
+    try:
+        m, x0 = _law_model(shared, eyes, name, params_a, b)
+        keys = [k for k in measured if k[1] == b]
+        H = m.time_domain.model_frf({name: x0 * factor}, amplitudes=(b,))
+        rec.update(success=True, sse=_sse(H, measured, keys), frf_vaf=frf_vaf(H, measured, keys))
+    except Exception as e:  # noqa: BLE001 - recorded
+        rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
+    return rec
+
+
+def _direction_factors(f1, eyes, name, a, b):
+    return {r["subject"]: r["factor"] for r in f1
+            if r.get("success") and r["eyes"] == eyes and r["parameter"] == name and r["a"] == a and r["b"] == b}
+
+
+def amplitude_law(data: dict, records: list, group: dict, candidates, base=None, effects=(), alpha: float = 0.05,
+                  min_people: int = 6, workers: int = 1, run_dir=None, resume: bool = False,
+                  progress: bool = False) -> dict:
+    """Does an amplitude dependence of one parameter, common to the population, predict each
+    person's held-out amplitude better (docs/model.md, "Freiburg: the amplitude law on the
+    people")? The per-person counterpart of :func:`amplitude_scan`, tested the way the loop's
+    population effects are: nothing of the person's held-out amplitude is used for the person.
+
+    ``records``: :func:`~.frf_fit.frf_study`'s people (each with ``heldout`` — the fit on one
+    amplitude alone, ``{amplitude: {"params": …}}`` — and, for the baseline comparison,
+    ``loo_group_mean``); ``group``: {eyes: the group fit's parameters}; ``candidates``: the
+    parameters X to try (e.g. the scan's significant ones), a list or {eyes: list}.
+
+    1. For every person, X and direction a → b: the factor on X that, applied to the fit on a,
+       best predicts b (:func:`law_factor_task`).
+    2. Each person's b predicted from the fit on a with X times the median of the *other*
+       people's factors (same eyes and direction; at least ``min_people`` of them), simulated
+       in time (:func:`law_predict_task`), against the same fit unchanged.
+    Per eyes and X: the population factors per direction (and their product: an amplitude law
+    gives ≈ 1, a correction of the one-amplitude fits that is not about amplitude gives the
+    square of one factor), each person's held-out gain (relative Σ|ΔH|², mean over directions),
+    its median, the people it helps, the one-sided Wilcoxon p with Bonferroni over the
+    candidates, the median held-out frf_vaf before and after, the share of people whose held-out
+    prediction beats the leave-one-out group mean before and after, and ``supported``."""
+    from scipy.stats import wilcoxon
+
+    from ..fit.runner import run_tasks
+    from ..model.parameters import REGISTRY, ParameterSet
+
+    base = base or ParameterSet.from_preset("start")
+    eyes_all = sorted({r["eyes"] for r in records if r.get("success")})
+    cands = {e: tuple(candidates.get(e, ()) if isinstance(candidates, dict) else candidates) for e in eyes_all}
+    for e, cs in cands.items():
+        bad = [c for c in cs if c not in REGISTRY]
+        if bad:
+            raise InputError(f"amplitude law: candidate {bad[0]!r} is not a model parameter")
+        if e not in group:
+            raise InputError(f"amplitude law: no group fit for eyes {e!r}")
+    people = {}
+    for r in records:
+        if not r.get("success") or not r.get("heldout") or not cands.get(r["eyes"]):
+            continue
+        key = (r["subject"], r["eyes"])
+        if key not in data:
+            raise InputError(f"amplitude law: record {key} has no measured FRFs in the data")
+        people[key] = {float(a): v["params"] for a, v in r["heldout"].items() if isinstance(v, dict) and "params" in v}
+    shared = {"base": base, "group": group, "effects": tuple(effects)}
+    t1 = []
+    for (s, e), fits in sorted(people.items()):
+        amps = sorted({amp for _, amp in data[(s, e)]})
+        for name in cands[e]:
+            for a, pa in sorted(fits.items()):
+                for b in amps:
+                    if b != a:
+                        t1.append((len(t1), (s, e, data[(s, e)], name, a, b, pa)))
+    f1 = run_tasks(law_factor_task, shared, t1, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
+                   label="amplitude law: factors", journal="law_factors.jsonl", persistent=True)
+    first = {(r["subject"], r["eyes"], r["parameter"], r["a"], r["b"]): r for r in f1 if r.get("success")}
+    t2 = []
+    for _, (s, e, meas, name, a, b, pa) in t1:
+        if (s, e, name, a, b) not in first:
+            continue
+        others = [v for o, v in _direction_factors(f1, e, name, a, b).items() if o != s]
+        if len(others) >= min_people:
+            t2.append((len(t2), (s, e, meas, name, a, b, pa, float(np.median(others)))))
+    f2 = run_tasks(law_predict_task, shared, t2, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
+                   label="amplitude law: predictions", journal="law_predictions.jsonl", persistent=True)
+    loo = {(r["subject"], r["eyes"]): r.get("loo_group_mean") for r in records}
+    out = {}
+    for e in eyes_all:
+        n_c = max(1, len(cands[e]))
+        res_e = {}
+        for name in cands[e]:
+            dirs = sorted({(r["a"], r["b"]) for r in f1 if r.get("success") and r["eyes"] == e and r["parameter"] == name})
+            factors = {f"{a:g}->{b:g}": _summary_stats(_direction_factors(f1, e, name, a, b).values()) for a, b in dirs}
+            per = {}
+            for p in f2:
+                if not p.get("success") or p["eyes"] != e or p["parameter"] != name:
+                    continue
+                f = first[(p["subject"], e, name, p["a"], p["b"])]
+                meas = data[(p["subject"], e)]
+                den = sum(float(np.sum(np.abs(meas[k][np.isfinite(meas[k])]) ** 2)) for k in meas if k[1] == p["b"])
+                per.setdefault(p["subject"], []).append(((f["sse_at_1"] - p["sse"]) / f["sse_at_1"],
+                                                        1.0 - f["sse_at_1"] / den, p["frf_vaf"]))
+            subjects = sorted(per)
+            g = np.array([np.mean([x[0] for x in per[s]]) for s in subjects])
+            before = [float(np.mean([x[1] for x in per[s]])) for s in subjects]
+            after = [float(np.mean([x[2] for x in per[s]])) for s in subjects]
+            pv = float(wilcoxon(g, alternative="greater").pvalue) if len(g) >= 6 and np.any(g != 0) else float("nan")
+            pa_ = min(1.0, pv * n_c) if np.isfinite(pv) else float("nan")
+            lg = [loo.get((s, e)) for s in subjects]
+            has = [i for i, v in enumerate(lg) if v is not None and np.isfinite(v)]
+            prod = None
+            if len(dirs) == 2 and dirs[0] == dirs[1][::-1]:
+                m0, m1 = (factors[f"{a:g}->{b:g}"].get("median") for a, b in dirs)
+                prod = m0 * m1 if m0 is not None and m1 is not None else None
+            res_e[name] = {
+                "n": len(g), "factors": factors, "reciprocity": prod,
+                "median_heldout_gain": float(np.median(g)) if len(g) else None, "n_better": int(np.sum(g > 0)),
+                "wilcoxon_p": pv, "p_adjusted": pa_,
+                "heldout_frf_vaf_before": _summary_stats(before), "heldout_frf_vaf_after": _summary_stats(after),
+                "beats_loo_before": float(np.mean([before[i] > lg[i] for i in has])) if has else None,
+                "beats_loo_after": float(np.mean([after[i] > lg[i] for i in has])) if has else None,
+                "supported": bool(np.isfinite(pa_) and pa_ < alpha and np.median(g) > 0),
+                "people": {s: {"gain": float(gi), "before": b_, "after": a_}
+                           for s, gi, b_, a_ in zip(subjects, g, before, after)},
+                "failed": [r.get("reason") for r in f1 + f2
+                           if not r.get("success") and r["eyes"] == e and r["parameter"] == name][:5]}
+        out[e] = res_e
+    return out
