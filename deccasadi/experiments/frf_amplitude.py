@@ -24,7 +24,7 @@ import numpy as np
 from ..data.frf import F_BINS
 from ..errors import InputError
 from .freiburg import SEGMENTS, TRANSLATIONS
-from .frf_fit import (FRF_SEARCH_FITTED, FRFModel, _sse, _summary_stats, as_complex, fit_frf, fit_group, frf_vaf,
+from .frf_fit import (FRF_SEARCH_FITTED, STABILITY_SCALE, FRFModel, _sse, _summary_stats, as_complex, fit_frf, fit_group, frf_vaf,
                       group_mean)
 
 __all__ = ["AmplitudeSplit", "amplitude_scan", "amplitude_law", "gain_ratio_low"]
@@ -441,6 +441,7 @@ def law_factor_task(shared, index, payload) -> dict:
         hi = min(LAW_RANGE, m.par.upper[0] / x0)
         H = m.update_signals(_factor_theta(m, 1.0))
         sse1 = _sse(H, measured, keys)
+        power = sum(float(np.sum(np.abs(measured[k][np.isfinite(measured[k])]) ** 2)) for k in keys)
         best = (sse1, 1.0)
         t = 1.0
         for _ in range(LAW_ROUNDS):
@@ -449,10 +450,12 @@ def law_factor_task(shared, index, payload) -> dict:
 
             def f(u):
                 th = _factor_theta(m, float(np.exp(u)))
-                if m.stability(th)[0] > 0:  # an unstable loop: its quasi-linear FRF means nothing
-                    return 1e3 * sse1
                 q = m.H(th)
-                return _sse({k: q[k] + corr[k] for k in keys}, measured, keys)
+                # the fits' own instability term (fit_frf): zero while the quasi-linear loop is
+                # stable, an FRF's worth of error at an excess of STABILITY_SCALE (a hard cut-off
+                # at 0 rejected every factor of fits that sit on the margin, as the eyes-open
+                # fits do: excess 1e-7)
+                return _sse({k: q[k] + corr[k] for k in keys}, measured, keys) + power * (m.stability(th)[0] / STABILITY_SCALE) ** 2
 
             t_new = float(np.exp(_local_min(f, np.log(t), np.log(lo), np.log(hi))))
             try:
