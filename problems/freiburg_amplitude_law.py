@@ -126,8 +126,8 @@ def _verdict(e, r) -> str:
     f = "; ".join(f"{d} ×{s['median']:.3g}" for d, s in v["factors"].items() if s.get("n"))
     head = (f"eyes {e}: {best} ({f}) lowers the median person's held-out error by "
             f"{100 * v['median_heldout_gain']:.1f} % ({v['n_better']}/{v['n']} people better, Wilcoxon p "
-            f"{v['p_adjusted']:.2g} Bonferroni), held-out frf_vaf {v['heldout_frf_vaf_before'].get('median', float('nan')):.3f}"
-            f" -> {v['heldout_frf_vaf_after'].get('median', float('nan')):.3f}")
+            f"{v['p_adjusted']:.2g} Bonferroni; held-out frf_vaf per person a median "
+            f"{v['heldout_frf_vaf_change'].get('median', float('nan')):+.4f})")
     return head + (f"; supported: {', '.join(sup)}" if sup else "; no candidate supported")
 
 
@@ -145,17 +145,21 @@ def _section(e, r) -> str:
                      f"{100 * v['median_heldout_gain']:.1f} %" if v["median_heldout_gain"] is not None else "–",
                      f"{v['n_better']}/{v['n']}", f"{v['p_adjusted']:.2g}",
                      med(v["heldout_frf_vaf_before"]), med(v["heldout_frf_vaf_after"]),
+                     f"{v['heldout_frf_vaf_change']['median']:+.4f}" if v["heldout_frf_vaf_change"].get("n") else "–",
                      f"{100 * v['beats_loo_before']:.0f} % → {100 * v['beats_loo_after']:.0f} %"
                      if v["beats_loo_before"] is not None else "–", "yes" if v["supported"] else "no"])
     txt = table(rows, ["parameter", "factor per direction: median (IQR) over people", "product of the two",
                        "people", "median held-out gain", "better", "p (Wilcoxon, Bonferroni)",
-                       "held-out frf_vaf before", "after", "held-out beats LOO group mean", "supported"])
+                       "held-out frf_vaf before", "after", "change per person (median)",
+                       "held-out beats LOO group mean", "supported"])
     return (f"**{_verdict(e, r)}.**\n\n" + txt +
             "\n\nEach person's held-out amplitude is predicted from the fit on the other amplitude alone with the "
             "parameter times the median factor of the *other* people (each fitted on their own held-out amplitude); "
             "the gain is the relative drop of that prediction's Σ|ΔH|² (time domain), averaged over the two "
-            "directions. A product of the two directions' factors near 1 is what an amplitude law gives; a "
-            "correction of the one-amplitude fits unrelated to amplitude would not invert.")
+            "directions. Supported: Wilcoxon p < 0.05 after Bonferroni over the candidates and a median gain above "
+            "5 %. A product of the two directions' factors near 1 is what an amplitude law gives; a correction of the "
+            "one-amplitude fits unrelated to amplitude would not invert. Before and after are medians over people "
+            "(not of the same person); the change is each person's own, its median.")
 
 
 def _figure(res):

@@ -496,7 +496,7 @@ def _direction_factors(f1, eyes, name, a, b):
 
 
 def amplitude_law(data: dict, records: list, group: dict, candidates, base=None, effects=(), alpha: float = 0.05,
-                  min_people: int = 6, workers: int = 1, run_dir=None, resume: bool = False,
+                  min_gain: float = 0.05, min_people: int = 6, workers: int = 1, run_dir=None, resume: bool = False,
                   progress: bool = False) -> dict:
     """Does an amplitude dependence of one parameter, common to the population, predict each
     person's held-out amplitude better (docs/model.md, "Freiburg: the amplitude law on the
@@ -517,8 +517,11 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
     gives ≈ 1, a correction of the one-amplitude fits that is not about amplitude gives the
     square of one factor), each person's held-out gain (relative Σ|ΔH|², mean over directions),
     its median, the people it helps, the one-sided Wilcoxon p with Bonferroni over the
-    candidates, the median held-out frf_vaf before and after, the share of people whose held-out
-    prediction beats the leave-one-out group mean before and after, and ``supported``."""
+    candidates, the median held-out frf_vaf before and after and the median of each person's
+    change, the share of people whose held-out prediction beats the leave-one-out group mean
+    before and after, and ``supported``: adjusted p < ``alpha`` and a median gain above
+    ``min_gain`` (the per-person loop's 5 %: a law that removes less than that of the median
+    person's held-out error is not worth a mechanism, however consistent)."""
     from scipy.stats import wilcoxon
 
     from ..fit.runner import run_tasks
@@ -596,9 +599,10 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
                 "median_heldout_gain": float(np.median(g)) if len(g) else None, "n_better": int(np.sum(g > 0)),
                 "wilcoxon_p": pv, "p_adjusted": pa_,
                 "heldout_frf_vaf_before": _summary_stats(before), "heldout_frf_vaf_after": _summary_stats(after),
+                "heldout_frf_vaf_change": _summary_stats(np.subtract(after, before)),
                 "beats_loo_before": float(np.mean([before[i] > lg[i] for i in has])) if has else None,
                 "beats_loo_after": float(np.mean([after[i] > lg[i] for i in has])) if has else None,
-                "supported": bool(np.isfinite(pa_) and pa_ < alpha and np.median(g) > 0),
+                "supported": bool(np.isfinite(pa_) and pa_ < alpha and np.median(g) > min_gain),
                 "people": {s: {"gain": float(gi), "before": b_, "after": a_}
                            for s, gi, b_, a_ in zip(subjects, g, before, after)},
                 "failed": [r.get("reason") for r in f1 + f2
