@@ -188,7 +188,7 @@ def _figure(res):
         ax = axes[1, j]
         if names:
             best = max(names, key=lambda k: r[k]["median_heldout_gain"])
-            pp = r[best]["people"].values()
+            pp = [p for p in r[best]["people"].values() if p["after"] is not None]  # not the falls
             b = np.array([p["before"] for p in pp])
             a = np.array([p["after"] for p in pp])
             ax.plot(b, a, "o", ms=4, color="C3" if r[best]["supported"] else "C0")

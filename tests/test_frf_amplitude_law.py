@@ -37,15 +37,31 @@ def _people(n=7, split=None, factor=1.0, noise=0.003, seed=3):
     return data, records
 
 
-def test_a_shared_factor_is_learnt_from_the_others_and_predicts_each_person():
+def test_a_shared_factor_is_learnt_from_the_others_and_predicts_each_person(monkeypatch):
     """g_ls × 0.85 at 0.5° in everybody: the factors per direction are 0.85 and 1/0.85 (product
     1: an amplitude law), the others' median predicts every person's held-out amplitude far
     better than the one-amplitude fit alone, and the law is supported; a wrong parameter
-    (kp_a) removes less."""
+    (kp_a) removes less. A prediction that falls (made to, for P6 with kp_a) counts as a loss,
+    not as a person left out."""
+    from deccasadi.experiments import frf_amplitude as fa
+
+    real = fa.law_predict_task
+
+    def falls_for_p6(shared, index, payload):
+        if payload[0] == "P6" and payload[3] == "kp_a":
+            return {"index": index, "subject": "P6", "eyes": payload[1], "parameter": payload[3], "a": payload[4],
+                    "b": payload[5], "factor": payload[7], "success": False, "fell": True, "reason": "FallError"}
+        return real(shared, index, payload)
+
+    monkeypatch.setattr(fa, "law_predict_task", falls_for_p6)
     data, records = _people(split="g_ls", factor=0.85)
     res = amplitude_law(data, records, {"closed": {}}, ["g_ls", "kp_a"], base=BASE)["closed"]
     r = res["g_ls"]
-    assert r["n"] == 7
+    assert r["n"] == 7 and r["n_fell"] == 0
+    k = res["kp_a"]
+    assert k["n"] == 7 and k["n_fell"] == 2
+    assert k["people"]["P6"]["gain"] == -1.0 and k["people"]["P6"]["after"] is None
+    assert k["heldout_frf_vaf_after"]["n"] == 6 and not k["supported"]
     assert r["factors"]["0.5->1"]["median"] == pytest.approx(1 / 0.85, rel=0.02)
     assert r["factors"]["1->0.5"]["median"] == pytest.approx(0.85, rel=0.02)
     assert r["reciprocity"] == pytest.approx(1.0, abs=0.03)

@@ -477,7 +477,10 @@ def law_factor_task(shared, index, payload) -> dict:
 
 def law_predict_task(shared, index, payload) -> dict:
     """Second pass of :func:`amplitude_law`: the person's amplitude b predicted in time from
-    the fit on a with X times the *other* people's median factor. Never raises."""
+    the fit on a with X times the *other* people's median factor. Never raises (a fall is
+    recorded as ``fell``)."""
+    from ..errors import FallError
+
     subject, eyes, measured, name, a, b, params_a, factor = payload
     rec = {"index": index, "subject": subject, "eyes": eyes, "parameter": name, "a": a, "b": b, "factor": factor}
     try:
@@ -485,6 +488,8 @@ def law_predict_task(shared, index, payload) -> dict:
         keys = [k for k in measured if k[1] == b]
         H = m.time_domain.model_frf({name: x0 * factor}, amplitudes=(b,))
         rec.update(success=True, sse=_sse(H, measured, keys), frf_vaf=frf_vaf(H, measured, keys))
+    except FallError as e:
+        rec.update(success=False, fell=True, reason=f"FallError: {e}"[:300])
     except Exception as e:  # noqa: BLE001 - recorded
         rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
     return rec
@@ -573,13 +578,17 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
         for name in cands[e]:
             dirs = sorted({(r["a"], r["b"]) for r in f1 if r.get("success") and r["eyes"] == e and r["parameter"] == name})
             factors = {f"{a:g}->{b:g}": _summary_stats(_direction_factors(f1, e, name, a, b).values()) for a, b in dirs}
-            per = {}
+            per, n_fell = {}, 0
             for p in f2:
-                if not p.get("success") or p["eyes"] != e or p["parameter"] != name:
+                if p["eyes"] != e or p["parameter"] != name or not (p.get("success") or p.get("fell")):
                     continue
                 f = first[(p["subject"], e, name, p["a"], p["b"])]
                 meas = data[(p["subject"], e)]
                 den = sum(float(np.sum(np.abs(meas[k][np.isfinite(meas[k])]) ** 2)) for k in meas if k[1] == p["b"])
+                if p.get("fell"):  # the law made the person fall: a lost prediction, not a dropped one
+                    n_fell += 1
+                    per.setdefault(p["subject"], []).append((-1.0, 1.0 - f["sse_at_1"] / den, np.nan))
+                    continue
                 per.setdefault(p["subject"], []).append(((f["sse_at_1"] - p["sse"]) / f["sse_at_1"],
                                                         1.0 - f["sse_at_1"] / den, p["frf_vaf"]))
             subjects = sorted(per)
@@ -595,7 +604,7 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
                 m0, m1 = (factors[f"{a:g}->{b:g}"].get("median") for a, b in dirs)
                 prod = m0 * m1 if m0 is not None and m1 is not None else None
             res_e[name] = {
-                "n": len(g), "factors": factors, "reciprocity": prod,
+                "n": len(g), "n_fell": n_fell, "factors": factors, "reciprocity": prod,
                 "median_heldout_gain": float(np.median(g)) if len(g) else None, "n_better": int(np.sum(g > 0)),
                 "wilcoxon_p": pv, "p_adjusted": pa_,
                 "heldout_frf_vaf_before": _summary_stats(before), "heldout_frf_vaf_after": _summary_stats(after),
@@ -607,5 +616,7 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
                            for s, gi, b_, a_ in zip(subjects, g, before, after)},
                 "failed": [r.get("reason") for r in f1 + f2
                            if not r.get("success") and r["eyes"] == e and r["parameter"] == name][:5]}
+            res_e[name]["people"] = {s: {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                                         for k, v in d.items()} for s, d in res_e[name]["people"].items()}
         out[e] = res_e
     return out
