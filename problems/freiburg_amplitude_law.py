@@ -170,21 +170,27 @@ def _figure(res):
     import numpy as np
 
     n = max(1, len(res))
-    fig, axes = plt.subplots(2, n, figsize=(5.2 * n, 7.5), squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(5.2 * n, 9.5), squeeze=False, gridspec_kw={"height_ratios": (1.6, 1)})
     for j, (e, r) in enumerate(res.items()):
         ax = axes[0, j]
-        names = [k for k in r if r[k]["n"]]
+        names = sorted((k for k in r if r[k]["n"]), key=lambda k: -r[k]["median_heldout_gain"])
+        clip = 40.0  # % (a few people's predictions get far worse; drawn at the edge)
         for i, k in enumerate(names):
             g = np.array([100 * p["gain"] for p in r[k]["people"].values()])
-            x = i + 0.08 * np.random.default_rng(i).standard_normal(len(g))
-            ax.plot(x, g, "o", ms=3, alpha=0.6, color="C3" if r[k]["supported"] else "C0")
-            ax.plot([i - 0.3, i + 0.3], [np.median(g)] * 2, "k-", lw=2)
-        ax.axhline(0, color="0.5", lw=0.8)
-        ax.set_xticks(range(len(names)))
-        ax.set_xticklabels(names)
-        ax.set_ylabel("held-out error removed per person (%)")
+            y = i + 0.08 * np.random.default_rng(i).standard_normal(len(g))
+            c = "C3" if r[k]["supported"] else "C0"
+            inside = np.abs(g) <= clip
+            ax.plot(g[inside], y[inside], "o", ms=3, alpha=0.6, color=c)
+            ax.plot(np.clip(g[~inside], -clip, clip), y[~inside], "<", ms=4, color=c)
+            ax.plot([np.median(g)] * 2, [i - 0.3, i + 0.3], "k-", lw=2)
+        ax.axvline(0, color="0.5", lw=0.8)
+        ax.set_xlim(-clip * 1.05, clip * 1.05)
+        ax.set_yticks(range(len(names)))
+        ax.set_yticklabels(names, fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel(f"held-out error removed per person (%; beyond ±{clip:.0f} % at the edge)")
         ax.set_title(f"eyes {e}: the others' factor applied to each person\n(red: supported; bar: median)", fontsize=9)
-        ax.grid(alpha=0.3, axis="y")
+        ax.grid(alpha=0.3, axis="x")
         ax = axes[1, j]
         if names:
             best = max(names, key=lambda k: r[k]["median_heldout_gain"])
