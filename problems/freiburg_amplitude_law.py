@@ -99,6 +99,9 @@ def run(args):
     data = load_freiburg(path=Path(args.data) / "freiburg_np_frf.csv")
     eyes = sorted(study["group"])
     cands = _candidates(args, eyes)
+    bad = [e for e, g in study["group"].items() if not isinstance(g, dict) or "params" not in g]
+    if bad:
+        raise InputError(f"{Path(args.study) / 'result.json'}: field 'group.{bad[0]}.params' missing")
     group = {e: g["params"] for e, g in study["group"].items()}
     workers = args.workers or max(1, min(2, os.cpu_count() or 1))
     t0 = time.perf_counter()

@@ -82,8 +82,11 @@ def test_no_amplitude_dependence_gives_no_law():
     assert abs(r["median_heldout_gain"]) < 0.2
 
 
-def test_bad_input_is_one_line():
+def test_bad_input_is_one_line(tmp_path):
     data, records = _people(n=1)
+    amplitude_law(data, records, {"closed": {}}, ["g_ls"], base=BASE, run_dir=tmp_path)
+    with pytest.raises(InputError, match="another run's journal"):  # resumed with other candidates
+        amplitude_law(data, records, {"closed": {}}, ["kp_a"], base=BASE, run_dir=tmp_path, resume=True)
     with pytest.raises(InputError, match="not a model parameter"):
         amplitude_law(data, records, {"closed": {}}, ["g_xx"], base=BASE)
     with pytest.raises(InputError, match="no group fit"):
