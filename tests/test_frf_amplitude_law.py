@@ -54,6 +54,7 @@ def test_a_shared_factor_is_learnt_from_the_others_and_predicts_each_person(monk
         return real(shared, index, payload)
 
     monkeypatch.setattr(fa, "law_predict_task", falls_for_p6)
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")  # the patch lives in this process, not in a worker
     data, records = _people(split="g_ls", factor=0.85)
     res = amplitude_law(data, records, {"closed": {}}, ["g_ls", "kp_a"], base=BASE)["closed"]
     r = res["g_ls"]
