@@ -509,9 +509,13 @@ def _check_journal(recs, tasks, run_dir, journal):
                              "(another run's journal: resume with the same study and candidates, or use a new RUN_DIR)")
 
 
-def _direction_factors(f1, eyes, name, a, b):
-    return {r["subject"]: r["factor"] for r in f1
-            if r.get("success") and r["eyes"] == eyes and r["parameter"] == name and r["a"] == a and r["b"] == b}
+def _factors_by_direction(f1) -> dict:
+    """{(eyes, parameter, a, b): {subject: factor}} of the first pass's successful records."""
+    out = {}
+    for r in f1:
+        if r.get("success"):
+            out.setdefault((r["eyes"], r["parameter"], r["a"], r["b"]), {})[r["subject"]] = r["factor"]
+    return out
 
 
 def amplitude_law(data: dict, records: list, group: dict, candidates, base=None, effects=(), alpha: float = 0.05,
@@ -576,11 +580,12 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
                    label="amplitude law: factors", journal="law_factors.jsonl", persistent=True)
     _check_journal(f1, t1, run_dir, "law_factors.jsonl")
     first = {(r["subject"], r["eyes"], r["parameter"], r["a"], r["b"]): r for r in f1 if r.get("success")}
+    by_dir = _factors_by_direction(f1)
     t2 = []
     for _, (s, e, meas, name, a, b, pa) in t1:
         if (s, e, name, a, b) not in first:
             continue
-        others = [v for o, v in _direction_factors(f1, e, name, a, b).items() if o != s]
+        others = [v for o, v in by_dir[(e, name, a, b)].items() if o != s]
         if len(others) >= min_people:
             t2.append((len(t2), (s, e, meas, name, a, b, pa, float(np.median(others)))))
     f2 = run_tasks(law_predict_task, shared, t2, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
@@ -592,8 +597,8 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
         n_c = max(1, len(cands[e]))
         res_e = {}
         for name in cands[e]:
-            dirs = sorted({(r["a"], r["b"]) for r in f1 if r.get("success") and r["eyes"] == e and r["parameter"] == name})
-            factors = {f"{a:g}->{b:g}": _summary_stats(_direction_factors(f1, e, name, a, b).values()) for a, b in dirs}
+            dirs = sorted((a, b) for ee, n, a, b in by_dir if ee == e and n == name)
+            factors = {f"{a:g}->{b:g}": _summary_stats(by_dir[(e, name, a, b)].values()) for a, b in dirs}
             per, n_fell = {}, 0
             for p in f2:
                 if p["eyes"] != e or p["parameter"] != name or not (p.get("success") or p.get("fell")):
