@@ -1,6 +1,7 @@
 """The amplitude law on the people: a parameter's amplitude dependence shared by a population,
 learnt from the other people's held-out amplitudes and tested on each person's, against
 synthetic people whose FRFs hold a known factor between the amplitudes (and none)."""
+import json
 import numpy as np
 import pytest
 
@@ -86,8 +87,11 @@ def test_no_amplitude_dependence_gives_no_law():
 def test_bad_input_is_one_line(tmp_path):
     data, records = _people(n=1)
     amplitude_law(data, records, {"closed": {}}, ["g_ls"], base=BASE, run_dir=tmp_path)
-    with pytest.raises(InputError, match="another run's journal"):  # resumed with other candidates
-        amplitude_law(data, records, {"closed": {}}, ["kp_a"], base=BASE, run_dir=tmp_path, resume=True)
+    # resumed with other candidates: the journal's records are another run's, redone (not read as this one's)
+    with pytest.warns(RuntimeWarning, match="law_factors.jsonl: 2 record\\(s\\) written by another run"):
+        got = amplitude_law(data, records, {"closed": {}}, ["kp_a"], base=BASE, run_dir=tmp_path, resume=True)
+    fresh = amplitude_law(data, records, {"closed": {}}, ["kp_a"], base=BASE, run_dir=tmp_path / "fresh")
+    assert json.dumps(got, sort_keys=True) == json.dumps(fresh, sort_keys=True)
     with pytest.raises(InputError, match="not a model parameter"):
         amplitude_law(data, records, {"closed": {}}, ["g_xx"], base=BASE)
     with pytest.raises(InputError, match="no group fit"):

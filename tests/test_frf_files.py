@@ -82,3 +82,29 @@ def test_fit_frf_on_a_users_small_file_writes_the_study_outputs(tmp_path, freibu
     rep = (out / "report.md").read_text()
     assert "Maximum-likelihood person fits" in rep and "leave-one-out group mean" in rep
     assert (out / "frf_vaf_vs_ceiling.png").stat().st_size > 1000 and (out / "bode_group_closed.png").exists()
+
+
+def test_a_resumed_study_reads_its_own_journals_back(tmp_path, freiburg_dir):
+    """The person fits' shared inputs hold the population prior computed from the first pass:
+    resumed, that pass is read back from JSON and the group fit is recomputed, and both must
+    fingerprint as the live run's did — nothing redone, no warning, the same result."""
+    import warnings
+
+    from deccasadi.experiments.freiburg import load_freiburg
+    from deccasadi.experiments.frf_fit import frf_study
+
+    data = {k: v for k, v in load_freiburg(path=freiburg_dir / "freiburg_np_frf.csv").items() if k[1] == "closed"}
+    subs = sorted({s for s, _ in data})[:7]
+    data = {k: v for k, v in data.items() if k[0] in subs}
+    # the prior needs 6 other people's first-pass fits
+    kw = dict(eyes=("closed",), discover=False, workers=2, run_dir=tmp_path, group_starts=2, subjects=subs[:1],
+              prior_people=7, population_effects=(), max_iter=3)
+    first = frf_study(data, **kw)
+    assert first["summary"]["prior"]["used"] is True
+    lines = {p.name: p.read_text() for p in tmp_path.glob("*.jsonl")}
+    assert set(lines) == {"prior.jsonl", "people.jsonl"}
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*written by another run")
+        again = frf_study(data, resume=True, **kw)
+    assert {p.name: p.read_text() for p in tmp_path.glob("*.jsonl")} == lines  # nothing redone
+    assert again["people"][0]["frf_vaf"] == first["people"][0]["frf_vaf"]

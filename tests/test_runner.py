@@ -25,6 +25,10 @@ def _work(shared, i, p):
     return {"index": i, "success": True, "objective": float(i)}
 
 
+def _plus(shared, i, p):
+    return {"index": i, "success": True, "objective": float(i) + shared["data"][1], "payload": p}
+
+
 def test_dying_and_failing_workers_are_recorded_and_the_run_goes_on(tmp_path):
     tasks = [(0, "ok"), (1, "kill"), (2, "ok"), (3, "raise"), (4, "ok")]
     for persistent in (False, True):
@@ -190,3 +194,66 @@ def test_sigkill_part_way_then_resume_gives_the_uninterrupted_result(tmp_path):
     got = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT")][0]
     assert got == want
     assert sorted(r["index"] for r in read_journal(journal)) == [0, 1, 2, 3]
+
+
+def test_a_resumed_journal_of_another_run_is_redone_not_read(tmp_path):
+    """Task 1 of a run with other shared inputs, or with another payload at index 1, is not
+    this run's task 1: redone with one warning (a later line wins); a record written before
+    fingerprints existed is taken as it is; what ``identity`` leaves out (how to run, e.g.
+    threads) does not count."""
+    work = _plus
+    run_tasks(work, {"data": [1.0, 2.0]}, [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path)
+    j = tmp_path / "starts.jsonl"
+    assert all(":" in r["task_id"] for r in read_journal(j))
+    with pytest.warns(RuntimeWarning, match=r"starts.jsonl: 2 record\(s\) written by another run \(the run's inputs"):
+        recs = run_tasks(work, {"data": [1.0, 2.5]}, [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path,
+                         resume=True)
+    assert sorted(r["objective"] for r in recs) == [2.5, 3.5]  # this run's, not the journal's 2.0, 3.0
+    with pytest.warns(RuntimeWarning, match=r"1 record\(s\) written by another run \(the tasks' own inputs.*task 1"):
+        recs = run_tasks(work, {"data": [1.0, 2.5]}, [(0, "ok"), (1, "other"), (2, "ok")], workers=1,
+                         run_dir=tmp_path, resume=True)
+    assert sorted((r["index"], r["payload"]) for r in recs) == [(0, "ok"), (1, "other"), (2, "ok")]
+    n = len(j.read_text().splitlines())
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same run resumed: no warning, nothing redone
+        recs = run_tasks(work, {"data": [1.0, 2.5 + 1e-15]}, [(0, "ok"), (1, "other"), (2, "ok")], workers=1,
+                         run_dir=tmp_path, resume=True)
+    assert len(j.read_text().splitlines()) == n and len(recs) == 3
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "starts.jsonl").write_text(json.dumps({"index": 0, "success": True, "objective": 7.0}) + "\n")
+    recs = run_tasks(_work, "y", [(0, "ok"), (1, "ok")], workers=1, run_dir=old, resume=True)
+    assert sorted(r["objective"] for r in recs) == [1.0, 7.0]  # 0 kept from the old journal, 1 run
+    d = tmp_path / "threads"
+    run_tasks(_work, {"labels": ["a"], "threads": 1}, [(0, "ok")], workers=1, run_dir=d, identity=["a"])
+    (d / "starts.jsonl").write_text((d / "starts.jsonl").read_text().replace('"objective": 0.0', '"objective": 9.0'))
+    recs = run_tasks(_work, {"labels": ["a"], "threads": 2}, [(0, "ok")], workers=1, run_dir=d, resume=True,
+                     identity=["a"])
+    assert recs[0]["objective"] == 9.0  # resumed, not rerun
+
+
+def test_fingerprints_are_the_same_in_another_process_and_tell_values_apart(tmp_path):
+    """Against an independent process with another string-hash seed (set and dict order,
+    object addresses): equal values, equal fingerprints; a changed element, another one."""
+    import numpy as np
+
+    from deccasadi.fit.runner import fingerprint
+    from deccasadi.model.parameters import ParameterSet
+
+    code = ("import numpy as np; from deccasadi.fit.runner import fingerprint; "
+            "from deccasadi.model.parameters import ParameterSet; "
+            "v = {'b': {'x', 'y', 'z'}, ('a', 1.5): np.arange(4.0) + 1j, 'p': ParameterSet.from_preset('start'), "
+            "'f': [1, 2.0, None, True]}; print(fingerprint(v))")
+    path = os.pathsep.join([str(Path(__file__).parents[1])] + sys.path)
+    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={**os.environ, "PYTHONHASHSEED": str(seed), "PYTHONPATH": path}).stdout.strip()
+            for seed in (1, 2)}
+    v = {"f": [1, 2.0, None, True], "p": ParameterSet.from_preset("start"), ("a", 1.5): np.arange(4.0) + 1j,
+         "b": {"z", "y", "x"}}
+    assert outs == {fingerprint(v)}
+    assert fingerprint(dict(v, f=[1, 2.0000000000000004, None, True])) == fingerprint(v)  # one ulp: the same
+    changed = [dict(v, f=[1, 2.000001, None, True]), dict(v, b={"x", "y"}),
+               dict(v, p=ParameterSet.from_preset("start").replace(kp_a=0.5)), dict(v, f=[1.0, 2.0, None, True])]
+    assert len({fingerprint(c) for c in changed} | {fingerprint(v)}) == 5

@@ -495,20 +495,6 @@ def law_predict_task(shared, index, payload) -> dict:
     return rec
 
 
-def _check_journal(recs, tasks, run_dir, journal):
-    """A resumed record must be the task of its index (a journal from a run with other people,
-    candidates or factors would otherwise be read as this one's)."""
-    want = {i: p for i, p in tasks}
-    for r in recs:
-        p = want.get(r.get("index"))
-        ident = None if p is None else (p[0], p[1], p[3], p[4], p[5]) + ((p[7],) if len(p) > 7 else ())
-        got = (r.get("subject"), r.get("eyes"), r.get("parameter"), r.get("a"), r.get("b")) + \
-            ((r.get("factor"),) if len(p or ()) > 7 else ())
-        if ident != got:
-            raise InputError(f"{run_dir}/{journal}: task {r.get('index')} was written for {got[:5]}, not {ident and ident[:5]} "
-                             "(another run's journal: resume with the same study and candidates, or use a new RUN_DIR)")
-
-
 def _factors_by_direction(f1) -> dict:
     """{(eyes, parameter, a, b): {subject: factor}} of the first pass's successful records."""
     out = {}
@@ -578,7 +564,6 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
                         t1.append((len(t1), (s, e, data[(s, e)], name, a, b, pa)))
     f1 = run_tasks(law_factor_task, shared, t1, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                    label="amplitude law: factors", journal="law_factors.jsonl", persistent=True)
-    _check_journal(f1, t1, run_dir, "law_factors.jsonl")
     first = {(r["subject"], r["eyes"], r["parameter"], r["a"], r["b"]): r for r in f1 if r.get("success")}
     by_dir = _factors_by_direction(f1)
     t2 = []
@@ -590,7 +575,6 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
             t2.append((len(t2), (s, e, meas, name, a, b, pa, float(np.median(others)))))
     f2 = run_tasks(law_predict_task, shared, t2, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                    label="amplitude law: predictions", journal="law_predictions.jsonl", persistent=True)
-    _check_journal(f2, t2, run_dir, "law_predictions.jsonl")
     loo = {(r["subject"], r["eyes"]): r.get("loo_group_mean") for r in records}
     out = {}
     for e in eyes_all:

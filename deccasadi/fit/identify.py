@@ -350,7 +350,8 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     t0 = time.perf_counter()
     tasks = [(i, s) for i, s in enumerate(start_points)]
     records = run_tasks(run_start, ps, tasks, method, options, workers=workers, run_dir=run_dir, resume=resume,
-                        progress=progress, executor=executor, scheduler=scheduler, label=f"{method} starts")
+                        progress=progress, executor=executor, scheduler=scheduler, label=f"{method} starts",
+                        identity=(ps, method, {k: v for k, v in options.items() if k != "threads"}))
     records = sorted(records, key=lambda r: r["index"])
     good = [r for r in records if r.get("success") and r.get("objective") is not None]
     # a start that hit the iteration limit still has a simulated objective: used if nothing converged

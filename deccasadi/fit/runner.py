@@ -10,9 +10,17 @@ raised (marked ``crashed`` in its record, unlike a start that ran and did not co
 tried again on resume, since the crash may have been the machine's or a bug since fixed. With
 ``executor="dask"`` the same tasks go to a Dask distributed cluster through its
 futures interface (``Client.submit`` / ``as_completed``); the journal works the same.
+
+Every record carries ``task_id``, the fingerprint of what the task computes (the run's shared
+inputs and the task's own, see :func:`fingerprint`); a resumed record whose fingerprint is not
+its task's (a journal of a run with other data, people, candidates or settings in the same
+RUN_DIR: task 3 would otherwise be read as this run's task 3) is redone, with one warning, never
+read as this run's.
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -20,7 +28,74 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-__all__ = ["run_tasks", "read_journal", "repair_journal"]
+__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint"]
+
+
+_MANTISSA_BITS = 33  # about 10 significant digits
+
+
+def _rounded(a):
+    """Floats (real or complex) as doubles rounded to ``_MANTISSA_BITS`` bits of mantissa: a
+    value recomputed with rounding noise in its last bits (a fit in another process, an array
+    summed at another alignment) fingerprints as the value it is."""
+    import numpy as np
+
+    a = np.asarray(a)
+    parts = (a.real, a.imag) if a.dtype.kind == "c" else (a,)
+    out = []
+    for x in parts:
+        m, e = np.frexp(np.asarray(x, float))
+        out.append(np.ldexp(np.round(m * 2.0 ** _MANTISSA_BITS) / 2.0 ** _MANTISSA_BITS, e))
+    return np.ascontiguousarray(np.stack(out) if len(out) > 1 else out[0])
+
+
+def _feed(h, o):
+    """Feed a canonical encoding of ``o`` to the hash ``h``: equal values give equal bytes in
+    any process (dict and set order, string hashing and object addresses play no part)."""
+    import numpy as np
+
+    if o is None or isinstance(o, (bool, str, bytes)):
+        h.update(f"{type(o).__name__}:{o!r};".encode())
+    elif isinstance(o, (int, np.integer)):
+        h.update(f"i:{int(o)};".encode())
+    elif isinstance(o, (float, np.floating, complex, np.complexfloating)):
+        h.update(b"f:" + _rounded(np.asarray(o)).tobytes())
+    elif isinstance(o, np.ndarray) and o.dtype != object:
+        h.update(f"a:{o.dtype.kind}{o.shape};".encode())
+        h.update(_rounded(o).tobytes() if o.dtype.kind in "fc" else np.ascontiguousarray(o).tobytes())
+    elif isinstance(o, dict):
+        h.update(f"d{len(o)}:".encode())
+        for kd, v in sorted(((fingerprint(k), v) for k, v in o.items()), key=lambda t: t[0]):
+            h.update(kd.encode())
+            _feed(h, v)
+    elif isinstance(o, (set, frozenset)):
+        h.update(f"s{len(o)}:".encode() + "".join(sorted(fingerprint(x) for x in o)).encode())
+    elif isinstance(o, (list, tuple, np.ndarray)):
+        h.update(f"l{len(o)}:".encode())
+        for x in o:
+            _feed(h, x)
+    elif isinstance(o, os.PathLike):
+        h.update(f"p:{os.fspath(o)};".encode())
+    elif dataclasses.is_dataclass(o) and not isinstance(o, type):
+        h.update(f"o:{type(o).__qualname__}:".encode())
+        _feed(h, {f.name: getattr(o, f.name) for f in dataclasses.fields(o)})
+    elif callable(o) and hasattr(o, "__qualname__"):  # a function or a class: its name
+        h.update(f"n:{getattr(o, '__module__', '')}.{o.__qualname__};".encode())
+    elif hasattr(o, "__dict__"):
+        h.update(f"o:{type(o).__qualname__}:".encode())
+        _feed(h, vars(o))
+    else:
+        r = repr(o)
+        h.update(f"r:{type(o).__qualname__}:{'' if ' at 0x' in r else r};".encode())
+
+
+def fingerprint(obj) -> str:
+    """A short digest of ``obj``'s value (numbers, strings, arrays, dicts, lists, sets,
+    dataclasses and plain objects, recursively), the same in every process and session;
+    floats count to about 10 significant digits (:func:`_rounded`)."""
+    h = hashlib.sha1()
+    _feed(h, obj)
+    return h.hexdigest()[:16]
 
 
 def read_journal(path) -> list:
@@ -94,17 +169,25 @@ def _crashed(index, reason, **extra):
 
 
 def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, progress=False, executor="local",
-              scheduler=None, label="tasks", journal="starts.jsonl", persistent=False) -> list:
+              scheduler=None, label="tasks", journal="starts.jsonl", persistent=False, identity=None) -> list:
     """Run ``fn(shared, index, payload, *args)`` for each ``(index, payload)`` in ``tasks``.
 
     ``persistent``: the local workers live for the whole run and take task after task (for
     many short tasks that share costly set-up, e.g. the Freiburg people: a worker keeps what
     it built); a worker that dies fails its current task and is replaced. Otherwise every
     task gets a fresh process.
+    ``identity``: what the run's tasks depend on besides their payloads, fingerprinted into
+    every record's ``task_id`` (default ``shared``; a caller whose ``shared`` or ``args`` hold
+    how to run rather than what to compute, e.g. a thread count, passes the rest). On resume a
+    journalled record whose ``task_id`` is not its task's is redone (one warning naming the
+    journal, how many and an example); a record without one (a journal written before
+    fingerprints) is taken as it is.
     Returns the list of records (dicts with at least ``index`` and ``success``).
     """
     jpath = None
     done = {}
+    run_id = fingerprint(shared if identity is None else identity)
+    task_ids = {i: f"{run_id}:{fingerprint(p)}" for i, p in tasks}
     if run_dir is not None:
         from ..data.io import ensure_writable_dir
 
@@ -117,6 +200,7 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
                     done.pop(r.get("index"), None)  # crashed: try it again
                 else:
                     done[r.get("index")] = r
+            _drop_foreign(jpath, done, task_ids)
         elif jpath.exists():
             jpath.unlink()
     todo = [(i, p) for i, p in tasks if i not in done]
@@ -128,6 +212,8 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
         bar = tqdm(total=len(tasks), initial=len(records), desc=label, unit="task", dynamic_ncols=True)
 
     def finish(rec):
+        if rec.get("index") in task_ids:
+            rec["task_id"] = task_ids[rec["index"]]
         records.append(rec)
         if jpath is not None:
             _append(jpath, rec)
@@ -160,6 +246,24 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
         if bar is not None:
             bar.close()
     return records
+
+
+def _drop_foreign(jpath, done, task_ids):
+    """Journalled records whose ``task_id`` is not their task's were written by another run:
+    dropped from ``done`` (so their tasks are redone and appended; a later line wins), with one
+    warning naming the journal, how many and what differed."""
+    import warnings
+
+    foreign = {i: r["task_id"] for i, r in done.items()
+               if r.get("task_id") is not None and task_ids.get(i) is not None and r["task_id"] != task_ids[i]}
+    if not foreign:
+        return
+    run_differs = any(t.split(":")[0] != task_ids[i].split(":")[0] for i, t in foreign.items())
+    what = "the run's inputs (data, settings)" if run_differs else "the tasks' own inputs"
+    for i in foreign:
+        del done[i]
+    warnings.warn(f"{jpath}: {len(foreign)} record(s) written by another run ({what} differ from this run's, e.g. "
+                  f"task {min(foreign)}): redone, not read as this run's", RuntimeWarning, stacklevel=3)
 
 
 _BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")

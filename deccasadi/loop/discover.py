@@ -561,7 +561,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             recs = run_tasks(_refit_task, {"labels": labels, "threads": thr}, list(enumerate(specs)),
                              workers=nw, run_dir=run_dir, resume=resume,
                              progress=progress, label="candidate refits", journal=journal, executor=executor,
-                             scheduler=scheduler)
+                             scheduler=scheduler, identity=labels)
             fits.update({labels[r["index"]]: r for r in recs})
 
         labels = [(name, "A") for name in names]
@@ -908,7 +908,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     def run(i):
         return run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": FINAL_MAX_NFEV}, tasks[i:i + 1],
                          workers=1, run_dir=run_dir, resume=resume, progress=progress, label="final fit",
-                         journal=f"final_{i}.jsonl")
+                         journal=f"final_{i}.jsonl", identity=(labels, FINAL_MAX_NFEV))
 
     ends = {}  # index -> simulated error of the start's end (each simulated once)
 
