@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -298,11 +299,19 @@ def build_parser():
     return p
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"deccasadi: warning: {str(message).splitlines()[0] if str(message) else category.__name__}",
+          file=file or sys.stderr)
+
+
 def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.fn(args)
+        with warnings.catch_warnings():
+            if not args.debug:  # the package's warnings (a journal repaired or redone) as one line each
+                warnings.showwarning = _one_line_warning
+            return args.fn(args)
     except (InputError, FallError) as e:
         if args.debug:
             raise

@@ -111,3 +111,24 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
         assert periodic or abs(res["oscillation"]["peak"]["hz"] - 2.7) < 0.05, res["oscillation"]["peak"]
         assert ("\noscillation: " in printed) is (not periodic)
         assert ("**Oscillation**" in (out / "report.md").read_text()) is (not periodic)
+
+
+def test_resuming_another_runs_directory_warns_in_one_line_and_redoes(tmp_path):
+    """``--resume`` on a run directory written with other settings: its start is redone (one
+    line on stderr naming the journal), not read as this run's; the same settings resumed: no
+    warning, nothing redone."""
+    trial = tmp_path / "low.csv"
+    assert run("simulate", "--condition", "low", "--cycles", "3", "--out", str(trial)).returncode == 0
+    thesis = ["--method", "thesis", "--thesis-j", "1", "--thesis-k", "1", "--thesis-l", "0", "--quiet"]
+    out = tmp_path / "r"
+    assert run("fit", str(trial), *thesis, "--thesis-i", "2", "--out", str(out)).returncode == 0
+    journal = out / "starts.jsonl"
+    first = journal.read_text()
+    r = run("fit", str(trial), *thesis, "--thesis-i", "2", "--resume", str(out))
+    assert r.returncode == 0 and "warning" not in r.stderr and journal.read_text() == first
+    r = run("fit", str(trial), *thesis, "--thesis-i", "3", "--resume", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    warned = [ln for ln in r.stderr.splitlines() if "warning" in ln]
+    assert len(warned) == 1 and warned[0].startswith("deccasadi: warning: ") and "starts.jsonl" in warned[0]
+    assert "written by another run" in warned[0] and "Traceback" not in r.stderr
+    assert len(journal.read_text().splitlines()) == 2  # redone and appended; on a later resume the new line wins
