@@ -65,9 +65,9 @@ def test_missing_and_misspelt_columns(tmp_path):
 
 def test_nan_and_infinite_values(tmp_path):
     p = _trial(tmp_path, LS=np.r_[np.zeros(10), np.nan, np.zeros(109)])
-    _expect(p, "'LS'", "row 12", "not finite")
+    _expect(p, "'LS'", "row 12", "value is nan (not finite)")
     p = _trial(tmp_path, name="inf.csv", Fh=np.r_[np.zeros(5), np.inf, np.zeros(114)])
-    _expect(p, "'Fh'", "not finite")
+    _expect(p, "'Fh'", "value is inf (not finite)")
 
 
 def test_non_monotonic_and_non_uniform_time(tmp_path):

@@ -203,7 +203,7 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
         bad = ~np.isfinite(data[c])
         if bad.any():
             i = int(np.argmax(bad))
-            raise InputError(f"{where}: column {c!r}, data row {i + 2}: value is {data[c][i]!r} (not finite)")
+            raise InputError(f"{where}: column {c!r}, data row {i + 2}: value is {float(data[c][i])} (not finite)")
     t = data.pop("t")
     dts = np.diff(t)
     if np.any(dts <= 0):
