@@ -277,9 +277,16 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
             from .errors import InputError
 
             raise InputError(f"{path}: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
-    res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume, progress=progress,
-                    executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter, subjects=subjects,
-                    prior=prior, prior_people=prior_people)
+    from .errors import InputError
+
+    try:
+        res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume,
+                        progress=progress, executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter,
+                        subjects=subjects, prior=prior, prior_people=prior_people)
+    except InputError as e:  # a study-level problem with the data: name the file
+        if str(e).startswith("FRF study"):
+            raise InputError(f"{path}: {e}") from None
+        raise
     S = res["summary"]
     figs = [save(frf_vaf_against_ceiling(res["people"]), d / "frf_vaf_vs_ceiling.png")]
     for e, g in res["group"].items():

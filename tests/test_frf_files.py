@@ -108,3 +108,15 @@ def test_a_resumed_study_reads_its_own_journals_back(tmp_path, freiburg_dir):
         again = frf_study(data, resume=True, **kw)
     assert {p.name: p.read_text() for p in tmp_path.glob("*.jsonl")} == lines  # nothing redone
     assert again["people"][0]["frf_vaf"] == first["people"][0]["frf_vaf"]
+
+
+def test_a_file_without_the_amplitude_replicate_is_refused_before_any_fit(tmp_path):
+    """One tilt amplitude per person: no noise estimate, ceiling or held-out amplitude can be
+    made; one line naming the file and the eye condition (was a LinAlgError in the fitted-set
+    choice, after the group fit)."""
+    H = np.exp(-1j * np.arange(11)) * (1 + np.arange(11))
+    p = write_frf_file(tmp_path / "one_amp.csv", {(s, "open"): {("hip", 1.0): H * k, ("shoulder", 1.0): H / k}
+                                                  for s, k in (("AB", 1.0), ("CD", 1.3))})
+    r = run("fit-frf", str(p), "--quiet", "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+    assert r.stderr.startswith(f"deccasadi: error: {p}: FRF study, eyes open: ") and "two tilt amplitudes" in r.stderr

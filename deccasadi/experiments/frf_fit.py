@@ -1077,6 +1077,10 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     eyes = [e for e in eyes if any(k[1] == e for k in data)]
     if not eyes:
         raise InputError("FRF study: no person has the requested eye condition")
+    for e in eyes:  # before the group fit: the noise estimate needs the amplitude replicate
+        if not np.isfinite(noise_variance(data, e)):
+            raise InputError(f"FRF study, eyes {e}: no person has one segment's FRF at two tilt amplitudes (the noise "
+                             "estimate, the noise ceiling and the held-out amplitude need the replicate; --eyes leaves a condition out)")
     group, fitted_by_eyes, ident = {}, {}, {}
     for e in eyes:
         group[e] = fit_group(data, e, base, max_iter=4 * max_iter, n_random=group_starts - 2, seed=seed)
