@@ -128,6 +128,9 @@ def test_unknown_parameter_and_out_of_bounds(tmp_path):
         read_params_json(p)
     with pytest.raises(InputError, match="outside"):
         ParameterSet.from_preset("start", td_a=2.0)
+    p.write_text(json.dumps({"kp_a": -5}))  # an m g h-scaled bound, checked with the body: the file still named
+    with pytest.raises(InputError, match=f"^{p}: parameter 'kp_a' = -5 .* outside its bounds"):
+        ParameterSet.from_file(p)
 
 
 def test_malformed_json(tmp_path):

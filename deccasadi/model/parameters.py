@@ -321,7 +321,12 @@ class ParameterSet:
         vals = dict(PRESETS["start"])
         for k, v in values.items():
             vals[k] = check_value(k, v, where)
-        return cls(body if body is not None else Body.winter(), vals)
+        try:  # bounds of m g h-scaled values need the body: checked on construction
+            return cls(body if body is not None else Body.winter(), vals)
+        except InputError as e:
+            if where != "parameters" and str(e).startswith("parameters: "):
+                raise InputError(f"{where}: {str(e)[len('parameters: '):]}") from None
+            raise
 
     @classmethod
     def from_file(cls, path, body=None) -> "ParameterSet":
