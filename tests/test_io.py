@@ -168,3 +168,20 @@ def test_loading_never_executes_content(tmp_path):
     with pytest.raises(InputError, match="must be a number"):
         read_params_json(p)
     assert not (tmp_path / "PWNED").exists()
+
+
+@pytest.mark.parametrize("body,words", [
+    ({"height": -1}, "height = -1.0 outside the plausible range"),
+    ({"height": 1.8, "mass": 900}, "mass = 900.0 outside the plausible range"),
+    ({"height": 1.8, "mass": 70, "l_l": -1}, "l_l must be a positive finite number"),
+    ({"hieght": 1.8}, "unknown body field 'hieght'"),
+    ({"height": "tall"}, "body fields must be numbers"),
+])
+def test_a_bad_body_file_is_one_line_naming_the_file(tmp_path, body, words):
+    from deccasadi.model.body import Body
+
+    p = tmp_path / "body.json"
+    p.write_text(json.dumps(body))
+    with pytest.raises(InputError, match=f"^{p}: ") as e:
+        Body.from_file(p)
+    assert words in str(e.value)

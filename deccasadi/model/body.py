@@ -166,13 +166,18 @@ class Body:
             s = {k: float(data[k]) for k in seg_keys if k in data}
         except (TypeError, ValueError):
             raise InputError(f"{where}: body fields must be numbers") from None
-        body = cls.winter(**{k: w[k] for k in w}) if w or not s else None
-        if body is None:
-            missing = seg_keys - set(s)
-            if missing:
-                raise InputError(f"{where}: missing body field {sorted(missing)[0]!r} (or give height and mass)")
-            return cls(**s)
-        return body.replace(**s) if s else body
+        try:  # the range checks of winter() and the constructor say "body:"; name ``where``
+            body = cls.winter(**{k: w[k] for k in w}) if w or not s else None
+            if body is None:
+                missing = seg_keys - set(s)
+                if missing:
+                    raise InputError(f"{where}: missing body field {sorted(missing)[0]!r} (or give height and mass)")
+                return cls(**s)
+            return body.replace(**s) if s else body
+        except InputError as e:
+            if where != "body" and str(e).startswith("body: "):
+                raise InputError(f"{where}: {str(e)[len('body: '):]}") from None
+            raise
 
     @classmethod
     def from_file(cls, path) -> "Body":
