@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from deccasadi.errors import at_least  # noqa: E402
 from _common import problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -57,10 +58,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--presets", default="subject1,subject3")
-    ap.add_argument("--replicates", type=int, default=40)
-    ap.add_argument("--noise", type=float, default=2e-4)
-    ap.add_argument("--corr-time", type=float, default=0.1)
-    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--replicates", type=at_least(1), default=40)
+    ap.add_argument("--noise", type=at_least(0.0, float), default=2e-4)
+    ap.add_argument("--corr-time", type=at_least(0.0, float), default=0.1)
+    ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     import os

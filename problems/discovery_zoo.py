@@ -42,6 +42,7 @@ from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
 from deccasadi.loop.discover import intervals_given  # noqa: E402
 from deccasadi.loop.residuals import PERIODIC_RATIO  # noqa: E402
 from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
+from deccasadi.errors import at_least  # noqa: E402
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
 VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
@@ -235,8 +236,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--period", type=float, default=8.0, help="cycle length of the generated conditions (s)")
-    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--period", type=at_least(0.0, float, strict=True), default=8.0, help="cycle length of the generated conditions (s)")
+    ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
     ap.add_argument("--report-only", action="store_true",
                     help="with --resume: report the cases in the journal and run no more (a partial zoo)")

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
+from deccasadi.errors import at_least  # noqa: E402
 
 
 def main(argv=None):
@@ -36,7 +37,7 @@ def main(argv=None):
     ap.add_argument("--candidates", help='per eyes: "closed:kd_a,kpas_a;open:g_ls" (or one list for both)')
     ap.add_argument("--data", default=str(default_data_dir()))
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)

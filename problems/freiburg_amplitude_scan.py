@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
+from deccasadi.errors import at_least  # noqa: E402
 
 QUICK_CANDIDATES = ("g_fs", "g_ls", "kp_a")
 #: the search model's 15 fitted parameters and the passive ankle and hip stiffness and damping
@@ -42,7 +43,7 @@ def main(argv=None):
     ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
     ap.add_argument("--candidates", default=None, help="comma-separated parameters (default: the 15 fitted ones and the 4 passive ones)")
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)

@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
+from deccasadi.errors import at_least  # noqa: E402
 
 
 def main(argv=None):
@@ -33,7 +34,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="three people, eyes closed, fewer iterations")
     ap.add_argument("--no-discover", action="store_true")
     ap.add_argument("--no-prior", action="store_true", help="maximum-likelihood person fits, no population prior")
-    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--executor", choices=("local", "dask"), default="local")
     ap.add_argument("--scheduler")

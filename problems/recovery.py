@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from deccasadi.errors import at_least  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.errors import FallError  # noqa: E402
@@ -48,10 +49,10 @@ def draw_truth(rng, td_min: float) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--truths", type=int, default=8)
-    ap.add_argument("--starts", type=int, default=4)
+    ap.add_argument("--truths", type=at_least(1), default=8)
+    ap.add_argument("--starts", type=at_least(1), default=4)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--method", default="ipopt", choices=METHODS, help="fitting method")
     ap.add_argument("--resume", action="store_true",
                     help="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")

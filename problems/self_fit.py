@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from deccasadi.errors import at_least  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -25,9 +26,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--preset", default="subject1")
-    ap.add_argument("--starts", type=int, default=5)
-    ap.add_argument("--mc", type=int, default=0, help="noisy replicates for the coverage check")
-    ap.add_argument("--noise", type=float, default=5e-4)
+    ap.add_argument("--starts", type=at_least(1), default=5)
+    ap.add_argument("--mc", type=at_least(0), default=0, help="noisy replicates for the coverage check")
+    ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)

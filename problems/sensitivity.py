@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from deccasadi.errors import at_least  # noqa: E402
 from _common import FULL, QUICK, synthetic_conditions  # noqa: E402
 
 from deccasadi.metrics import vaf  # noqa: E402
@@ -28,7 +29,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--preset", default="subject1")
-    ap.add_argument("--noise", type=float, default=5e-4)
+    ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from deccasadi.data.io import ensure_writable_dir

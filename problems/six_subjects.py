@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from deccasadi.errors import at_least  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -25,8 +26,8 @@ from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="two subjects, 8-s cycles, 4 cycles, 1 start")
-    ap.add_argument("--starts", type=int, default=None)
-    ap.add_argument("--noise", type=float, default=2e-4, help="measurement noise SD (rad)")
+    ap.add_argument("--starts", type=at_least(1), default=None)
+    ap.add_argument("--noise", type=at_least(0.0, float), default=2e-4, help="measurement noise SD (rad)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)

@@ -176,3 +176,28 @@ def test_freiburg_amplitude_law_script(tmp_path, freiburg_dir):
         others = [f["factor"] for f in factors if f["subject"] != p["subject"] and (f["a"], f["b"]) == (p["a"], p["b"])]
         assert p["factor"] == pytest.approx(float(np.median(others)))
     assert not r["supported"]  # three people: no test (Wilcoxon needs six)
+
+
+@pytest.mark.parametrize("script,bad", [
+    ("recovery.py", ["--truths", "0"]), ("coverage.py", ["--noise", "-1"]), ("discovery_zoo.py", ["--period", "0"]),
+    ("freiburg_frf.py", ["--workers", "0"]), ("self_fit.py", ["--starts", "x"]),
+])
+def test_a_study_script_refuses_a_bad_number_before_any_work(tmp_path, script, bad):
+    """Was: --truths 0 wrote an empty report; --noise -1 failed every replicate and still
+    reported its coverage band as met."""
+    r = subprocess.run([sys.executable, str(ROOT / "problems" / script), *bad, "--out", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and f"argument {bad[0]}: " in r.stderr.splitlines()[-1], r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and not (tmp_path / "run").exists()
+
+
+def test_at_least_parses_numbers_at_or_above_a_bound():
+    import argparse
+
+    from deccasadi.errors import at_least
+
+    assert at_least(1)("3") == 3 and at_least(0.0, float)("0") == 0.0 and at_least(0.0, float, strict=True)("1e-3")
+    for parse, text in ((at_least(1), "0"), (at_least(1), "1.5"), (at_least(0.0, float, strict=True), "0"),
+                        (at_least(0.0, float), "nan"), (at_least(0.0, float), "-inf")):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse(text)
