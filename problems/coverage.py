@@ -93,9 +93,12 @@ def main(argv=None):
     summary = {"presets": presets, "replicates": reps, "converged": {p: sum(1 for r in recs if r.get("success")
                                                                           and r["preset"] == p and r["converged"])
                                                                     for p in presets},
-               "coverage": cov, "wall_s": time.perf_counter() - t0,
-               "all_identifiable_in_90_98": all(0.90 <= v["coverage"] <= 0.98 for p in cov for v in cov[p].values()
-                                                if v["coverage"] is not None and v["n"] >= 10)}
+               "coverage": cov, "wall_s": time.perf_counter() - t0}
+    # the band is judged on the (preset, parameter) pairs with at least 10 replicates; with none
+    # (a --quick run, or no replicate converged) there is nothing to judge: None, not a vacuous True
+    judged = [v for p in cov for v in cov[p].values() if v["coverage"] is not None and v["n"] >= 10]
+    summary["pairs_judged"] = len(judged)
+    summary["all_identifiable_in_90_98"] = all(0.90 <= v["coverage"] <= 0.98 for v in judged) if judged else None
     fig = save(coverage_bars(cov, names), out / "coverage.png")
     write_result(out, {"summary": summary, "replicates": recs}, options=vars(a))
     rows = [[p, k, v["n"], v["coverage"]] for p in presets for k, v in cov[p].items()]
@@ -104,8 +107,10 @@ def main(argv=None):
          f"{a.corr_time} s; converged: {summary['converged']}. Coverage per parameter over the replicates where it was "
          "called identifiable:\n\n" + table(rows, ["preset", "parameter", "replicates", "coverage"]), [fig.name]),
     ])
+    band = summary["all_identifiable_in_90_98"]
     print(f"converged {summary['converged']}; every identifiable parameter in [0.90, 0.98]: "
-          f"{summary['all_identifiable_in_90_98']}; wrote {out / 'report.md'}")
+          + (f"{band} ({len(judged)} preset-parameter pairs with >= 10 replicates)" if judged else
+             "not judged (no preset-parameter pair with >= 10 replicates)") + f"; wrote {out / 'report.md'}")
     return 0
 
 

@@ -73,7 +73,9 @@ def test_coverage_script(tmp_path):
     res = _run("coverage.py", tmp=tmp_path)
     reps = res["replicates"]
     assert len(reps) == 3 and all(r["noise_source"] == "cycles" for r in reps if r.get("success"))
-    # three replicates cannot measure coverage; each interval is a real interval around its estimate
+    # three replicates cannot measure coverage (the band is not judged, not vacuously met); each
+    # interval is a real interval around its estimate
+    assert res["summary"]["pairs_judged"] == 0 and res["summary"]["all_identifiable_in_90_98"] is None
     for r in reps:
         for k, c in r["cover"].items():
             assert c["rel_se"] > 0
