@@ -236,7 +236,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--period", type=at_least(0.0, float, strict=True), default=8.0, help="cycle length of the generated conditions (s)")
+    ap.add_argument("--period", type=at_least(0.0, float, strict=True), default=8.0,
+                    help="cycle length of the generated conditions (s)")
     ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
     ap.add_argument("--report-only", action="store_true",
