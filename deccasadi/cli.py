@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FallError, InputError
+from .errors import FallError, InputError, at_least
 from .sim.synthetic import simulate_trial
 
 __all__ = ["main"]
@@ -175,8 +175,14 @@ def cmd_discover(args):
 
     args.resume = _run_dir(args)
 
+    kw = {}
+    if args.body:
+        from .model.body import Body
+        from .model.parameters import ParameterSet
+
+        kw["base"] = ParameterSet.from_preset("start", Body.from_file(args.body))
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
-                       resume=args.resume, executor=args.executor, scheduler=args.scheduler)
+                       resume=args.resume, executor=args.executor, scheduler=args.scheduler, **kw)
     print(f"selected: {res['selected']}")
     return 0
 
@@ -213,7 +219,7 @@ def build_parser():
     d = sub.add_parser("demo", help="simulate a BalRoom-like experiment and fit it (the quick start)")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--subject", default="subject1")
-    d.add_argument("--noise", type=float, default=2e-4, help="measurement noise SD (rad)")
+    d.add_argument("--noise", type=at_least(0.0, float), default=2e-4, help="measurement noise SD (rad)")
     d.add_argument("--starts", type=int, default=1)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--quiet", action="store_true")
@@ -242,8 +248,8 @@ def build_parser():
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--method", choices=("ipopt", "lsq_exact", "lsq_fd", "thesis"), default="ipopt",
                    help="multiple-shooting NLP (default), single-shooting least squares, or the thesis' procedure")
-    f.add_argument("--workers", type=int)
-    f.add_argument("--body")
+    f.add_argument("--workers", type=at_least(1))
+    f.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
     f.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
                    help="continue an interrupted run (in RUN_DIR, or in --out): finished starts are not redone")
     f.add_argument("--executor", choices=("local", "dask"), default="local")
@@ -253,10 +259,10 @@ def build_parser():
                    help="profile-likelihood intervals for the parameters whose linearised interval is unreliable "
                         "(or for the comma-separated NAMES); a few refits each")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
-    f.add_argument("--thesis-i", type=int, default=1000)
-    f.add_argument("--thesis-j", type=int, default=1)
-    f.add_argument("--thesis-k", type=int, default=1000)
-    f.add_argument("--thesis-l", type=int, default=5)
+    f.add_argument("--thesis-i", type=at_least(1), default=1000)
+    f.add_argument("--thesis-j", type=at_least(1), default=1)
+    f.add_argument("--thesis-k", type=at_least(0), default=1000)
+    f.add_argument("--thesis-l", type=at_least(0), default=5)
     f.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
     f.set_defaults(fn=cmd_fit)
 
@@ -264,6 +270,7 @@ def build_parser():
     di.add_argument("trials", nargs="+")
     di.add_argument("--starts", type=int, default=1)
     di.add_argument("--seed", type=int, default=0)
+    di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
     di.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR")
     di.add_argument("--executor", choices=("local", "dask"), default="local")
     di.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
@@ -279,7 +286,7 @@ def build_parser():
     fr.add_argument("--fitted", help="comma-separated parameters to fit per person (default: decided by the data)")
     fr.add_argument("--no-prior", action="store_true",
                     help="maximum-likelihood person fits (default: MAP under a population prior from everybody's fits)")
-    fr.add_argument("--workers", type=int)
+    fr.add_argument("--workers", type=at_least(1))
     fr.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR")
     fr.add_argument("--executor", choices=("local", "dask"), default="local")
     fr.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
@@ -291,7 +298,7 @@ def build_parser():
     b.add_argument("--fit", action="store_true")
     b.add_argument("--discover", action="store_true")
     b.add_argument("--freiburg", action="store_true", help="the Freiburg FRF pipeline's time per person")
-    b.add_argument("--repeats", type=int, default=3, help="runs of each fitting method (the median is reported)")
+    b.add_argument("--repeats", type=at_least(1), default=3, help="runs of each fitting method (the median is reported)")
     b.add_argument("--quick", action="store_true", help="smaller settings (for a smoke run)")
     b.add_argument("--json")
     b.add_argument("--table", metavar="BENCH_JSON", help="print the README's table from a bench JSON and exit")

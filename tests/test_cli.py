@@ -132,3 +132,27 @@ def test_resuming_another_runs_directory_warns_in_one_line_and_redoes(tmp_path):
     assert len(warned) == 1 and warned[0].startswith("deccasadi: warning: ") and "starts.jsonl" in warned[0]
     assert "written by another run" in warned[0] and "Traceback" not in r.stderr
     assert len(journal.read_text().splitlines()) == 2  # redone and appended; on a later resume the new line wins
+
+
+def test_trials_of_two_bodies_are_refused_unless_one_body_is_given(tmp_path):
+    """One person per fit: trial headers that disagree on the body are refused in one line
+    (fit and discover; was: the first file's body used for all); ``--body`` sets one for all."""
+    from deccasadi.cli import build_parser
+
+    (tmp_path / "small.json").write_text(json.dumps({"height": 1.6, "mass": 55}))
+    a, b, c = tmp_path / "low.csv", tmp_path / "med.csv", tmp_path / "high.csv"
+    assert main(["simulate", "--condition", "low", "--cycles", "8", "--out", str(a)]) == 0
+    assert main(["simulate", "--condition", "med", "--cycles", "8", "--body", str(tmp_path / "small.json"),
+                 "--out", str(b)]) == 0
+    assert main(["simulate", "--condition", "high", "--cycles", "8", "--out", str(c)]) == 0
+    for cmd in (["fit", str(a), str(b)], ["discover", str(a), str(b), str(c)]):
+        r = run(*cmd, "--quiet", "--out", str(tmp_path / "run"))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+        assert r.stderr.startswith(f"deccasadi: error: {b}: body ") and f"differs from {a}'s" in r.stderr
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.model.body import Body
+
+    prob = IdentificationProblem.from_trials([a, b], body=Body.from_file(tmp_path / "small.json"))
+    assert prob.base.body.height == 1.6
+    args = build_parser().parse_args(["discover", str(a), "--body", str(tmp_path / "small.json"), "--out", "x"])
+    assert args.body == str(tmp_path / "small.json")

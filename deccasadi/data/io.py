@@ -275,6 +275,26 @@ def read_trials(paths) -> list:
     return trials
 
 
+def trials_body(trials):
+    """The body the trials' headers give (None if none does); one person per fit, so headers
+    that disagree (beyond float formatting, relative 1e-9) are refused naming the field."""
+    from dataclasses import asdict
+
+    bodies = [(tr, tr.body()) for tr in trials if tr.body() is not None]
+    if not bodies:
+        return None
+    first, body = bodies[0]
+    a = asdict(body)
+    for tr, b in bodies[1:]:
+        c = asdict(b)
+        off = [k for k in a if (a[k] is None) != (c[k] is None)
+               or (a[k] is not None and not np.isclose(a[k], c[k], rtol=1e-9, atol=0.0))]
+        if off:
+            raise InputError(f"{tr.path}: body {off[0]} = {c[off[0]]:g} differs from {first.path}'s {a[off[0]]:g} "
+                             "(one person per fit; --body sets one for all trials)")
+    return body
+
+
 def write_trial(path, t, data: dict, meta: dict) -> Path:
     """Write a trial CSV (columns :data:`COLUMNS`) with ``# key: value`` header lines."""
     path = Path(path)

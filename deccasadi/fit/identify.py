@@ -143,14 +143,14 @@ class IdentificationProblem:
 
     @classmethod
     def from_trials(cls, paths, body=None, spec=None, **kw) -> "IdentificationProblem":
-        """From trial files (``io.py``); the body comes from the files' headers if not given."""
-        from ..data.io import read_trials
+        """From trial files (``io.py``); the body comes from the files' headers if not given
+        (they must agree)."""
+        from ..data.io import read_trials, trials_body
 
         trials = read_trials(paths)
         spec = spec or ModelSpec()
         if body is None:
-            bodies = [tr.body() for tr in trials if tr.body() is not None]
-            body = bodies[0] if bodies else None
+            body = trials_body(trials)
         base = kw.pop("base", None)
         if base is None:
             base = ParameterSet.from_preset("start", body)

@@ -65,6 +65,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
+from ..data.io import trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
 __all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates",
@@ -480,8 +481,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     condsA = _conditions(trials, dt, CYCLES_A)
     condsB = _conditions(trials, dt, CYCLES_B)
     condsAll = _conditions(trials, dt, None)
-    body = trials[0].body()
-    start_set = base if base is not None else ParameterSet.from_preset("start", body)
+    start_set = base if base is not None else ParameterSet.from_preset("start", trials_body(trials))
     FITTED = tuple(fitted) if fitted else FITTED_ALL
     # the held-out condition: the largest support-surface tilt
     amp = [float(np.max(np.abs(c.stimulus.channels.get("FS", np.zeros(1))))) for c in condsAll]
