@@ -185,3 +185,21 @@ def test_a_bad_body_file_is_one_line_naming_the_file(tmp_path, body, words):
     with pytest.raises(InputError, match=f"^{p}: ") as e:
         Body.from_file(p)
     assert words in str(e.value)
+
+
+def test_bad_problem_and_discovery_arguments_are_one_line(tmp_path):
+    """The Python API refuses as the CLI does: weights on a signal that is not measured or
+    negative; discovery without trials; discovery given files reads them (a short trial is
+    then named, not an AttributeError on a string)."""
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.loop.discover import discover
+
+    p = _trial(tmp_path)
+    with pytest.raises(InputError, match="weights: 'XX' is not a measured signal"):
+        IdentificationProblem.from_trials([p], weights={"XX": 1.0})
+    with pytest.raises(InputError, match="weights: LS = -1 must be a finite number >= 0"):
+        IdentificationProblem.from_trials([p], weights={"LS": -1})
+    with pytest.raises(InputError, match="discover: no trials given"):
+        discover([])
+    with pytest.raises(InputError, match=f"^{p}: discovery needs 8 cycles"):
+        discover([str(p)])

@@ -107,7 +107,12 @@ class IdentificationProblem:
         self.cycles, self.skip = int(cycles), int(skip)
         if self.cycles <= self.skip:
             raise InputError(f"problem: {cycles} cycles leave nothing to average after skipping {skip}")
-        self.weights = {"LS": 1.0, "TS": 1.0, **(weights or {})}
+        for k, w in (weights or {}).items():
+            if k not in ("LS", "TS"):
+                raise InputError(f"problem: weights: {k!r} is not a measured signal (LS, TS)")
+            if not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+                raise InputError(f"problem: weights: {k} = {w!r} must be a finite number >= 0")
+        self.weights = {"LS": 1.0, "TS": 1.0, **{k: float(w) for k, w in (weights or {}).items()}}
         self.relative = bool(relative)
         if hessian not in ("gauss-newton", "exact"):
             raise InputError(f"problem: hessian must be 'gauss-newton' or 'exact', got {hessian!r}")

@@ -449,7 +449,8 @@ def heldout_gain(before: float, after: float) -> float:
 def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
              n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
              dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None, final_refit: bool = True) -> dict:
-    """Run the procedure of the module docstring on trial objects; returns the result dict.
+    """Run the procedure of the module docstring on trials (trial objects or their files);
+    returns the result dict.
 
     ``fitted``: the base parameters fitted (default the 22 of Table AI); ``base``: the
     ParameterSet of every other value (default the start preset with the trials' body);
@@ -466,6 +467,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from .oscillation import sentence as oscillation_sentence
     from .residuals import attribute, cycle_variation, periodicity_caveat, residual_analysis, stimulus_lines
 
+    from ..data.io import read_trials
+
+    trials = list(trials)
+    if not trials:
+        raise InputError("discover: no trials given")
+    if all(isinstance(t, (str, os.PathLike)) for t in trials):
+        trials = read_trials(trials)
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
 
