@@ -120,3 +120,14 @@ def test_a_file_without_the_amplitude_replicate_is_refused_before_any_fit(tmp_pa
     r = run("fit-frf", str(p), "--quiet", "--out", str(tmp_path / "run"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
     assert r.stderr.startswith(f"deccasadi: error: {p}: FRF study, eyes open: ") and "two tilt amplitudes" in r.stderr
+
+
+def test_the_data_folder_is_read_as_its_frf_file(tmp_path, freiburg_dir):
+    from deccasadi.experiments.freiburg import load_freiburg
+
+    by_folder = load_freiburg(path=freiburg_dir)
+    by_file = load_freiburg(path=freiburg_dir / "freiburg_np_frf.csv")
+    assert by_folder.keys() == by_file.keys() and len(by_file) > 0
+    assert all(np.array_equal(by_folder[k][s], by_file[k][s], equal_nan=True) for k in by_file for s in by_file[k])
+    with pytest.raises(InputError, match=f"^{tmp_path / 'freiburg_np_frf.csv'}: no such file"):
+        load_freiburg(path=tmp_path)

@@ -75,16 +75,18 @@ FRF_FITTED = ("g_ih", "g_gh", "g_ph", "g_eh", "g_ls", "t_ls", "g_ga", "g_pa", "g
 
 def load_freiburg(data_dir=None, path=None) -> dict:
     """{(subject, eyes): {(segment, amplitude): complex H (11,)}} from ``freiburg_np_frf.csv``
-    (or any FRF file of that schema, ``path``; ``data.frf_files``). Bins a file does not give
-    are NaN."""
+    (or any FRF file of that schema, ``path``; ``data.frf_files``; a folder as ``path`` is read
+    as ``data_dir``). Bins a file does not give are NaN."""
     from ..data.frf_files import read_frf_file
     from ..data.frf import F_BINS
 
+    if path is not None and Path(path).is_dir():  # the data folder given as the path
+        path, data_dir = None, path
     if path is None:
         d = Path(data_dir) if data_dir else default_data_dir()
         path = d / "freiburg_np_frf.csv"
         if not path.exists():
-            raise InputError(f"{path}: no such file (give --data DIR, the folder with freiburg_np_frf.csv)")
+            raise InputError(f"{path}: no such file (give the folder that holds freiburg_np_frf.csv, or an FRF file itself)")
     raw = read_frf_file(path)
     out = {}
     for key, dd in raw.items():
