@@ -254,6 +254,9 @@ def test_fingerprints_are_the_same_in_another_process_and_tell_values_apart(tmp_
          "b": {"z", "y", "x"}}
     assert outs == {fingerprint(v)}
     assert fingerprint(dict(v, f=[1, 2.0000000000000004, None, True])) == fingerprint(v)  # one ulp: the same
+    loop = {"x": 1.0}
+    loop["self"] = loop  # a cycle: fingerprinted, not a RecursionError
+    assert fingerprint(loop) == fingerprint(loop) != fingerprint({"x": 1.0})
     changed = [dict(v, f=[1, 2.000001, None, True]), dict(v, b={"x", "y"}),
                dict(v, p=ParameterSet.from_preset("start").replace(kp_a=0.5)), dict(v, f=[1.0, 2.0, None, True])]
     assert len({fingerprint(c) for c in changed} | {fingerprint(v)}) == 5

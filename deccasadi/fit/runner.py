@@ -49,11 +49,27 @@ def _rounded(a):
     return np.ascontiguousarray(np.stack(out) if len(out) > 1 else out[0])
 
 
-def _feed(h, o):
+def _feed(h, o, _open=None):
     """Feed a canonical encoding of ``o`` to the hash ``h``: equal values give equal bytes in
-    any process (dict and set order, string hashing and object addresses play no part)."""
+    any process (dict and set order, string hashing and object addresses play no part). An
+    object met again inside itself (a cycle) is fed as a marker."""
     import numpy as np
 
+    _open = set() if _open is None else _open
+    if isinstance(o, (dict, list, tuple, set, frozenset)) or hasattr(o, "__dict__"):
+        if id(o) in _open:
+            h.update(b"cycle;")
+            return
+        _open.add(id(o))
+        try:
+            _feed_(h, o, _open, np)
+        finally:
+            _open.discard(id(o))
+    else:
+        _feed_(h, o, _open, np)
+
+
+def _feed_(h, o, _open, np):
     if o is None or isinstance(o, (bool, str, bytes)):
         h.update(f"{type(o).__name__}:{o!r};".encode())
     elif isinstance(o, (int, np.integer)):
@@ -67,23 +83,23 @@ def _feed(h, o):
         h.update(f"d{len(o)}:".encode())
         for kd, v in sorted(((fingerprint(k), v) for k, v in o.items()), key=lambda t: t[0]):
             h.update(kd.encode())
-            _feed(h, v)
+            _feed(h, v, _open)
     elif isinstance(o, (set, frozenset)):
         h.update(f"s{len(o)}:".encode() + "".join(sorted(fingerprint(x) for x in o)).encode())
     elif isinstance(o, (list, tuple, np.ndarray)):
         h.update(f"l{len(o)}:".encode())
         for x in o:
-            _feed(h, x)
+            _feed(h, x, _open)
     elif isinstance(o, os.PathLike):
         h.update(f"p:{os.fspath(o)};".encode())
     elif dataclasses.is_dataclass(o) and not isinstance(o, type):
         h.update(f"o:{type(o).__qualname__}:".encode())
-        _feed(h, {f.name: getattr(o, f.name) for f in dataclasses.fields(o)})
+        _feed(h, {f.name: getattr(o, f.name) for f in dataclasses.fields(o)}, _open)
     elif callable(o) and hasattr(o, "__qualname__"):  # a function or a class: its name
         h.update(f"n:{getattr(o, '__module__', '')}.{o.__qualname__};".encode())
     elif hasattr(o, "__dict__"):
         h.update(f"o:{type(o).__qualname__}:".encode())
-        _feed(h, vars(o))
+        _feed(h, vars(o), _open)
     else:
         r = repr(o)
         h.update(f"r:{type(o).__qualname__}:{'' if ' at 0x' in r else r};".encode())
@@ -186,8 +202,10 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     """
     jpath = None
     done = {}
-    run_id = fingerprint(shared if identity is None else identity)
-    task_ids = {i: f"{run_id}:{fingerprint(p)}" for i, p in tasks}
+    task_ids = {}  # fingerprints, for a journal only
+    if run_dir is not None:
+        run_id = fingerprint(shared if identity is None else identity)
+        task_ids = {i: f"{run_id}:{fingerprint(p)}" for i, p in tasks}
     if run_dir is not None:
         from ..data.io import ensure_writable_dir
 
