@@ -203,3 +203,20 @@ def test_bad_problem_and_discovery_arguments_are_one_line(tmp_path):
         discover([])
     with pytest.raises(InputError, match=f"^{p}: discovery needs 8 cycles"):
         discover([str(p)])
+
+
+def test_header_fields_that_contradict_the_data_are_refused(tmp_path):
+    """``dt`` and ``cycles`` are said twice, by the header and by the data; a file whose two
+    disagree is refused naming the field (was: the header silently ignored)."""
+    from deccasadi.data.io import read_trial
+
+    t = np.arange(400) * 0.01
+    d = {c: np.zeros(400) for c in ("FS", "VS", "Fh", "Fs", "LS", "TS")}
+    ok = write_trial(tmp_path / "ok.csv", t, d, {"condition": "low", "period": 1.0, "dt": 0.01, "cycles": 4})
+    assert read_trial(ok).cycles == 4
+    for meta, words in (({"dt": 0.02}, "header field 'dt' is 0.02 but the data have 0.01 s"),
+                        ({"cycles": 8}, "header field 'cycles' is 8 but the data have 4"),
+                        ({"cycles": "many"}, "header field 'cycles' must be a number")):
+        p = write_trial(tmp_path / "bad.csv", t, d, {"condition": "low", "period": 1.0, **meta})
+        with pytest.raises(InputError, match=f"^{p}: {words}"):
+            read_trial(p)

@@ -18,7 +18,7 @@ visual-scene tilt (rad), ``Fh``/``Fs`` rod forces at hip and shoulder (N),
 lines (or a sidecar ``TRIAL.json`` with the same keys) give at least the
 ``condition`` name and the ``period`` (s) of the perturbation cycle; ``body``
 (a JSON object for :meth:`deccasadi.body.Body.from_json`) and any other keys are
-kept as metadata. The trial should hold whole cycles; the first is dropped when
+kept as metadata; ``dt`` and ``cycles``, when given, must agree with what the data say. The trial should hold whole cycles; the first is dropped when
 averaging. Reading never executes anything in the file.
 """
 from __future__ import annotations
@@ -235,6 +235,16 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
         raise InputError(f"{where}: {len(t)} samples hold less than two cycles of {n} (period {period:g} s)")
     if len(t) % n:
         raise InputError(f"{where}: {len(t)} samples are not a whole number of cycles of {n} (period {period:g} s)")
+    # header fields the data also say: a contradiction is refused, not one of them silently used
+    for k, have, fmt in (("dt", dt, "{:g} s"), ("cycles", len(t) // n, "{}")):
+        if k in meta:
+            try:
+                said = float(meta[k])
+            except (TypeError, ValueError):
+                raise InputError(f"{where}: header field {k!r} must be a number, got {meta[k]!r}") from None
+            if not abs(said - have) <= 1e-6 * abs(have):
+                raise InputError(f"{where}: header field {k!r} is {meta[k]} but the data have "
+                                 f"{fmt.format(have)} ({'column t' if k == 'dt' else 'samples / period'})")
     if expect_condition is not None and str(meta["condition"]) != expect_condition:
         raise InputError(f"{where}: condition is {meta['condition']!r}, expected {expect_condition!r}")
     # regular grid: store the exact multiples (removes rounding noise of printed times)
