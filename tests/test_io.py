@@ -133,6 +133,14 @@ def test_unknown_parameter_and_out_of_bounds(tmp_path):
         ParameterSet.from_file(p)
 
 
+def test_a_fit_frf_result_is_not_read_as_one_parameter_set(tmp_path):
+    p = tmp_path / "result.json"
+    p.write_text(json.dumps({"people": [{"params": {"kp_a": 900.0}}], "group": {"closed": {"params": {}}},
+                             "summary": {}}))
+    with pytest.raises(InputError, match=r"^.*result.json: a fit-frf result holds one parameter set per person"):
+        read_params_json(p)
+
+
 def test_malformed_json(tmp_path):
     p = tmp_path / "bad.json"
     p.write_text('{"w_f1": 0.9,, }')

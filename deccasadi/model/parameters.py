@@ -397,6 +397,9 @@ def read_params_json(path) -> dict[str, float]:
         data = data["params"]  # a fit's result.json
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a JSON object {{name: value}}")
+    if "people" in data and "group" in data and not any(k in REGISTRY for k in data):
+        raise InputError(f"{path}: a fit-frf result holds one parameter set per person (people[i].params) and per "
+                         "eye condition (group.EYES.params), not one; write the one you want as {name: value}")
     out = {}
     for k, v in data.items():
         out[k] = check_value(k, v, str(path))
