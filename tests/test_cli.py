@@ -46,6 +46,9 @@ def test_simulate_writes_a_readable_trial_with_noise_and_effect(tmp_path):
     (["simulate", "--params", "nosuch", "--condition", "high", "--out", "x.csv"], ["nosuch", "preset"]),
     (["simulate", "--condition", "high", "--effect", "activation_lagg", "--out", "x.csv"], ["activation_lagg", "did you mean"]),
     (["simulate", "--condition", "high", "--effect", "force_lag:tau=1", "--out", "x.csv"], ["no parameter 'tau'"]),
+    (["simulate", "--condition", "high", "--effect", "force_lag:tau_f=-1", "--out", "x.csv"],
+     ["--effect force_lag:tau_f=-1: parameter 'tau_f' = -1", "outside its bounds"]),
+    (["fit", "missing.csv", "--workers", "0", "--out", "r"], ["argument --workers: must be ≥ 1"]),
     (["simulate", "--condition", "high", "--noise", "-1", "--out", "x.csv"], ["--noise"]),
     (["fit", "missing.csv", "--out", "r"], ["missing.csv", "no such file"]),
 ])

@@ -558,4 +558,7 @@ def parse_effect_arg(arg: str) -> tuple[str, dict]:
                 vals[k] = float(v)
             except ValueError:
                 raise InputError(f"--effect {arg}: value of {k!r} must be a number, got {v!r}") from None
+            from .parameters import check_value
+
+            check_value(k, vals[k], f"--effect {arg}")  # its bounds, named on the option
     return name, vals
