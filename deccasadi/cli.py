@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FallError, InputError, at_least
+from .args import ArgumentParser, at_least
+from .errors import FallError, InputError
 from .sim.synthetic import simulate_trial
 
 __all__ = ["main"]
@@ -212,7 +213,7 @@ def cmd_fit_frf(args):
 
 
 def build_parser():
-    p = argparse.ArgumentParser(prog="deccasadi", description="Multisegmental DEC model of human balance in CasADi")
+    p = ArgumentParser(prog="deccasadi", description="Multisegmental DEC model of human balance in CasADi")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="cmd", required=True)
 

@@ -53,22 +53,3 @@ def read_json(path):
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-
-
-def at_least(lo, kind=int, strict=False):
-    """An argparse ``type``: a number (``kind``) ≥ ``lo`` (> with ``strict``); anything else
-    is argparse's usage error naming the option, before any work is done."""
-    import argparse
-    import math
-
-    def parse(text):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{'an integer' if kind is int else 'a number'} expected, got {text!r}")
-        if not math.isfinite(v) or (v <= lo if strict else v < lo):
-            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '≥'} {lo}, got {text!r}")
-        return v
-
-    parse.__name__ = kind.__name__  # argparse names the type in its messages
-    return parse

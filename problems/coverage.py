@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 from _common import problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -55,7 +55,7 @@ def _replicate(shared, index, payload):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--presets", default="subject1,subject3")
     ap.add_argument("--replicates", type=at_least(1), default=40)

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import discovery_zoo as zoo  # noqa: E402
 
 from deccasadi.model.parameters import FITTED  # noqa: E402
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 
 #: (name, effect, seed, inputs): every other input the zoo does not vary, one change or two per case
 CASES = [
@@ -48,7 +48,7 @@ QUICK = [("two 4-s conditions, correlated noise 20 ms", "force_lag", 7,
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workers", type=at_least(1), default=None)
     ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")

@@ -42,7 +42,7 @@ from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
 from deccasadi.loop.discover import intervals_given  # noqa: E402
 from deccasadi.loop.residuals import PERIODIC_RATIO  # noqa: E402
 from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
 VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
@@ -233,7 +233,7 @@ def judge(rec) -> dict:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--period", type=at_least(0.0, float, strict=True), default=8.0,

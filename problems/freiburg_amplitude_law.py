@@ -27,11 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--study", required=True, help="a freiburg_frf.py / fit-frf run directory")
     ap.add_argument("--scan", help="a freiburg_amplitude_scan.py run directory (its named parameters)")
     ap.add_argument("--candidates", help='per eyes: "closed:kd_a,kpas_a;open:g_ls" (or one list for both)')

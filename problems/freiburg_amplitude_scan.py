@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 
 QUICK_CANDIDATES = ("g_fs", "g_ls", "kp_a")
 #: the search model's 15 fitted parameters and the passive ankle and hip stiffness and damping
@@ -38,7 +38,7 @@ PASSIVE = ("kpas_a", "bpas_a", "kpas_h", "bpas_h")
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(default_data_dir()))
     ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
     ap.add_argument("--candidates", default=None, help="comma-separated parameters (default: the 15 fitted ones and the 4 passive ones)")

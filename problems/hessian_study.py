@@ -20,12 +20,13 @@ from deccasadi.model.parameters import ParameterSet  # noqa: E402
 from deccasadi.sim.simulator import Simulator  # noqa: E402
 from deccasadi.model.stimuli import condition  # noqa: E402
 from deccasadi.fit.transcription import BalRoomObjective, FitCondition, MultipleShooting  # noqa: E402
+from deccasadi.args import ArgumentParser  # noqa: E402
 
 FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)

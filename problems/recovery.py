@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.errors import FallError  # noqa: E402
@@ -47,7 +47,7 @@ def draw_truth(rng, td_min: float) -> dict:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--truths", type=at_least(1), default=8)
     ap.add_argument("--starts", type=at_least(1), default=4)

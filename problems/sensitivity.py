@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.errors import at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least  # noqa: E402
 from _common import FULL, QUICK, synthetic_conditions  # noqa: E402
 
 from deccasadi.metrics import vaf  # noqa: E402
@@ -26,7 +26,7 @@ from deccasadi.sim.simulator import Simulator  # noqa: E402
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--preset", default="subject1")
     ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4)

@@ -189,14 +189,15 @@ def test_a_study_script_refuses_a_bad_number_before_any_work(tmp_path, script, b
     reported its coverage band as met."""
     r = subprocess.run([sys.executable, str(ROOT / "problems" / script), *bad, "--out", str(tmp_path / "run")],
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and f"argument {bad[0]}: " in r.stderr.splitlines()[-1], r.stderr[-2000:]
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+    assert r.stderr.startswith(f"{script}: error: argument {bad[0]}: ")
     assert "Traceback" not in r.stderr and not (tmp_path / "run").exists()
 
 
 def test_at_least_parses_numbers_at_or_above_a_bound():
     import argparse
 
-    from deccasadi.errors import at_least
+    from deccasadi.args import at_least
 
     assert at_least(1)("3") == 3 and at_least(0.0, float)("0") == 0.0 and at_least(0.0, float, strict=True)("1e-3")
     for parse, text in ((at_least(1), "0"), (at_least(1), "1.5"), (at_least(0.0, float, strict=True), "0"),
