@@ -271,12 +271,6 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
 
     d = ensure_writable_dir(out)
     data = load_freiburg(path=path)
-    if subjects:
-        unknown = [s for s in subjects if not any(k[0] == s for k in data)]
-        if unknown:
-            from .errors import InputError
-
-            raise InputError(f"{path}: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
     from .errors import InputError
 
     try:

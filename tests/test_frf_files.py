@@ -131,3 +131,24 @@ def test_the_data_folder_is_read_as_its_frf_file(tmp_path, freiburg_dir):
     assert all(np.array_equal(by_folder[k][s], by_file[k][s], equal_nan=True) for k in by_file for s in by_file[k])
     with pytest.raises(InputError, match=f"^{tmp_path / 'freiburg_np_frf.csv'}: no such file"):
         load_freiburg(path=tmp_path)
+
+
+def test_study_inputs_are_checked_before_any_fit_and_crashed_records_keep_their_labels():
+    """Unknown subjects or fitted parameters, or eyes that are neither, are one line before the
+    group fit (an unknown fitted name failed every person's fit; unknown subjects ran nobody);
+    a person whose worker died is recorded with their subject and eyes (the summaries group by
+    them: was a KeyError ending the study)."""
+    from deccasadi.experiments.frf_fit import _labelled, frf_study
+    from deccasadi.fit.runner import _crashed
+
+    H = np.exp(-1j * np.arange(11))
+    data = {("AB", "open"): {("hip", 0.5): H, ("hip", 1.0): H}}
+    for kw, words in (({"subjects": ["ZZ"]}, "no subject 'ZZ' (known: AB)"),
+                      ({"fitted": ["g_xx"]}, "fitted parameter 'g_xx' is not a model parameter"),
+                      ({"eyes": "shut"}, "eyes 'shut' is not 'open' or 'closed'")):
+        with pytest.raises(InputError, match=words.replace("(", r"\(").replace(")", r"\)")):
+            frf_study(data, **kw)
+    tasks = [(0, ("AB", "open", {})), (1, ("CD", "closed", {}))]
+    recs = _labelled([{"index": 0, "success": True, "subject": "AB", "eyes": "open"}, _crashed(1, "died")], tasks,
+                     ("subject", "eyes"))
+    assert [(r["subject"], r["eyes"]) for r in recs] == [("AB", "open"), ("CD", "closed")] and recs[1]["crashed"]

@@ -1054,6 +1054,20 @@ def _share_above(records, key, baseline):
     return float(np.mean([a > b for a, b in pairs])) if pairs else None
 
 
+def _labelled(recs, tasks, names):
+    """Records with their task's labels (``names`` of the payload's leading items; None skips
+    one): a task whose worker died has a record of its index alone, and the study's summaries
+    group records by person and effect."""
+    payloads = dict(tasks)
+    for r in recs:
+        p = payloads.get(r.get("index"))
+        if p is not None:
+            for k, v in zip(names, p):
+                if k is not None:
+                    r.setdefault(k, v)
+    return recs
+
+
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
@@ -1073,10 +1087,24 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     from ..model.parameters import ParameterSet
 
     t0 = time.perf_counter()
+    from ..model.parameters import REGISTRY
+
     base = base or ParameterSet.from_preset("start")
+    eyes = (eyes,) if isinstance(eyes, str) else tuple(eyes)
+    bad = [e for e in eyes if e not in ("open", "closed")]
+    if bad:
+        raise InputError(f"FRF study: eyes {bad[0]!r} is not 'open' or 'closed'")
     eyes = [e for e in eyes if any(k[1] == e for k in data)]
     if not eyes:
         raise InputError("FRF study: no person has the requested eye condition")
+    if subjects is not None:
+        subjects = [subjects] if isinstance(subjects, str) else list(subjects)
+        unknown = [s for s in subjects if not any(k[0] == s for k in data)]
+        if unknown:
+            raise InputError(f"FRF study: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
+    for n in fitted or ():
+        if n not in REGISTRY:
+            raise InputError(f"FRF study: fitted parameter {n!r} is not a model parameter")
     for e in eyes:  # before the group fit: the noise estimate needs the amplitude replicate
         if not np.isfinite(noise_variance(data, e)):
             raise InputError(f"FRF study, eyes {e}: no person has one segment's FRF at two tilt amplitudes (the noise "
@@ -1129,7 +1157,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         shared.update(priors=priors, ml=ml)
     recs = run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                      executor=executor, scheduler=scheduler, label="people", journal="people.jsonl", persistent=True)
-    recs = sorted(recs, key=lambda r: r["index"])
+    recs = sorted(_labelled(recs, tasks, ("subject", "eyes")), key=lambda r: r["index"])
     prec = []
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
@@ -1153,6 +1181,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             prec = run_tasks(population_effect_task, shared, ptasks, workers=workers, run_dir=run_dir, resume=resume,
                              progress=progress, executor=executor, scheduler=scheduler, label="population effects",
                              journal="population_effects.jsonl", persistent=True)
+            prec = _labelled(prec, ptasks, ("subject", "eyes", None, "effect"))
     for r in recs:  # baselines (need everybody's data)
         s, e = r["subject"], r["eyes"]
         r["frf_vaf_ml"] = ml_vaf.get((s, e))  # the first pass's fit without the prior
