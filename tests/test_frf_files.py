@@ -138,8 +138,8 @@ def test_study_inputs_are_checked_before_any_fit_and_crashed_records_keep_their_
     group fit (an unknown fitted name failed every person's fit; unknown subjects ran nobody);
     a person whose worker died is recorded with their subject and eyes (the summaries group by
     them: was a KeyError ending the study)."""
-    from deccasadi.experiments.frf_fit import _labelled, frf_study
-    from deccasadi.fit.runner import _crashed
+    from deccasadi.experiments.frf_fit import frf_study
+    from deccasadi.fit.runner import _crashed, labelled
 
     H = np.exp(-1j * np.arange(11))
     data = {("AB", "open"): {("hip", 0.5): H, ("hip", 1.0): H}}
@@ -149,6 +149,6 @@ def test_study_inputs_are_checked_before_any_fit_and_crashed_records_keep_their_
         with pytest.raises(InputError, match=words.replace("(", r"\(").replace(")", r"\)")):
             frf_study(data, **kw)
     tasks = [(0, ("AB", "open", {})), (1, ("CD", "closed", {}))]
-    recs = _labelled([{"index": 0, "success": True, "subject": "AB", "eyes": "open"}, _crashed(1, "died")], tasks,
+    recs = labelled([{"index": 0, "success": True, "subject": "AB", "eyes": "open"}, _crashed(1, "died")], tasks,
                      ("subject", "eyes"))
     assert [(r["subject"], r["eyes"]) for r in recs] == [("AB", "open"), ("CD", "closed")] and recs[1]["crashed"]

@@ -533,7 +533,7 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
     person's held-out error is not worth a mechanism, however consistent)."""
     from scipy.stats import wilcoxon
 
-    from ..fit.runner import run_tasks
+    from ..fit.runner import labelled, run_tasks
     from ..model.parameters import REGISTRY, ParameterSet
 
     base = base or ParameterSet.from_preset("start")
@@ -564,6 +564,7 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
                         t1.append((len(t1), (s, e, data[(s, e)], name, a, b, pa)))
     f1 = run_tasks(law_factor_task, shared, t1, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                    label="amplitude law: factors", journal="law_factors.jsonl", persistent=True)
+    f1 = labelled(f1, t1, ("subject", "eyes", None, "parameter", "a", "b"))
     first = {(r["subject"], r["eyes"], r["parameter"], r["a"], r["b"]): r for r in f1 if r.get("success")}
     by_dir = _factors_by_direction(f1)
     t2 = []
@@ -575,6 +576,7 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
             t2.append((len(t2), (s, e, meas, name, a, b, pa, float(np.median(others)))))
     f2 = run_tasks(law_predict_task, shared, t2, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                    label="amplitude law: predictions", journal="law_predictions.jsonl", persistent=True)
+    f2 = labelled(f2, t2, ("subject", "eyes", None, "parameter", "a", "b"))
     loo = {(r["subject"], r["eyes"]): r.get("loo_group_mean") for r in records}
     out = {}
     for e in eyes_all:

@@ -1054,20 +1054,6 @@ def _share_above(records, key, baseline):
     return float(np.mean([a > b for a, b in pairs])) if pairs else None
 
 
-def _labelled(recs, tasks, names):
-    """Records with their task's labels (``names`` of the payload's leading items; None skips
-    one): a task whose worker died has a record of its index alone, and the study's summaries
-    group records by person and effect."""
-    payloads = dict(tasks)
-    for r in recs:
-        p = payloads.get(r.get("index"))
-        if p is not None:
-            for k, v in zip(names, p):
-                if k is not None:
-                    r.setdefault(k, v)
-    return recs
-
-
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
@@ -1083,7 +1069,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     import os
     import time
 
-    from ..fit.runner import run_tasks
+    from ..fit.runner import labelled, run_tasks
     from ..model.parameters import ParameterSet
 
     t0 = time.perf_counter()
@@ -1157,7 +1143,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         shared.update(priors=priors, ml=ml)
     recs = run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                      executor=executor, scheduler=scheduler, label="people", journal="people.jsonl", persistent=True)
-    recs = sorted(_labelled(recs, tasks, ("subject", "eyes")), key=lambda r: r["index"])
+    recs = sorted(labelled(recs, tasks, ("subject", "eyes")), key=lambda r: r["index"])
     prec = []
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
@@ -1181,7 +1167,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             prec = run_tasks(population_effect_task, shared, ptasks, workers=workers, run_dir=run_dir, resume=resume,
                              progress=progress, executor=executor, scheduler=scheduler, label="population effects",
                              journal="population_effects.jsonl", persistent=True)
-            prec = _labelled(prec, ptasks, ("subject", "eyes", None, "effect"))
+            prec = labelled(prec, ptasks, ("subject", "eyes", None, "effect"))
     for r in recs:  # baselines (need everybody's data)
         s, e = r["subject"], r["eyes"]
         r["frf_vaf_ml"] = ml_vaf.get((s, e))  # the first pass's fit without the prior

@@ -28,7 +28,7 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint"]
+__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled"]
 
 
 _MANTISSA_BITS = 33  # about 10 significant digits
@@ -177,6 +177,20 @@ def _child(conn, fn, shared, index, payload, args):
         rec = _crashed(index, f"{type(e).__name__}: {e}")
     conn.send(rec)
     conn.close()
+
+
+def labelled(records, tasks, names):
+    """``records`` with their task's labels (``names`` of the payload's leading items, None
+    skipping one) where a record lacks them: a task whose worker died has a record of its index
+    alone, and callers group records by those labels."""
+    payloads = dict(tasks)
+    for r in records:
+        p = payloads.get(r.get("index"))
+        if p is not None:
+            for k, v in zip(names, p):
+                if k is not None:
+                    r.setdefault(k, v)
+    return records
 
 
 def _crashed(index, reason, **extra):
