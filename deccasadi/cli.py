@@ -5,7 +5,6 @@ status 2; ``--debug`` shows the traceback instead.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import warnings
