@@ -18,8 +18,9 @@ visual-scene tilt (rad), ``Fh``/``Fs`` rod forces at hip and shoulder (N),
 lines (or a sidecar ``TRIAL.json`` with the same keys) give at least the
 ``condition`` name and the ``period`` (s) of the perturbation cycle; ``body``
 (a JSON object for :meth:`deccasadi.body.Body.from_json`) and any other keys are
-kept as metadata; ``dt`` and ``cycles``, when given, must agree with what the data say. The trial should hold whole cycles; the first is dropped when
-averaging. Reading never executes anything in the file.
+kept as metadata; ``dt`` and ``cycles``, when given, must agree with what the data
+say. The trial should hold whole cycles; the first is dropped when averaging. Reading
+never executes anything in the file.
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ as it finishes so that an interrupted run can be resumed.
 from __future__ import annotations
 
 import json
+import numbers
 import os
 import time
 import traceback
@@ -110,7 +111,7 @@ class IdentificationProblem:
         for k, w in (weights or {}).items():
             if k not in ("LS", "TS"):
                 raise InputError(f"problem: weights: {k!r} is not a measured signal (LS, TS)")
-            if not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+            if isinstance(w, bool) or not isinstance(w, numbers.Real) or not np.isfinite(w) or w < 0:
                 raise InputError(f"problem: weights: {k} = {w!r} must be a finite number >= 0")
         self.weights = {"LS": 1.0, "TS": 1.0, **{k: float(w) for k, w in (weights or {}).items()}}
         self.relative = bool(relative)
