@@ -54,10 +54,6 @@ def cmd_simulate(args):
 
     params, body = _params_and_body(args)
     effects, evals = _effects_from_args(args.effect)
-    if args.noise < 0:
-        raise InputError(f"--noise must be >= 0, got {args.noise}")
-    if args.cycles < 2:
-        raise InputError(f"--cycles must be at least 2 (the first is dropped when averaging), got {args.cycles}")
     t, data, meta = simulate_trial(params, body, args.condition, args.cycles, args.noise, args.seed, effects, evals,
                                    args.dt)
     meta["params"] = args.params
@@ -229,8 +225,8 @@ def build_parser():
     s.add_argument("--params", default="start", help="preset name or {name: value} JSON file")
     s.add_argument("--body", help="body JSON ({height, mass} or segment values)")
     s.add_argument("--condition", required=True, choices=("low", "med", "high"))
-    s.add_argument("--cycles", type=int, default=8)
-    s.add_argument("--noise", type=float, default=0.0, help="measurement noise SD on LS and TS (rad)")
+    s.add_argument("--cycles", type=at_least(2), default=8, help="at least 2 (the first is dropped when averaging)")
+    s.add_argument("--noise", type=at_least(0.0, float), default=0.0, help="measurement noise SD on LS and TS (rad)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--effect", action="append", help="NAME or NAME:PARAM=VALUE (repeatable)")
     s.add_argument("--dt", type=float, default=0.01, help="model step and output sampling (s)")

@@ -291,7 +291,7 @@ def trials_body(trials):
     that disagree (beyond float formatting, relative 1e-9) are refused naming the field."""
     from dataclasses import asdict
 
-    bodies = [(tr, tr.body()) for tr in trials if tr.body() is not None]
+    bodies = [(tr, b) for tr in trials if (b := tr.body()) is not None]
     if not bodies:
         return None
     first, body = bodies[0]

@@ -1070,11 +1070,9 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     import time
 
     from ..fit.runner import labelled, run_tasks
-    from ..model.parameters import ParameterSet
+    from ..model.parameters import ParameterSet, _check_name
 
     t0 = time.perf_counter()
-    from ..model.parameters import REGISTRY
-
     base = base or ParameterSet.from_preset("start")
     eyes = (eyes,) if isinstance(eyes, str) else tuple(eyes)
     bad = [e for e in eyes if e not in ("open", "closed")]
@@ -1089,21 +1087,20 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         if unknown:
             raise InputError(f"FRF study: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
     for n in fitted or ():
-        if n not in REGISTRY:
-            raise InputError(f"FRF study: fitted parameter {n!r} is not a model parameter")
+        _check_name(n, "FRF study: fitted")
+    nvar = {e: noise_variance(data, e) for e in eyes}
     for e in eyes:  # before the group fit: the noise estimate needs the amplitude replicate
-        if not np.isfinite(noise_variance(data, e)):
+        if not np.isfinite(nvar[e]):
             raise InputError(f"FRF study, eyes {e}: no person has one segment's FRF at two tilt amplitudes (the noise "
                              "estimate, the noise ceiling and the held-out amplitude need the replicate; --eyes leaves a condition out)")
     group, fitted_by_eyes, ident = {}, {}, {}
     for e in eyes:
         group[e] = fit_group(data, e, base, max_iter=4 * max_iter, n_random=group_starts - 2, seed=seed)
         g = group[e]
-        nv = noise_variance(data, e)
         if fitted is not None:
             fitted_by_eyes[e] = tuple(fitted)
         else:
-            ch = choose_fitted(e, base, g["params"], nv)
+            ch = choose_fitted(e, base, g["params"], nvar[e])
             ident[e] = ch
             fitted_by_eyes[e] = ch["fitted"]
     keys = sorted(k for k in data if k[1] in eyes and (subjects is None or k[0] in subjects))
@@ -1134,7 +1131,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         for e in eyes:
             th_e = {s: t for (s, ee), t in ml.items() if ee == e}
             n_prior[e] = len(th_e)
-            fb = float(np.sqrt(noise_variance(data, e)))
+            fb = float(np.sqrt(nvar[e]))
             for s, ee in keys:
                 if ee == e:
                     pr = population_prior(th_e, s, person_noise_sd(data, s, e, fb))

@@ -28,6 +28,8 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled"]
 
 
@@ -38,8 +40,6 @@ def _rounded(a):
     """Floats (real or complex) as doubles rounded to ``_MANTISSA_BITS`` bits of mantissa: a
     value recomputed with rounding noise in its last bits (a fit in another process, an array
     summed at another alignment) fingerprints as the value it is."""
-    import numpy as np
-
     a = np.asarray(a)
     parts = (a.real, a.imag) if a.dtype.kind == "c" else (a,)
     out = []
@@ -49,33 +49,22 @@ def _rounded(a):
     return np.ascontiguousarray(np.stack(out) if len(out) > 1 else out[0])
 
 
-def _feed(h, o, _open=None):
+def _feed(h, o, _open=frozenset()):
     """Feed a canonical encoding of ``o`` to the hash ``h``: equal values give equal bytes in
-    any process (dict and set order, string hashing and object addresses play no part). An
-    object met again inside itself (a cycle) is fed as a marker."""
-    import numpy as np
-
-    _open = set() if _open is None else _open
+    any process (dict and set order, string hashing and object addresses play no part).
+    ``_open``: the ids of the containers being fed; one met again inside itself (a cycle) is
+    fed as a marker."""
     if isinstance(o, (dict, list, tuple, set, frozenset)) or hasattr(o, "__dict__"):
         if id(o) in _open:
             h.update(b"cycle;")
             return
-        _open.add(id(o))
-        try:
-            _feed_(h, o, _open, np)
-        finally:
-            _open.discard(id(o))
-    else:
-        _feed_(h, o, _open, np)
-
-
-def _feed_(h, o, _open, np):
+        _open = _open | {id(o)}
     if o is None or isinstance(o, (bool, str, bytes)):
         h.update(f"{type(o).__name__}:{o!r};".encode())
     elif isinstance(o, (int, np.integer)):
         h.update(f"i:{int(o)};".encode())
     elif isinstance(o, (float, np.floating, complex, np.complexfloating)):
-        h.update(b"f:" + _rounded(np.asarray(o)).tobytes())
+        h.update(b"f:" + _rounded(o).tobytes())
     elif isinstance(o, np.ndarray) and o.dtype != object:
         h.update(f"a:{o.dtype.kind}{o.shape};".encode())
         h.update(_rounded(o).tobytes() if o.dtype.kind in "fc" else np.ascontiguousarray(o).tobytes())
@@ -218,10 +207,10 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     done = {}
     task_ids = {}  # fingerprints, for a journal only
     if run_dir is not None:
+        from ..data.io import ensure_writable_dir
+
         run_id = fingerprint(shared if identity is None else identity)
         task_ids = {i: f"{run_id}:{fingerprint(p)}" for i, p in tasks}
-    if run_dir is not None:
-        from ..data.io import ensure_writable_dir
 
         ensure_writable_dir(run_dir)
         jpath = Path(run_dir) / journal

@@ -65,7 +65,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
-from ..data.io import trials_body
+from ..data.io import read_trials, trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
 __all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates",
@@ -466,8 +466,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from .oscillation import diagnose as diagnose_oscillation
     from .oscillation import sentence as oscillation_sentence
     from .residuals import attribute, cycle_variation, periodicity_caveat, residual_analysis, stimulus_lines
-
-    from ..data.io import read_trials
 
     trials = list(trials)
     if not trials:
