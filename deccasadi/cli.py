@@ -189,12 +189,11 @@ def cmd_fit_frf(args):
     args.resume = _run_dir(args)
     eyes = ("closed", "open") if args.eyes == "both" else (args.eyes,)
     subjects = [x.strip() for x in args.subjects.split(",") if x.strip()] if args.subjects else None
-    fitted = tuple(x.strip() for x in args.fitted.split(",")) if args.fitted else None
-    if fitted:
-        from .model.parameters import _check_name
+    fitted = None
+    if args.fitted is not None:
+        from .model.parameters import check_fitted
 
-        for n in fitted:
-            _check_name(n, "--fitted")
+        fitted = check_fitted([x.strip() for x in args.fitted.split(",") if x.strip()], "--fitted")
     res = run_fit_frf(args.frfs, args.out, eyes=eyes, discover=args.discover, subjects=subjects, workers=args.workers,
                       resume=args.resume, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
                       fitted=fitted, prior=not args.no_prior)

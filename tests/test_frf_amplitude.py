@@ -108,7 +108,7 @@ def test_bad_input_gets_one_line_errors():
     one = {("S1", "closed"): {k: v for k, v in _data(noise=0.0)[("S1", "closed")].items() if k[1] == 1.0}}
     with pytest.raises(InputError, match="one amplitude"):
         _scan(one)
-    with pytest.raises(InputError, match="'k_xx' is not a model parameter"):
+    with pytest.raises(InputError, match="unknown parameter 'k_xx'"):
         amplitude_scan(_data(noise=0.0), "closed", base=BASE, group={"params": {}}, fitted=FITTED, candidates=("k_xx",))
     with pytest.raises(InputError, match="nobody has eye condition"):
         amplitude_scan(_data(noise=0.0), "open", base=BASE, group={"params": {}}, fitted=FITTED)

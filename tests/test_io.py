@@ -213,6 +213,27 @@ def test_bad_problem_and_discovery_arguments_are_one_line(tmp_path):
         discover([str(p)])
 
 
+def test_fitted_names_are_checked_not_guessed(tmp_path):
+    """An empty list is refused (it used to mean the default 22), a repeated name too (it made
+    two decision variables of one parameter), one name given as a string is that name (it was
+    split into letters), a wrong case gets the right name suggested, and an effect parameter
+    whose effect is off is named before any fit starts."""
+    from deccasadi.fit.identify import IdentificationProblem
+
+    p = _trial(tmp_path)
+    with pytest.raises(InputError, match="^problem: fitted is empty"):
+        IdentificationProblem.from_trials([p], fitted=[])
+    with pytest.raises(InputError, match="^problem: fitted names 'g_ih' twice"):
+        IdentificationProblem.from_trials([p], fitted=["g_ih", "t_ih", "g_ih"])
+    assert IdentificationProblem.from_trials([p], fitted="g_ih").fitted == ("g_ih",)
+    with pytest.raises(InputError, match="unknown parameter 'G_IH' \\(did you mean 'g_ih'\\?\\)"):
+        IdentificationProblem.from_trials([p], fitted=["G_IH"])
+    with pytest.raises(InputError, match="'tau_f' belongs to the effect 'force_lag'"):
+        IdentificationProblem.from_trials([p], fitted=["tau_f"])
+    with pytest.raises(InputError, match="fitted holds 3"):
+        IdentificationProblem.from_trials([p], fitted=[3])
+
+
 def test_header_fields_that_contradict_the_data_are_refused(tmp_path):
     """``dt`` and ``cycles`` are said twice, by the header and by the data; a file whose two
     disagree is refused naming the field (was: the header silently ignored)."""

@@ -329,12 +329,10 @@ def amplitude_scan(data: dict, eyes: str, base=None, group=None, candidates=None
     amps = sorted({a for _, a in G})
     if len(amps) < 2:
         raise InputError(f"amplitude scan: the {eyes}-eyes data hold one amplitude ({amps}); two are needed")
-    from ..model.parameters import REGISTRY
+    from ..model.parameters import check_fitted
 
-    candidates = tuple(fitted if candidates is None else candidates)
-    bad = [c for c in candidates if c not in REGISTRY]
-    if bad:
-        raise InputError(f"amplitude scan: candidate {bad[0]!r} is not a model parameter")
+    fitted = check_fitted(fitted, "amplitude scan")
+    candidates = check_fitted(candidates, "amplitude scan", default=fitted, what="candidates")
     # a candidate outside the fitted set (e.g. a passive stiffness) is fitted shared as well, so
     # that its split is nested in the shared model
     fitted = tuple(fitted) + tuple(c for c in candidates if c not in fitted)
@@ -534,15 +532,14 @@ def amplitude_law(data: dict, records: list, group: dict, candidates, base=None,
     from scipy.stats import wilcoxon
 
     from ..fit.runner import labelled, run_tasks
-    from ..model.parameters import REGISTRY, ParameterSet
+    from ..model.parameters import ParameterSet, check_fitted
 
     base = base or ParameterSet.from_preset("start")
     eyes_all = sorted({r["eyes"] for r in records if r.get("success")})
     cands = {e: tuple(candidates.get(e, ()) if isinstance(candidates, dict) else candidates) for e in eyes_all}
     for e, cs in cands.items():
-        bad = [c for c in cs if c not in REGISTRY]
-        if bad:
-            raise InputError(f"amplitude law: candidate {bad[0]!r} is not a model parameter")
+        if cs:
+            check_fitted(cs, f"amplitude law, eyes {e}", what="candidates")
         if e not in group:
             raise InputError(f"amplitude law: no group fit for eyes {e!r}")
     people = {}

@@ -1070,7 +1070,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     import time
 
     from ..fit.runner import labelled, run_tasks
-    from ..model.parameters import ParameterSet, _check_name
+    from ..model.parameters import ParameterSet, check_fitted
 
     t0 = time.perf_counter()
     base = base or ParameterSet.from_preset("start")
@@ -1086,8 +1086,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         unknown = [s for s in subjects if not any(k[0] == s for k in data)]
         if unknown:
             raise InputError(f"FRF study: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
-    for n in fitted or ():
-        _check_name(n, "FRF study: fitted")
+    if fitted is not None:
+        fitted = check_fitted(fitted, "FRF study")
     nvar = {e: noise_variance(data, e) for e in eyes}
     for e in eyes:  # before the group fit: the noise estimate needs the amplitude replicate
         if not np.isfinite(nvar[e]):

@@ -32,7 +32,7 @@ from ..model.dec import ModelSpec
 from ..jsonio import jsonable
 from ..errors import FallError, InputError, NotFittedError
 from ..metrics import vaf
-from ..model.parameters import FITTED, REGISTRY, ParameterSet
+from ..model.parameters import REGISTRY, ParameterSet, check_fitted
 
 __all__ = ["IdentificationProblem", "IdentificationResult", "draw_starts", "fit", "METHODS"]
 
@@ -97,11 +97,13 @@ class IdentificationProblem:
             raise InputError(f"problem: condition {[n for n in names if names.count(n) > 1][0]!r} given twice")
         self.conditions = list(conditions)
         self.base = base if base is not None else ParameterSet.from_preset("start")
-        self.fitted = tuple(fitted or FITTED)
-        for n in self.fitted:
-            if n not in REGISTRY:
-                raise InputError(f"problem: unknown parameter {n!r}")
+        self.fitted = check_fitted(fitted, "problem")
         self.spec = spec or ModelSpec()
+        for n in self.fitted:
+            eff = REGISTRY[n].effect
+            if eff and eff not in self.spec.effects:
+                raise InputError(f"problem: fitted parameter {n!r} belongs to the effect {eff!r}, which the model "
+                                 f"spec does not switch on (effects: {', '.join(self.spec.effects) or 'none'})")
         for c in self.conditions:
             if abs(c.stimulus.dt - self.spec.dt) > 1e-12:
                 raise InputError(f"problem: condition {c.name} is on a {c.stimulus.dt} s grid, the model on {self.spec.dt} s")

@@ -81,7 +81,7 @@ class MultipleShooting:
                  relative=True, hessian="gauss-newton", threads=2, damping=1e-8, damping_rel=1e-1,
                  sensitivities="structured", fit_every=1, stall_tol=0.01, stall_iter=5, formulation="auto",
                  log="auto", polish=True, polish_nfev=150, polish_ftol=1e-10):
-        from ..model.parameters import FITTED
+        from ..model.parameters import check_fitted
 
         if not isinstance(objective, Objective):
             if not objective:
@@ -100,7 +100,7 @@ class MultipleShooting:
         self.polish, self.polish_nfev, self.polish_ftol = bool(polish), int(polish_nfev), float(polish_ftol)
         self.threads = threads
         t0 = time.perf_counter()
-        self.par = Parametrization(self.model, base, tuple(fitted or FITTED), log)
+        self.par = Parametrization(self.model, base, check_fitted(fitted, "fit"), log)
         self.fitted = self.par.names
         lengths = [U.shape[1] for _, U in objective.trials]
         self.L = int(interval or objective.default_interval or np.gcd.reduce(lengths))

@@ -226,13 +226,40 @@ def fitted_names() -> tuple[str, ...]:
     return FITTED
 
 
+def check_fitted(fitted, where: str, default=FITTED, what: str = "fitted") -> tuple[str, ...]:
+    """The names of the parameters to fit, checked: ``None`` is ``default``; one name (a
+    string) is that name; otherwise a non-empty collection of distinct registry names (an
+    unknown one with a did-you-mean). An empty list is refused, not read as the default: a
+    user who asked to fit nothing did not ask for the 22. ``what`` names the list in the
+    messages (e.g. "candidates")."""
+    if fitted is None:
+        return tuple(default)
+    if isinstance(fitted, str):
+        fitted = (fitted,)
+    try:
+        names = tuple(fitted)
+    except TypeError:
+        raise InputError(f"{where}: {what} must be a list of parameter names, got {fitted!r}") from None
+    if not names:
+        raise InputError(f"{where}: {what} is empty (leave it out for the default {len(default)})")
+    for n in names:
+        if not isinstance(n, str):
+            raise InputError(f"{where}: {what} holds {n!r}, not a parameter name")
+        _check_name(n, where)
+    twice = [n for i, n in enumerate(names) if n in names[:i]]
+    if twice:
+        raise InputError(f"{where}: {what} names {twice[0]!r} twice")
+    return names
+
+
 def _check_name(name: str, where: str) -> Parameter:
     try:
         return REGISTRY[name]
     except KeyError:
         import difflib
 
-        close = difflib.get_close_matches(name, REGISTRY, n=1)
+        same_case = [k for k in REGISTRY if k.lower() == str(name).lower()]
+        close = same_case or difflib.get_close_matches(str(name), REGISTRY, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise InputError(f"{where}: unknown parameter {name!r}{hint}") from None
 
