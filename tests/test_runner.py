@@ -41,6 +41,25 @@ def test_dying_and_failing_workers_are_recorded_and_the_run_goes_on(tmp_path):
         assert sorted(r["index"] for r in read_journal(d / "starts.jsonl")) == [0, 1, 2, 3, 4]
 
 
+def test_in_process_a_raising_task_is_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
+    """In-process (one worker, DECCASADI_INPROCESS=1, as inside a daemonic worker) a task that
+    raises is a crashed record like in a worker process, journalled; the tasks after it run."""
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    recs = run_tasks(_work, "x", [(0, "ok"), (1, "raise"), (2, "ok")], workers=1, run_dir=tmp_path)
+    assert [r["success"] for r in recs] == [True, False, True]
+    assert recs[1]["crashed"] and recs[1]["reason"] == "RuntimeError: boom"
+    assert [r["index"] for r in read_journal(tmp_path / "starts.jsonl")] == [0, 1, 2]
+
+    def interrupted(shared, i, p):
+        if i == 1:
+            raise KeyboardInterrupt
+        return _work(shared, i, p)
+
+    with pytest.raises(KeyboardInterrupt):  # an interrupt ends the run; what was done is kept
+        run_tasks(interrupted, "x", [(0, "ok"), (1, "ok"), (2, "ok")], workers=1, run_dir=tmp_path / "b")
+    assert [r["index"] for r in read_journal(tmp_path / "b" / "starts.jsonl")] == [0]
+
+
 @pytest.mark.parametrize("persistent", [False, True])
 def test_a_worker_killed_from_outside_fails_its_task_and_the_run_finishes(tmp_path, persistent):
     """SIGKILL sent by another process to the child (not the parent) while it works on a task."""

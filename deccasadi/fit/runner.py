@@ -159,12 +159,18 @@ def _append(path, rec):
     append_line(path, rec)
 
 
-def _child(conn, fn, shared, index, payload, args):
+def _call(fn, shared, index, payload, args, catch=BaseException):
+    """One task's record; a task that raises (the task functions record their own failures,
+    so this is a bug or an unforeseen input) gets a crashed record naming the exception
+    instead of ending the run and the other tasks with it."""
     try:
-        rec = fn(shared, index, payload, *args)
-    except BaseException as e:  # pragma: no cover - fn records its own failures
-        rec = _crashed(index, f"{type(e).__name__}: {e}")
-    conn.send(rec)
+        return fn(shared, index, payload, *args)
+    except catch as e:
+        return _crashed(index, f"{type(e).__name__}: {e}"[:300])
+
+
+def _child(conn, fn, shared, index, payload, args):
+    conn.send(_call(fn, shared, index, payload, args))
     conn.close()
 
 
@@ -253,8 +259,8 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
 
             # a worker's own tasks run in it: a daemonic process cannot start children
             if mp.current_process().daemon or (workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1"):
-                for i, p in todo:
-                    finish(fn(shared, i, p, *args))
+                for i, p in todo:  # an interrupt (Ctrl-C) still ends the run: the journal keeps what is done
+                    finish(_call(fn, shared, i, p, args, catch=Exception))
             elif persistent:
                 _run_pool(fn, shared, todo, args, max(1, int(workers)), finish)
             else:
@@ -359,11 +365,7 @@ def _pool_worker(conn, fn, shared, args):
         if job is None:
             return
         index, payload = job
-        try:
-            rec = fn(shared, index, payload, *args)
-        except BaseException as e:  # pragma: no cover - fn records its own failures
-            rec = _crashed(index, f"{type(e).__name__}: {e}")
-        conn.send(rec)
+        conn.send(_call(fn, shared, index, payload, args))
 
 
 def _run_pool(fn, shared, todo, args, workers, finish):
