@@ -270,17 +270,14 @@ def main(argv=None):
     if a.cases:
         keep = case_indices(a.cases, len(cases))
         tasks = [t for t in tasks if t[0] in keep]
-    if a.report_only:
-        from deccasadi.fit.runner import read_journal
-
-        last = {r.get("index"): r for r in read_journal(out / "cases.jsonl")}  # a later line wins
-        have = {i for i, r in last.items() if not r.get("crashed")}  # a crashed case would be rerun: left out
-        tasks = [t for t in tasks if t[0] in have]
-        a.resume = True
-    cases = [payload[0] for _, payload in tasks]  # the cases this run covers
     t0 = time.perf_counter()
+    # --report-only: the journal's cases of this zoo (crashed ones and another run's left out), none run
     recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
-                     resume=a.resume, progress=True, label="cases", journal="cases.jsonl")
+                     resume=a.resume, progress=not a.report_only, label="cases", journal="cases.jsonl",
+                     journalled_only=a.report_only)
+    if a.report_only:
+        tasks = [t for t in tasks if t[0] in {r["index"] for r in recs}]
+    cases = [payload[0] for _, payload in tasks]  # the cases this run covers
     recs = sorted(recs, key=lambda r: r["index"])
     payloads = dict(tasks)
     for r in recs:

@@ -253,6 +253,28 @@ def test_a_resumed_journal_of_another_run_is_redone_not_read(tmp_path):
     assert recs[0]["objective"] == 9.0  # resumed, not rerun
 
 
+def test_journalled_only_reports_this_runs_records_and_runs_nothing(tmp_path):
+    """A partial report (``journalled_only``): this run's finished records; a crashed one, one
+    written by another run and a task not in the journal are left out, and no task is run."""
+    def never(shared, i, p):
+        raise AssertionError("a task was run")
+
+    shared = {"data": [1.0, 2.0]}
+    run_tasks(_plus, shared, [(0, "ok"), (1, "ok")], workers=1, run_dir=tmp_path)
+    j = tmp_path / "starts.jsonl"
+    with j.open("a") as f:
+        f.write(json.dumps({"index": 2, "success": False, "crashed": True, "reason": "x"}) + "\n")
+    recs = run_tasks(never, shared, [(0, "ok"), (1, "ok"), (2, "ok"), (3, "ok")], run_dir=tmp_path,
+                     journalled_only=True)
+    assert sorted(r["index"] for r in recs) == [0, 1]
+    with pytest.warns(RuntimeWarning, match="written by another run"):
+        recs = run_tasks(never, {"data": [1.0, 3.0]}, [(0, "ok"), (1, "ok")], run_dir=tmp_path,
+                         journalled_only=True)
+    assert recs == []
+    with pytest.raises(ValueError, match="needs a run_dir"):
+        run_tasks(never, shared, [(0, "ok")], journalled_only=True)
+
+
 def test_fingerprints_are_the_same_in_another_process_and_tell_values_apart(tmp_path):
     """Against an independent process with another string-hash seed (set and dict order,
     object addresses): equal values, equal fingerprints; a changed element, another one."""

@@ -194,7 +194,8 @@ def _crashed(index, reason, **extra):
 
 
 def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, progress=False, executor="local",
-              scheduler=None, label="tasks", journal="starts.jsonl", persistent=False, identity=None) -> list:
+              scheduler=None, label="tasks", journal="starts.jsonl", persistent=False, identity=None,
+              journalled_only=False) -> list:
     """Run ``fn(shared, index, payload, *args)`` for each ``(index, payload)`` in ``tasks``.
 
     ``persistent``: the local workers live for the whole run and take task after task (for
@@ -207,8 +208,14 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     journalled record whose ``task_id`` is not its task's is redone (one warning naming the
     journal, how many and an example); a record without one (a journal written before
     fingerprints) is taken as it is.
+    ``journalled_only``: return this run's records in the journal (``run_dir``, resumed) and run
+    nothing — a partial report that never starts a task (crashed and foreign records are left out).
     Returns the list of records (dicts with at least ``index`` and ``success``).
     """
+    if journalled_only:
+        if run_dir is None:
+            raise ValueError("run_tasks: journalled_only needs a run_dir")
+        resume = True
     jpath = None
     done = {}
     task_ids = {}  # fingerprints, for a journal only
@@ -232,6 +239,8 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
             jpath.unlink()
     todo = [(i, p) for i, p in tasks if i not in done]
     records = [done[i] for i, _ in tasks if i in done]
+    if journalled_only:
+        return records
     bar = None
     if progress:
         from tqdm.auto import tqdm
