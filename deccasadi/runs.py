@@ -271,16 +271,11 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
 
     d = ensure_writable_dir(out)
     data = load_freiburg(path=path)
-    from .errors import InputError
-
-    try:
-        res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume,
-                        progress=progress, executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter,
-                        subjects=subjects, prior=prior, prior_people=prior_people)
-    except InputError as e:  # a study-level problem with the data: name the file
-        if str(e).startswith("FRF study"):
-            raise InputError(f"{path}: {e}") from None
-        raise
+    # a study-level problem with the data names the file
+    res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume,
+                    progress=progress, executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter,
+                    subjects=subjects, prior=prior, prior_people=prior_people,
+                    where="FRF study" if path is None else f"{path}: FRF study")
     S = res["summary"]
     figs = [save(frf_vaf_against_ceiling(res["people"]), d / "frf_vaf_vs_ceiling.png")]
     for e, g in res["group"].items():

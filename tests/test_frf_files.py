@@ -144,7 +144,7 @@ def test_study_inputs_are_checked_before_any_fit_and_crashed_records_keep_their_
     H = np.exp(-1j * np.arange(11))
     data = {("AB", "open"): {("hip", 0.5): H, ("hip", 1.0): H}}
     for kw, words in (({"subjects": ["ZZ"]}, "no subject 'ZZ' (known: AB)"),
-                      ({"fitted": ["g_xx"]}, "FRF study: fitted: unknown parameter 'g_xx'"),
+                      ({"fitted": ["g_xx"]}, "FRF study: unknown parameter 'g_xx'"),
                       ({"eyes": "shut"}, "eyes 'shut' is not 'open' or 'closed'")):
         with pytest.raises(InputError, match=words.replace("(", r"\(").replace(")", r"\)")):
             frf_study(data, **kw)

@@ -1057,7 +1057,7 @@ def _share_above(records, key, baseline):
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
-              prior_people=None, population_effects=FRF_POPULATION_EFFECTS) -> dict:
+              prior_people=None, population_effects=FRF_POPULATION_EFFECTS, where="FRF study") -> dict:
     """The whole FRF analysis of a data set (``load_freiburg`` form): group fits, the fitted set
     decided by the data, per-person fits with held-out amplitudes and the loop, baselines and
     population tests. ``subjects`` limits the per-person fits (the group fits and the
@@ -1065,7 +1065,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     empirical-Bayes population prior (:func:`population_prior`) from a first pass of
     maximum-likelihood fits of everybody (or of the first ``prior_people`` people per eye
     condition, plus the ones fitted). Returns plain data (``people``, ``group``, ``summary``);
-    figures and the report are written by the application layer (``runs.run_fit_frf``)."""
+    figures and the report are written by the application layer (``runs.run_fit_frf``).
+    ``where`` begins the one-line errors (the application layer names the data file)."""
     import os
     import time
 
@@ -1077,21 +1078,21 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     eyes = (eyes,) if isinstance(eyes, str) else tuple(eyes)
     bad = [e for e in eyes if e not in ("open", "closed")]
     if bad:
-        raise InputError(f"FRF study: eyes {bad[0]!r} is not 'open' or 'closed'")
+        raise InputError(f"{where}: eyes {bad[0]!r} is not 'open' or 'closed'")
     eyes = [e for e in eyes if any(k[1] == e for k in data)]
     if not eyes:
-        raise InputError("FRF study: no person has the requested eye condition")
+        raise InputError(f"{where}: no person has the requested eye condition")
     if subjects is not None:
         subjects = [subjects] if isinstance(subjects, str) else list(subjects)
         unknown = [s for s in subjects if not any(k[0] == s for k in data)]
         if unknown:
-            raise InputError(f"FRF study: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
+            raise InputError(f"{where}: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
     if fitted is not None:
-        fitted = check_fitted(fitted, "FRF study")
+        fitted = check_fitted(fitted, where)
     nvar = {e: noise_variance(data, e) for e in eyes}
     for e in eyes:  # before the group fit: the noise estimate needs the amplitude replicate
         if not np.isfinite(nvar[e]):
-            raise InputError(f"FRF study, eyes {e}: no person has one segment's FRF at two tilt amplitudes (the noise "
+            raise InputError(f"{where}, eyes {e}: no person has one segment's FRF at two tilt amplitudes (the noise "
                              "estimate, the noise ceiling and the held-out amplitude need the replicate; --eyes leaves a condition out)")
     group, fitted_by_eyes, ident = {}, {}, {}
     for e in eyes:

@@ -10,7 +10,7 @@ computed in one place, :func:`derived`.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import InitVar, asdict, dataclass, fields, replace
 from pathlib import Path
 
 from ..errors import InputError
@@ -61,14 +61,15 @@ class Body:
     j_t: float  # trunk inertia about its COM
     height: float | None = None
     mass: float | None = None
+    where: InitVar[str] = "body"  # what the error messages name (a file, an option)
 
-    def __post_init__(self):
+    def __post_init__(self, where):
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name in ("height", "mass") and v is None:
                 continue
             if not isinstance(v, (int, float)) or not (v > 0) or v != v or v == float("inf"):
-                raise InputError(f"body: {f.name} must be a positive finite number, got {v!r}")
+                raise InputError(f"{where}: {f.name} must be a positive finite number, got {v!r}")
 
     # --- derived (Eqs. 11, 17, 19) ------------------------------------------------------
     @property
@@ -105,6 +106,7 @@ class Body:
         trunk_length: float | None = None,
         shoulder_height: float | None = None,
         g: float = 9.81,
+        where: str = "body",
     ) -> "Body":
         """Winter's anthropometric estimate for a person of ``height`` (m) and ``mass`` (kg).
 
@@ -114,7 +116,7 @@ class Body:
         """
         for name, v, lo, hi in (("height", height, 1.0, 2.3), ("mass", mass, 25.0, 250.0)):
             if not isinstance(v, (int, float)) or not (lo <= v <= hi):
-                raise InputError(f"body: {name} = {v!r} outside the plausible range [{lo}, {hi}]")
+                raise InputError(f"{where}: {name} = {v!r} outside the plausible range [{lo}, {hi}]")
         H, M = float(height), float(mass)
         l_l = leg_length if leg_length is not None else (_HIP - _ANKLE) * H
         scale_leg = l_l / ((_HIP - _ANKLE) * H)
@@ -138,10 +140,10 @@ class Body:
         j_t = m_t * (_HAT[2] * l_hat) ** 2
         l_t = trunk_length if trunk_length is not None else (_EAR - _HIP) * H
         return cls(l_l=l_l, l_t=l_t, h_s=h_s, h_l=h_l, h_t=h_t, g=g, m_l=m_l, m_t=m_t, j_l=j_l, j_t=j_t,
-                   height=H, mass=M)
+                   height=H, mass=M, where=where)
 
-    def replace(self, **changes) -> "Body":
-        return replace(self, **changes)
+    def replace(self, where: str = "body", **changes) -> "Body":
+        return replace(self, where=where, **changes)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -166,18 +168,13 @@ class Body:
             s = {k: float(data[k]) for k in seg_keys if k in data}
         except (TypeError, ValueError):
             raise InputError(f"{where}: body fields must be numbers") from None
-        try:  # the range checks of winter() and the constructor say "body:"; name ``where``
-            body = cls.winter(**{k: w[k] for k in w}) if w or not s else None
-            if body is None:
-                missing = seg_keys - set(s)
-                if missing:
-                    raise InputError(f"{where}: missing body field {sorted(missing)[0]!r} (or give height and mass)")
-                return cls(**s)
-            return body.replace(**s) if s else body
-        except InputError as e:
-            if where != "body" and str(e).startswith("body: "):
-                raise InputError(f"{where}: {str(e)[len('body: '):]}") from None
-            raise
+        body = cls.winter(**w, where=where) if w or not s else None
+        if body is None:
+            missing = seg_keys - set(s)
+            if missing:
+                raise InputError(f"{where}: missing body field {sorted(missing)[0]!r} (or give height and mass)")
+            return cls(**s, where=where)
+        return body.replace(where, **s) if s else body
 
     @classmethod
     def from_file(cls, path) -> "Body":

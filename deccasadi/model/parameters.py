@@ -21,7 +21,7 @@ the registry as that factor and resolved against the body.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -298,17 +298,18 @@ class ParameterSet:
 
     body: "object"
     overrides: Mapping[str, float] = field(default_factory=dict)
+    where: InitVar[str] = "parameters"  # what the error messages name (a file, an option)
 
-    def __post_init__(self):
+    def __post_init__(self, where):
         checked = {}
         for name, v in dict(self.overrides).items():
-            checked[name] = check_value(name, v, "parameters")
+            checked[name] = check_value(name, v, where)
         object.__setattr__(self, "overrides", checked)
         object.__setattr__(self, "values", self._resolve())
         for name, v in checked.items():  # bounds of m g h-scaled values need the body
             p = REGISTRY[name]
             if p.mgh is not None:
-                check_value(name, v, "parameters", _BodyScale(self.values))
+                check_value(name, v, where, _BodyScale(self.values))
 
     def _resolve(self) -> dict[str, float]:
         from .body import DERIVED, derived
@@ -348,12 +349,8 @@ class ParameterSet:
         vals = dict(PRESETS["start"])
         for k, v in values.items():
             vals[k] = check_value(k, v, where)
-        try:  # bounds of m g h-scaled values need the body: checked on construction
-            return cls(body if body is not None else Body.winter(), vals)
-        except InputError as e:
-            if where != "parameters" and str(e).startswith("parameters: "):
-                raise InputError(f"{where}: {str(e)[len('parameters: '):]}") from None
-            raise
+        # bounds of m g h-scaled values need the body: checked on construction
+        return cls(body if body is not None else Body.winter(), vals, where)
 
     @classmethod
     def from_file(cls, path, body=None) -> "ParameterSet":
