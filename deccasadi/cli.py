@@ -7,13 +7,11 @@ from __future__ import annotations
 
 import json
 import sys
-import warnings
 from pathlib import Path
 
-import numpy as np
 
-from .args import ArgumentParser, at_least
-from .errors import FallError, InputError
+from .args import ArgumentParser, at_least, guarded
+from .errors import InputError
 from .sim.synthetic import simulate_trial
 
 __all__ = ["main"]
@@ -301,40 +299,9 @@ def build_parser():
     return p
 
 
-def _one_line_warning(message, category, filename, lineno, file=None, line=None):
-    print(f"deccasadi: warning: {str(message).splitlines()[0] if str(message) else category.__name__}",
-          file=file or sys.stderr)
-
-
 def main(argv=None):
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        with warnings.catch_warnings():
-            if not args.debug:  # the package's warnings (a journal repaired or redone) as one line each
-                warnings.showwarning = _one_line_warning
-            return args.fn(args)
-    except (InputError, FallError) as e:
-        if args.debug:
-            raise
-        print(f"deccasadi: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("deccasadi: interrupted (finished starts are in the run directory; use --resume)", file=sys.stderr)
-        return 130
-    except OSError as e:  # a write the output helpers did not wrap (they raise InputError themselves)
-        if args.debug:
-            raise
-        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
-        print(f"deccasadi: error: {where}{e.strerror or e} (everything written before is kept; --resume continues)",
-              file=sys.stderr)
-        return 2
-    except Exception as e:
-        if args.debug:
-            raise
-        print(f"deccasadi: internal error: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
-              f"(rerun with --debug for the traceback)", file=sys.stderr)
-        return 1
+    args = build_parser().parse_args(argv)
+    return guarded(lambda: args.fn(args), "deccasadi", debug=args.debug or None, debug_hint="rerun with --debug")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,7 +1,6 @@
 """Run directories: ``result.json`` (with versions, options and seed), figures, ``report.md``."""
 from __future__ import annotations
 
-import json
 import platform
 import sys
 import time

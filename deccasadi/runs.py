@@ -118,7 +118,7 @@ def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, work
     """CLI entry: read trials, discover, write ``out/result.json``, figures and ``report.md``
     (``kw`` go to :func:`discover`: fitted, base, n_refit, effects)."""
     from .data.io import ensure_writable_dir, read_trials
-    from .report import table, write_report, write_result
+    from .report import write_report, write_result
 
     trials = read_trials(paths)
     d = ensure_writable_dir(out)
@@ -351,8 +351,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                                   "with", "median held-out gain", "people better", "Wilcoxon p (gain > 0)"]))
     pri = S.get("prior") or {}
     ml_med = (S.get("all") or {}).get("frf_vaf_ml", {}).get("median")
-    prior_txt = (f" Every person's fits are MAP estimates under an empirical-Bayes population prior (centre and "
-                 f"spread of the other people's maximum-likelihood fits, from "
+    prior_txt = (" Every person's fits are MAP estimates under an empirical-Bayes population prior (centre and "
+                 "spread of the other people's maximum-likelihood fits, from "
                  + ", ".join(f"{v} eyes {k}" for k, v in (pri.get("ml_fits") or {}).items()) + "; "
                  + f"{pri.get('people_with_prior')} person-eye fits had one); the maximum-likelihood fits themselves score a "
                  f"median in-sample frf_vaf of {ml_med:.3f}." if pri.get("used") and ml_med is not None else

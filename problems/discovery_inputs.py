@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import discovery_zoo as zoo  # noqa: E402
 
 from deccasadi.model.parameters import FITTED  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
 
 #: (name, effect, seed, inputs): every other input the zoo does not vary, one change or two per case
 CASES = [
@@ -88,4 +88,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(guarded(main, Path(__file__).name))

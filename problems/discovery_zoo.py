@@ -42,7 +42,7 @@ from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
 from deccasadi.loop.discover import intervals_given  # noqa: E402
 from deccasadi.loop.residuals import PERIODIC_RATIO  # noqa: E402
 from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
 VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
@@ -389,4 +389,4 @@ def _share(recs, key) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, Path(__file__).name))

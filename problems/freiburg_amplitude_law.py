@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
 
 
 def main(argv=None):
@@ -41,11 +41,7 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    try:
-        return run(args)
-    except InputError as e:
-        print(f"freiburg_amplitude_law: error: {e}", file=sys.stderr)
-        return 2
+    return run(args)
 
 
 def _read(path: Path, what: str) -> dict:
@@ -213,4 +209,4 @@ def _figure(res):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, Path(__file__).name))

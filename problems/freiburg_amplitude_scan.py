@@ -26,9 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
 
 QUICK_CANDIDATES = ("g_fs", "g_ls", "kp_a")
 #: the search model's 15 fitted parameters and the passive ankle and hip stiffness and damping
@@ -47,11 +46,7 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    try:
-        return run(args)
-    except InputError as e:
-        print(f"freiburg_amplitude_scan: error: {e}", file=sys.stderr)
-        return 2
+    return run(args)
 
 
 def run(args):
@@ -144,7 +139,7 @@ def _section(s) -> str:
     note = ("\n\nThe error removed is the share of the shared model's Σ|ΔH|² (time-domain FRFs, both amplitudes and "
             "segments) that one more parameter removes; the F test counts the shared model's remaining misfit as noise, "
             "so with a misspecified model most splits come out 'significant' — read the ranking and the size. Vuong z "
-            f"< 1.96: the data cannot tell that split from the best.")
+            "< 1.96: the data cannot tell that split from the best.")
     return head + txt + note
 
 
@@ -205,4 +200,4 @@ def _figure(scans, curves):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, Path(__file__).name))

@@ -21,9 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
 
 
 def main(argv=None):
@@ -40,11 +39,7 @@ def main(argv=None):
     ap.add_argument("--scheduler")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
-    try:
-        return run(args)
-    except InputError as e:
-        print(f"freiburg_frf: error: {e}", file=sys.stderr)
-        return 2
+    return run(args)
 
 
 def run(args):
@@ -74,4 +69,4 @@ def run(args):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, Path(__file__).name))

@@ -20,7 +20,7 @@ from deccasadi.model.parameters import ParameterSet  # noqa: E402
 from deccasadi.sim.simulator import Simulator  # noqa: E402
 from deccasadi.model.stimuli import condition  # noqa: E402
 from deccasadi.fit.transcription import BalRoomObjective, FitCondition, MultipleShooting  # noqa: E402
-from deccasadi.args import ArgumentParser  # noqa: E402
+from deccasadi.args import ArgumentParser, guarded  # noqa: E402
 
 FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
@@ -85,4 +85,4 @@ def _figure(res):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(guarded(main, Path(__file__).name))

@@ -159,3 +159,34 @@ def test_trials_of_two_bodies_are_refused_unless_one_body_is_given(tmp_path):
     assert prob.base.body.height == 1.6
     args = build_parser().parse_args(["discover", str(a), "--body", str(tmp_path / "small.json"), "--out", "x"])
     assert args.body == str(tmp_path / "small.json")
+
+
+def test_guarded_ends_every_command_in_one_line(capsys):
+    """How the CLI and every study script end: bad input 2, a bug 1, an interrupt 130, each one
+    line on stderr; warnings one line; with debug Python's own traceback."""
+    import warnings
+
+    from deccasadi.args import guarded
+    from deccasadi.errors import InputError
+
+    def raises(e):
+        def fn():
+            raise e
+        return fn
+
+    def warns():
+        warnings.warn("j.jsonl: 2 record(s) written by another run\nsecond line", RuntimeWarning)
+        return 0
+
+    cases = [(raises(InputError("f.csv: column 'LS' missing")), 2, "prog: error: f.csv: column 'LS' missing"),
+             (raises(RuntimeError("boom\nmore")), 1,
+              "prog: internal error: RuntimeError: boom (DECCASADI_DEBUG=1 for the traceback)"),
+             (raises(KeyboardInterrupt()), 130, "prog: interrupted (what finished is in the run directory; use --resume)"),
+             (raises(PermissionError(13, "Permission denied", "/x/y")), 2,
+              "prog: error: /x/y: Permission denied (everything written before is kept; --resume continues)"),
+             (warns, 0, "prog: warning: j.jsonl: 2 record(s) written by another run")]
+    for fn, status, line in cases:
+        assert guarded(fn, "prog", debug=False) == status
+        assert capsys.readouterr().err.splitlines() == [line]
+    with pytest.raises(RuntimeError):
+        guarded(raises(RuntimeError("boom")), "prog", debug=True)

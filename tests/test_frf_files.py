@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from deccasadi.data.frf import F_BINS
 from deccasadi.data.frf_files import read_frf_file, write_frf_file
 from deccasadi.errors import InputError
 

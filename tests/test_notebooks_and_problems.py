@@ -194,6 +194,19 @@ def test_a_study_script_refuses_a_bad_number_before_any_work(tmp_path, script, b
     assert "Traceback" not in r.stderr and not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "problems").glob("[!_]*.py")))
+def test_every_study_script_ends_bad_input_in_one_line(tmp_path, script):
+    """An output directory that cannot be made (here: under a file) is one line naming it and
+    exit status 2 in every study script (it was a traceback in all but the Freiburg ones)."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    required = ["--study", str(tmp_path)] if script == "freiburg_amplitude_law.py" else []
+    r = subprocess.run([sys.executable, str(ROOT / "problems" / script), "--quick", *required, "--out", str(blocker / "run")],
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "MPLBACKEND": "Agg"})
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+    assert r.stderr.startswith(f"{script}: error: {blocker / 'run'}: output directory cannot be written")
+
+
 def test_at_least_parses_numbers_at_or_above_a_bound():
     import argparse
 

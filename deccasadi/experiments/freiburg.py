@@ -24,7 +24,6 @@ and complex pooling over the three trials.
 """
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,8 +32,8 @@ import scipy.sparse as sp
 
 from ..model.dec import INPUTS, ModelSpec
 from ..errors import InputError
-from ..data.frf import BINS, HIP_MARKER, N_STEP, N_WIN, SHOULDER_MARKER, START_IDX, STIM_DELAY, dft_lines, lab_frf, \
-    marker_angles, window_starts
+from ..data.frf import BINS, HIP_MARKER, N_WIN, SHOULDER_MARKER, STIM_DELAY, dft_lines, lab_frf, marker_angles, \
+    window_starts
 from ..model.stimuli import freiburg_tilt, freiburg_translation
 from ..fit.transcription import Objective
 
@@ -368,7 +367,7 @@ def person_task(shared, index, payload) -> dict:
     import time as _time
 
     from ..loop.discover import HELDOUT_GAIN, lm_score, score_step_start
-    from ..model.effects import EFFECTS, LIBRARY
+    from ..model.effects import EFFECTS
     from ..errors import FallError
     from ..fit.identifiability import analyze  # noqa: F401  (import early: clear failure if missing)
 

@@ -28,13 +28,12 @@ import numpy as np
 
 from ..data.frf import BINS, F_BINS, HIP_MARKER, SHOULDER_MARKER, dft_lines
 from ..errors import FallError, InputError
-from ..fit.least_squares import ipopt_least_squares
 from ..fit.parametrization import Parametrization
 from ..model.dec import INPUTS, ModelSpec
 from ..model.effects import EFFECTS
 from ..model.linear import DESCRIBED, DESCRIBED_BY, PRE_GAIN, SMALL_SIGNAL, THRESHOLDS, LinearizedLoop, cubic_gain, recorded_gain
 from ..model.stimuli import freiburg_tilt
-from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgExperiment, FreiburgProblem, frf_vaf
+from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgProblem, frf_vaf
 
 __all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "other_amplitude", "FRF_EFFECTS",
            "FRF_POPULATION_EFFECTS", "held_out_amplitudes", "population_effect_tests"]

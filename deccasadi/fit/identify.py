@@ -17,13 +17,11 @@ as it finishes so that an interrupted run can be resumed.
 """
 from __future__ import annotations
 
-import json
 import numbers
 import os
 import time
 import traceback
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import OptimizeResult

@@ -11,7 +11,6 @@ computed in one place, :func:`derived`.
 from __future__ import annotations
 
 from dataclasses import InitVar, asdict, dataclass, fields, replace
-from pathlib import Path
 
 from ..errors import InputError
 

@@ -24,7 +24,6 @@ are nuisance parameters held at their defaults for that test. Effects with
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
 
 import casadi as ca
 
