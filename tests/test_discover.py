@@ -231,6 +231,16 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
     assert not cv["periodic"] and cv["ratio"] > 3 * PERIODIC_RATIO, cv
     assert abs(cv["peak_hz"] - 2.7) <= 0.25 and cv["signal"].endswith(":TS")
     assert "not a periodic steady state" in periodicity_caveat(cv) and periodicity_caveat(cycle_variation(trials)) is None
+    assert 0.5 < cv["later_over_earlier"] < 2 and "self-sustained oscillation" in periodicity_caveat(cv)
+    # a slow transient from the start (τ 3 s, 0.1 rad in the trunk) dies out over the cycles: said to be one
+    slow = []
+    for tr in trials:
+        data = dict(tr.data)
+        data["TS"] = data["TS"] + 0.1 * np.exp(-tr.t / 3.0)
+        slow.append(Trial(tr.path, tr.t, data, tr.meta))
+    cv = cycle_variation(slow)
+    assert not cv["periodic"] and cv["later_over_earlier"] < 0.01, cv
+    assert "dies out over the cycles" in periodicity_caveat(cv) and "a transient from the start" in periodicity_caveat(cv)
     # two cycles, the first skipped: one cycle cannot vary from the others, so nothing is told
     n = trials[0].samples_per_cycle
     short = [Trial(tr.path, tr.t[:2 * n], {k: v[:2 * n] for k, v in tr.data.items()}, tr.meta) for tr in osc]

@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import FallError
 from ..model.effects import EFFECTS
 from ..model.parameters import REGISTRY
-from .residuals import cycle_deviation_power
+from .residuals import TRANSIENT_RATIO, cycle_deviation_power, later_over_earlier
 
 __all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "diagnose", "sentence",
            "PEAK_SHARE", "PEAK_BAND", "SUSTAINED", "MIN_SCALE", "FREQ_TOL"]
@@ -41,8 +41,8 @@ __all__ = ["oscillation_peak", "damping_ratio", "least_stable_mode", "onset", "d
 PEAK_SHARE = 0.25
 PEAK_BAND = 0.15
 #: a line whose later cycles hold less than this fraction of the earlier cycles' deviation power
-#: (per cycle) is a transient, not a self-sustained oscillation (``_sustained``)
-SUSTAINED = 0.25
+#: (per cycle) is a transient, not a self-sustained oscillation (``residuals.later_over_earlier``)
+SUSTAINED = TRANSIENT_RATIO
 #: an onset below this fraction of the effect's documented (moderate) size is no cause: the base
 #: is at the brink of that oscillation by itself
 MIN_SCALE = 0.05
@@ -88,7 +88,7 @@ def oscillation_peak(trials, skip: int = 1, f_min: float = 0.3, f_max: float = 1
                 if a - 2 * b + c < 0:
                     hz += df * float(np.clip(0.5 * (a - c) / (a - 2 * b + c), -0.5, 0.5))
             rec = {"trial": i, "condition": tr.condition, "signal": k, "hz": hz, "bin_hz": df,
-                   "share": float(P[band].sum() / tot), "sustained": _sustained(x, band)}
+                   "share": float(P[band].sum() / tot), "sustained": later_over_earlier(x, band)}
             if best is None or rec["share"] > best["share"]:
                 best = rec
     return best
@@ -99,22 +99,6 @@ def damping_ratio(rho: float, hz: float, dt: float) -> float:
     s = ln λ / dt; negative for a growing mode."""
     sigma, omega = np.log(max(rho, 1e-300)) / dt, 2 * np.pi * hz
     return float(-sigma / np.hypot(sigma, omega)) if (sigma or omega) else 0.0
-
-
-def _sustained(x, band) -> float | None:
-    """Does the line last? Its deviation power per cycle in the later half of the cycles ``x``
-    (each half's deviations from its own mean) over that in the earlier half: ≈ 1 for a
-    self-sustained oscillation, ≪ 1 for a transient that dies out or locks to the stimulus (the
-    self-oscillating zoo truths: 0.81–1.42, its transients 0.002–0.007). None with fewer than
-    four cycles."""
-    m = x.shape[0] // 2
-    if m < 2:
-        return None
-
-    def power(xs):
-        return float(cycle_deviation_power(xs)[:, band].sum()) / (len(xs) - 1)
-    early = power(x[:m])
-    return power(x[-m:]) / early if early > 0 else None
 
 
 def least_stable_mode(lin, params, gains, oscillatory: bool = False) -> tuple:

@@ -55,6 +55,10 @@ def attribute(residual, lines: dict, period: float, f_split: float = 0.5) -> dic
 
 #: cycles whose variation is at most this multiple of white measurement noise count as periodic
 PERIODIC_RATIO = 3.0
+#: a cycles' change whose later half holds less than this fraction of the earlier half's power
+#: per cycle (``later_over_earlier``) dies out: a transient from the start, not a lasting change
+TRANSIENT_RATIO = 0.25
+
 #: noise-free cycles (``cycle_deviation``): a last cycle-to-cycle change at least this fraction
 #: of the first does not die out
 SUSTAINED_RATIO = 0.1
@@ -64,6 +68,22 @@ def cycle_deviation_power(x) -> np.ndarray:
     """Power of each cycle's deviation from the cycles' mean, per DFT line without the mean
     line: ``x`` is (cycles, samples per cycle); returns (cycles, lines)."""
     return np.abs(np.fft.rfft(x - x.mean(axis=0), axis=1)[:, 1:]) ** 2
+
+
+def later_over_earlier(x, band=slice(None)) -> float | None:
+    """Does the cycles' change last? Their deviation power per cycle (in the DFT lines ``band``)
+    in the later half of the cycles ``x`` (cycles, samples; each half's deviations from its own
+    mean) over that in the earlier half: ≈ 1 for a self-sustained oscillation or spontaneous
+    sway, ≪ 1 for a transient from the start dying out (the self-oscillating zoo truths'
+    lines: 0.81–1.42, its transients 0.002–0.007). None with fewer than four cycles."""
+    m = x.shape[0] // 2
+    if m < 2:
+        return None
+
+    def power(xs):
+        return float(cycle_deviation_power(xs)[:, band].sum()) / (len(xs) - 1)
+    early = power(x[:m])
+    return power(x[-m:]) / early if early > 0 else None
 
 
 def cycle_deviation(x) -> dict:
@@ -109,13 +129,14 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
             P = cycle_deviation_power(x).sum(axis=0)
             level = float(np.mean(P[hi[1:]]))
             ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
-            rec = {"ratio": ratio, "peak_hz": float(f[1:][np.argmax(P)])}
+            rec = {"ratio": ratio, "peak_hz": float(f[1:][np.argmax(P)]), "later_over_earlier": later_over_earlier(x)}
             by[f"{tr.condition}:{k}"] = rec
             if worst is None or ratio > worst[1]["ratio"]:
                 worst = (f"{tr.condition}:{k}", rec)
     if worst is None:
         return {"ratio": None, "peak_hz": None, "signal": None, "periodic": None, "by_signal": by}
     return {"ratio": worst[1]["ratio"], "peak_hz": worst[1]["peak_hz"], "signal": worst[0],
+            "later_over_earlier": worst[1]["later_over_earlier"],
             "periodic": bool(worst[1]["ratio"] <= PERIODIC_RATIO), "by_signal": by}
 
 
@@ -124,10 +145,15 @@ def periodicity_caveat(periodicity: dict) -> str | None:
     (None when they are, or when it could not tell)."""
     if not periodicity or periodicity.get("periodic") is not False:
         return None
-    return (f"the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much as white "
-            f"measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz: a "
-            "self-sustained oscillation, spontaneous sway, a drift, or measurement noise correlated in time); cycle "
-            "averages carry that as noise, which raises the noise floor and can hide an effect")
+    head = (f"the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much as white "
+            f"measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz")
+    tail = "; cycle averages carry that as noise, which raises the noise floor and can hide an effect"
+    lo = periodicity.get("later_over_earlier")
+    if lo is not None and lo < TRANSIENT_RATIO:
+        return (head + f"), and the change dies out over the cycles (the later half's {lo:.2g}× the earlier half's): "
+                "a transient from the start — leaving more cycles out of the average or longer trials remove it" + tail)
+    return (head + ": a self-sustained oscillation, spontaneous sway, a drift, measurement noise correlated in time"
+            + (", or a transient from the start (too few cycles to tell)" if lo is None else "") + ")" + tail)
 
 
 def whiteness(residual, max_lag: int | None = None) -> dict:
