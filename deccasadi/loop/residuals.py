@@ -151,7 +151,8 @@ def periodicity_caveat(periodicity: dict) -> str | None:
     lo = periodicity.get("later_over_earlier")
     if lo is not None and lo < TRANSIENT_RATIO:
         return (head + f"), and the change dies out over the cycles (the later half's {lo:.2g}× the earlier half's): "
-                "a transient from the start — leaving more cycles out of the average or longer trials remove it" + tail)
+                "a transient from the start (the model, started at rest with the stimulus, has its own; the held-out "
+                "noise floor counts it as noise) — longer trials dilute it" + tail)
     return (head + ": a self-sustained oscillation, spontaneous sway, a drift, measurement noise correlated in time"
             + (", or a transient from the start (too few cycles to tell)" if lo is None else "") + ")" + tail)
 
