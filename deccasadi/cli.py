@@ -9,7 +9,6 @@ import json
 import sys
 from pathlib import Path
 
-
 from .args import ArgumentParser, at_least, guarded
 from .errors import InputError
 from .sim.synthetic import simulate_trial
