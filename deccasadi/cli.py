@@ -9,6 +9,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .args import ArgumentParser, at_least, guarded
 from .errors import InputError
 from .sim.synthetic import simulate_trial
@@ -195,12 +197,24 @@ def cmd_fit_frf(args):
                       resume=args.resume, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
                       fitted=fitted, prior=not args.no_prior)
     S = res["summary"]
-    print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf "
-          f"{S['all']['frf_vaf_before'].get('median', float('nan')):.3f} -> {S['all']['frf_vaf_after'].get('median', float('nan')):.3f} "
-          f"(ceiling {S['all']['ceiling'].get('median', float('nan')):.3f}, "
-          f"leave-one-out group mean {S['all']['loo_group_mean'].get('median', float('nan')):.3f})")
+
+    def med(key):  # a median, or "none" when no person has the figure (e.g. no other person: no baseline)
+        m = (S["all"].get(key) or {}).get("median")
+        return f"{m:.3f}" if m is not None and np.isfinite(m) else "none"
+    print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf {med('frf_vaf_before')} -> {med('frf_vaf_after')} "
+          f"(ceiling {med('ceiling')}, leave-one-out group mean {med('loo_group_mean')})")
     print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
     return 0 if S["n_ok"] else 1
+
+
+def _run_options(p, finished: str):
+    """The options of a command that writes a run directory: where, resuming, where it runs."""
+    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
+                   help=f"continue an interrupted run (in RUN_DIR, or in --out): finished {finished} are not redone")
+    p.add_argument("--executor", choices=("local", "dask"), default="local", help="local processes or a Dask cluster")
+    p.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
 
 
 def build_parser():
@@ -243,20 +257,15 @@ def build_parser():
                    help="multiple-shooting NLP (default), single-shooting least squares, or the thesis' procedure")
     f.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core, at most one per start)")
     f.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
-    f.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
-                   help="continue an interrupted run (in RUN_DIR, or in --out): finished starts are not redone")
-    f.add_argument("--executor", choices=("local", "dask"), default="local", help="local processes or a Dask cluster")
-    f.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
     f.add_argument("--verbose", action="store_true", help="show IPOPT's output")
     f.add_argument("--profile", nargs="?", const="unreliable", metavar="NAMES",
                    help="profile-likelihood intervals for the parameters whose linearised interval is unreliable "
                         "(or for the comma-separated NAMES); a few refits each")
-    f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.add_argument("--thesis-i", type=at_least(1), default=1000, help="--method thesis: random initial points i")
     f.add_argument("--thesis-j", type=at_least(1), default=1, help="--method thesis: best points explored j")
     f.add_argument("--thesis-k", type=at_least(0), default=1000, help="--method thesis: neighbours k of each explored point")
     f.add_argument("--thesis-l", type=at_least(0), default=5, help="--method thesis: gradient searches l from the best points")
-    f.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
+    _run_options(f, "starts")
     f.set_defaults(fn=cmd_fit)
 
     di = sub.add_parser("discover", help="fit, trace the residual to a missing effect, add it")
@@ -264,12 +273,7 @@ def build_parser():
     di.add_argument("--starts", type=at_least(1), default=1, help="starts of the base fit (multistart)")
     di.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
-    di.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
-                    help="continue an interrupted run (in RUN_DIR, or in --out): finished fits are not redone")
-    di.add_argument("--executor", choices=("local", "dask"), default="local", help="local processes or a Dask cluster")
-    di.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
-    di.add_argument("--quiet", action="store_true", help="no progress bar")
-    di.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
+    _run_options(di, "fits")
     di.set_defaults(fn=cmd_discover)
 
     fr = sub.add_parser("fit-frf", help="fit tilt FRFs (the schema of freiburg_np_frf.csv), with baselines and the loop")
@@ -281,12 +285,7 @@ def build_parser():
     fr.add_argument("--no-prior", action="store_true",
                     help="maximum-likelihood person fits (default: MAP under a population prior from everybody's fits)")
     fr.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
-    fr.add_argument("--resume", nargs="?", const=True, default=False, metavar="RUN_DIR",
-                    help="continue an interrupted run (in RUN_DIR, or in --out): finished people are not redone")
-    fr.add_argument("--executor", choices=("local", "dask"), default="local", help="local processes or a Dask cluster")
-    fr.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
-    fr.add_argument("--quiet", action="store_true", help="no progress bar")
-    fr.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
+    _run_options(fr, "people")
     fr.set_defaults(fn=cmd_fit_frf)
 
     b = sub.add_parser("bench", help="benchmarks (build and simulation time; --fit; --discover)")

@@ -276,6 +276,7 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                     progress=progress, executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter,
                     subjects=subjects, prior=prior, prior_people=prior_people,
                     where="FRF study" if path is None else f"{path}: FRF study")
+    eyes = tuple(res["group"])  # the requested eye conditions the data hold
     S = res["summary"]
     figs = [save(frf_vaf_against_ceiling(res["people"]), d / "frf_vaf_vs_ceiling.png")]
     for e, g in res["group"].items():

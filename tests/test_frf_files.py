@@ -83,6 +83,26 @@ def test_fit_frf_on_a_users_small_file_writes_the_study_outputs(tmp_path, freibu
     assert (out / "frf_vaf_vs_ceiling.png").stat().st_size > 1000 and (out / "bode_group_closed.png").exists()
 
 
+def test_one_person_has_no_leave_one_out_baseline_and_the_report_says_so(tmp_path, freiburg_dir):
+    """A file with one person (eyes closed only): there is nobody else to predict them, so the
+    leave-one-out baseline is missing — not beaten 0 % of the time (it was reported so) — and
+    the report speaks of the eye condition the data hold only (it gave 'eyes open nan')."""
+    from deccasadi.experiments.freiburg import load_freiburg
+    from deccasadi.runs import run_fit_frf
+
+    everyone = load_freiburg(path=freiburg_dir / "freiburg_np_frf.csv")
+    key = sorted(k for k in everyone if k[1] == "closed")[0]
+    p = write_frf_file(tmp_path / "one.csv", {key: everyone[key]})
+    res = run_fit_frf(p, tmp_path / "run", discover=False, max_iter=3, progress=False)
+    (rec,) = res["people"]
+    assert rec["success"] and rec["beats_loo"] is None and np.isfinite(rec["ceiling"])
+    S = res["summary"]
+    assert list(res["group"]) == ["closed"] and S["all"]["beats_loo"] is None and S["all"]["loo_group_mean"]["n"] == 0
+    rep = (tmp_path / "run" / "report.md").read_text()
+    assert "eyes open" not in rep and "nan" not in rep
+    assert "| all | 1 |" in rep and rep.split("| all | 1 |")[1].split("\n")[0].count("| - |") >= 2
+
+
 def test_a_resumed_study_reads_its_own_journals_back(tmp_path, freiburg_dir):
     """The person fits' shared inputs hold the population prior computed from the first pass:
     resumed, that pass is read back from JSON and the group fit is recomputed, and both must

@@ -1175,7 +1175,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         if r.get("success"):
             r["fraction_of_ceiling"] = r["frf_vaf"] / r["ceiling"] if r["ceiling"] > 0 else None
             r["overfit"] = bool(r["frf_vaf"] > r["ceiling"] + 0.03)
-            r["beats_loo"] = bool(r["frf_vaf"] > r["loo_group_mean"])
+            # no other person with this eye condition: no leave-one-out baseline to beat (None, not False)
+            r["beats_loo"] = bool(r["frf_vaf"] > r["loo_group_mean"]) if np.isfinite(r["loo_group_mean"]) else None
     ok = [r for r in recs if r.get("success")]
     summary = {"n": len(recs), "n_ok": len(ok), "wall_s": time.perf_counter() - t0, "fitted": fitted_by_eyes,
                "group_frf_vaf_fit": {e: group[e]["frf_vaf"] for e in eyes},
@@ -1190,7 +1191,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                         "frf_vaf_after": _summary_stats(r["frf_vaf_after"] for r in sub),
                         "heldout_frf_vaf": _summary_stats(r.get("heldout_frf_vaf") for r in sub),
                         "fraction_of_ceiling": _summary_stats(r.get("fraction_of_ceiling") for r in sub),
-                        "beats_loo": float(np.mean([r["beats_loo"] for r in sub])) if sub else None,
+                        "beats_loo": _share_above(sub, "frf_vaf", "loo_group_mean"),
                         "heldout_beats_loo": _share_above(sub, "heldout_frf_vaf", "loo_group_mean"),
                         "n_overfit": int(sum(r["overfit"] for r in sub)),
                         "selected": {k: sum((r.get("selected") or "none") == k for r in sub)
