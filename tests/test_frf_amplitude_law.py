@@ -92,7 +92,7 @@ def test_bad_input_is_one_line(tmp_path):
         got = amplitude_law(data, records, {"closed": {}}, ["kp_a"], base=BASE, run_dir=tmp_path, resume=True)
     fresh = amplitude_law(data, records, {"closed": {}}, ["kp_a"], base=BASE, run_dir=tmp_path / "fresh")
     assert json.dumps(got, sort_keys=True) == json.dumps(fresh, sort_keys=True)
-    with pytest.raises(InputError, match="not a model parameter"):
+    with pytest.raises(InputError, match="^amplitude law, eyes closed: unknown parameter 'g_xx'"):
         amplitude_law(data, records, {"closed": {}}, ["g_xx"], base=BASE)
     with pytest.raises(InputError, match="no group fit"):
         amplitude_law(data, records, {}, ["g_ls"], base=BASE)
