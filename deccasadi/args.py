@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import warnings
 
@@ -48,8 +49,6 @@ def guarded(fn, prog: str, debug: bool | None = None, debug_hint: str = "DECCASA
     continues); an ``OSError`` the output helpers did not wrap one line naming the file, 2;
     anything else one line, 1, saying how to see the traceback (``debug_hint``). ``debug``
     (default: the environment's ``DECCASADI_DEBUG=1``): Python's own warnings and tracebacks."""
-    import os
-
     from .errors import FallError, InputError
 
     if debug is None:

@@ -276,7 +276,8 @@ def main(argv=None):
                      resume=a.resume, progress=not a.report_only, label="cases", journal="cases.jsonl",
                      journalled_only=a.report_only)
     if a.report_only:
-        tasks = [t for t in tasks if t[0] in {r["index"] for r in recs}]
+        have = {r["index"] for r in recs}
+        tasks = [t for t in tasks if t[0] in have]
     cases = [payload[0] for _, payload in tasks]  # the cases this run covers
     recs = sorted(recs, key=lambda r: r["index"])
     payloads = dict(tasks)

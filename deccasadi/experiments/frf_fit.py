@@ -1098,7 +1098,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         group[e] = fit_group(data, e, base, max_iter=4 * max_iter, n_random=group_starts - 2, seed=seed)
         g = group[e]
         if fitted is not None:
-            fitted_by_eyes[e] = tuple(fitted)
+            fitted_by_eyes[e] = fitted
         else:
             ch = choose_fitted(e, base, g["params"], nvar[e])
             ident[e] = ch
