@@ -226,13 +226,14 @@ def build_parser():
     d.add_argument("--out", default="runs/demo", help="run directory (default: runs/demo)")
     d.add_argument("--subject", default="subject1", help="preset that generates the data (default: subject1)")
     d.add_argument("--noise", type=at_least(0.0, float), default=2e-4, help="measurement noise SD (rad)")
-    d.add_argument("--starts", type=at_least(1), default=1, help="fits from the start preset and random starts about it")
+    d.add_argument("--starts", type=at_least(1), default=1, help="random starts within ±30 %% of the start preset (multistart)")
     d.add_argument("--seed", type=int, default=0, help="seed of the noise and the random starts")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(fn=cmd_demo)
 
     s = sub.add_parser("simulate", help="simulate one condition and write a trial CSV")
-    s.add_argument("--params", default="start", help="preset name or {name: value} JSON file")
+    s.add_argument("--params", default="start",
+                   help="preset name (start, subject1..subject6; default: start) or {name: value} JSON file")
     s.add_argument("--body", help="body JSON ({height, mass} or segment values)")
     s.add_argument("--condition", required=True, choices=("low", "med", "high"))
     s.add_argument("--cycles", type=at_least(2), default=8, help="at least 2 (the first is dropped when averaging)")
@@ -251,7 +252,8 @@ def build_parser():
     f = sub.add_parser("fit", help="fit trial files")
     f.add_argument("trials", nargs="+", help="trial CSVs (deccasadi simulate writes them), one per condition")
     f.add_argument("--starts", type=at_least(1), default=1,
-                   help="the start preset and random starts about it (multistart; the best is reported)")
+                   help="random starts, each parameter within ±30 %% of the start preset (multistart; the best is "
+                        "reported)")
     f.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     f.add_argument("--method", choices=("ipopt", "lsq_exact", "lsq_fd", "thesis"), default="ipopt",
                    help="multiple-shooting NLP (default), single-shooting least squares, or the thesis' procedure")

@@ -249,6 +249,35 @@ def test_cycle_variation_tells_a_periodic_response_from_a_self_sustained_oscilla
     assert cv["periodic"] is None and periodicity_caveat(cv) is None
 
 
+def test_a_cycle_to_cycle_change_below_the_noise_floor_is_periodic_however_white_the_rest():
+    """Noise-free trials made exactly periodic (each cycle the mean cycle), plus a 2.7-Hz
+    oscillation whose phase drifts from cycle to cycle: with no noise its ratio to the white level
+    above 10 Hz is huge at any size, but at 1e-4 of the sway's RMS (below the 0.1 % floor no data
+    go below) it cannot raise any data's noise floor — periodic, no caveat; at 1e-2 it is flagged,
+    and the signal it is in is the one named (the other, exactly periodic, is not the worst)."""
+    from deccasadi.loop.residuals import PERIODIC_RATIO, cycle_variation, periodicity_caveat
+
+    body = Body.winter()
+    truth = ParameterSet.from_preset("subject2", body)
+    t, d, m = simulate_trial(truth, body, "low", 8, 0.0, 0, period=4.0)
+    tr = Trial("<low>", t, d, m)
+    periodic = dict(tr.data)
+    for k in ("LS", "TS"):
+        periodic[k] = np.tile(tr.cycle_matrix(k).mean(axis=0), tr.cycles)
+    rms = float(np.sqrt(np.mean(periodic["TS"] ** 2)))
+    out = {}
+    for size in (1e-4, 1e-2):
+        data = dict(periodic)
+        data["TS"] = periodic["TS"] + size * rms * np.sqrt(2) * np.sin(2 * np.pi * 2.7 * tr.t)
+        out[size] = cycle_variation([Trial(tr.path, tr.t, data, tr.meta)])
+    small, big = out[1e-4], out[1e-2]
+    assert small["by_signal"]["low:TS"]["ratio"] > 10 * PERIODIC_RATIO  # no noise: the ratio alone would flag it
+    assert small["by_signal"]["low:TS"]["relative"] == pytest.approx(1e-4, rel=0.2)
+    assert small["periodic"] and periodicity_caveat(small) is None
+    assert not big["periodic"] and big["signal"] == "low:TS" and abs(big["peak_hz"] - 2.7) <= 0.25
+    assert "not a periodic steady state" in periodicity_caveat(big)
+
+
 def test_cycle_deviation_tells_a_dying_transient_from_a_sustained_oscillation_without_noise():
     """Noise-free cycles (no white-noise reference): a periodic response plus a transient from
     rest (τ 1 s) dies out — the last cycle-to-cycle change is e^-80 of the first; plus a

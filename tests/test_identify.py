@@ -165,6 +165,40 @@ def test_an_unconverged_ipopt_solve_is_finished_by_the_single_shooting_end_game(
     assert out[True, 1e-6].iterations <= out[True, 1e-10].iterations
 
 
+def test_a_near_exact_fit_is_converged_to_resolution_and_the_promise_is_the_distance_to_the_optimum(
+        make_small_problem, truth):
+    """Noise-free data, the truth moved by small random steps δ in θ̃ and IPOPT given no
+    iteration: the relative stationarity test fails at every such point (a Gauss-Newton step
+    promises ~100 % of a tiny objective). What it promises in χ² units at the 0.1 % noise floor
+    (``chi2_left``) must be, independently, the squared Mahalanobis distance to the truth at that
+    noise (δᵀJᵀJδ/σ², J at the truth), and the solve is converged *to resolution* exactly when it
+    is below ``RESOLVED_CHI2`` (the optimum within 0.1 standard errors); a point 1e-7 away is an
+    exact fit by the older test."""
+    from deccasadi.fit.solver import REL_NOISE_FLOOR, RESOLVED_CHI2
+
+    prob = make_small_problem(FIT6, truth)
+    ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6, polish=False)
+    th0 = ms.theta_from_params(prob.base.values)
+    d = np.asarray(ms.obj.d)
+    _, J0 = ms.residual_jacobian(th0, unscaled=False)
+    sigma2 = REL_NOISE_FLOOR**2 * float(d @ d) / d.size
+    rng = np.random.default_rng(0)
+    seen = set()
+    for scale in (1e-7, 1e-6, 1e-5, 1e-3):
+        delta = scale * rng.standard_normal(th0.size)
+        sol = ms.solve(theta_start=th0 + delta, ipopt_options={"max_iter": 0})
+        distance2 = float(delta @ (J0.T @ J0) @ delta) / sigma2
+        if scale == 1e-7:  # below 1e-12 of ‖d‖²: exact, by the older test
+            assert sol.converged and not sol.resolved
+            continue
+        assert sol.predicted_decrease > 0.99  # the relative test cannot pass here
+        assert sol.chi2_left == pytest.approx(distance2, rel=0.01), scale
+        assert sol.converged == sol.resolved == (distance2 <= RESOLVED_CHI2), (scale, distance2)
+        assert sol.reason == "" if sol.converged else "not a stationary point" in sol.reason
+        seen.add(sol.converged)
+    assert seen == {True, False}  # both verdicts were exercised
+
+
 @pytest.mark.parametrize("method,space", [("lm", "theta"), ("trf", "natural"), ("trf", "theta")])
 def test_every_end_game_stage_alone_brings_the_parameters_home(make_small_problem, truth, method, space):
     """Each stage of the end game (``MultipleShooting.POLISH_STAGES``) and the peers' trf, on

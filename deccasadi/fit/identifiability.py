@@ -35,9 +35,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .solver import REL_NOISE_FLOOR  # the one floor, shared with the convergence test
+
 __all__ = ["Identifiability", "analyze", "output_sensitivity"]
 
-REL_NOISE_FLOOR = 1e-3
 WEAK_RATIO = 1e-3
 IDENTIFIABLE_REL_SE = 0.10
 #: residual RMS above this multiple of the noise RMS: lack of fit (the residual is taken as the noise)

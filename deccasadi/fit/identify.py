@@ -282,6 +282,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
             rec.update(status=sol.status, iterations=sol.iterations, nlp_objective=sol.objective,
                        converged=sol.converged, polished=sol.polished, max_gap=sol.max_gap, max_gap_rel=sol.max_gap_rel,
                        inf_du=sol.inf_du, inf_pr=sol.inf_pr, predicted_decrease=sol.predicted_decrease,
+                       resolved=sol.resolved, chi2_left=sol.chi2_left,
                        history=[(round(t + off, 4), dict(zip(prob.fitted, ms.par.values(th).tolist())))
                                 for t, th, _ in sol.history],
                        nlp_objective_history=[f for _, _, f in sol.history])
@@ -300,7 +301,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
             ok_status = True
         elif method in ("lsq_exact", "lsq_fd"):
             from .peers import single_shooting
-            from .solver import stationary_or_exact
+            from .solver import RESOLVED_CHI2, chi2_left, stationary_or_exact
 
             ms = prob.transcription(threads=options.get("threads", 2))
             off = time.perf_counter() - t0
@@ -308,9 +309,13 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
                                   max_nfev=options.get("max_nfev", 100))
             params = out["params"]
             dec = ms.stationarity(out["theta"])
-            ok_status = stationary_or_exact(out["cost"], float(np.sum(np.asarray(ms.obj.d) ** 2)), dec)
+            d = np.asarray(ms.obj.d)
+            left = chi2_left(out["cost"], float(d @ d), dec, d.size)
+            stationary = stationary_or_exact(out["cost"], float(d @ d), dec)
+            resolved = not stationary and left <= RESOLVED_CHI2  # solver.py: converged to resolution
+            ok_status = stationary or resolved
             rec.update(status=out["status"], iterations=out["simulations"], n_simulations=out["simulations"],
-                       converged=ok_status, predicted_decrease=dec,
+                       converged=ok_status, predicted_decrease=dec, resolved=resolved, chi2_left=left,
                        history=[(round(t + off, 4), p) for t, p in out["history"]])
             if not ok_status:
                 rec["reason"] = f"not converged: {out['status']} (a Gauss-Newton step would still lower the objective by {100 * dec:.2g} %)"
@@ -378,7 +383,10 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
                    x=np.array([best["params"][n] for n in problem.fitted]), objective=best["objective"],
                    vaf=best["vaf"], best_index=best["index"],
                    message=(f"best of {len(good)} converged start(s)" if good else
-                            "no start converged; best of the unconverged ones") + f"; {len(failed)} failed"
+                            "no start converged; best of the unconverged ones")
+                   + (f" (the best converged to resolution: a Gauss-Newton step would still lower the objective by "
+                      f"{best['chi2_left']:.2g} χ² units at the 0.1 % noise floor)" if best.get("resolved") else "")
+                   + f"; {len(failed)} failed"
                    + (" (" + "; ".join(sorted({r.get('reason', '?') for r in failed}))[:300] + ")" if failed else ""))
     else:
         res.update(success=False, status="all starts failed", params={}, objective=None, vaf={},

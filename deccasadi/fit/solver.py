@@ -6,7 +6,11 @@ Convergence is judged on the problem, not on the solver's exit code: a start has
 ``GAP_TOL`` relative to the state's typical size) and it is a stationary point of the
 fit, i.e. the Gauss–Newton model at that point predicts that no step within the bounds
 lowers the objective by more than ``STATIONARY_TOL`` of its value — or the objective is
-at the level of rounding (a noise-free self-fit). IPOPT's own verdict, its final dual and
+at the level of rounding (a noise-free self-fit). A solve whose end game ends short of that
+test is still converged *to resolution* when what the Gauss–Newton step still promises is
+below ``RESOLVED_CHI2`` χ² units at the noise floor no data go below (``REL_NOISE_FLOOR``,
+0.1 % of each signal's RMS): the optimum is then within a tenth of a standard error at that
+noise of the point (:func:`chi2_left`; a near-exact fit of noise-free data). IPOPT's own verdict, its final dual and
 primal infeasibility and the iteration count are reported next to it. A fit that stops
 for any other reason ("Maximum_Iterations_Exceeded", "Restoration_Failed", a stall that is
 not stationary) is reported as not converged (docs/model.md, "Convergence").
@@ -20,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["NLPSolution", "IterationRecorder", "NumericFunction", "ipopt_options", "predicted_decrease", "GAP_TOL", "STATIONARY_TOL",
-           "EXACT_FIT", "stationary_or_exact"]
+           "EXACT_FIT", "stationary_or_exact", "REL_NOISE_FLOOR", "RESOLVED_CHI2", "chi2_left"]
 
 #: largest relative continuity gap of a converged solution
 GAP_TOL = 1e-6
@@ -28,6 +32,13 @@ GAP_TOL = 1e-6
 STATIONARY_TOL = 1e-4
 #: an objective below this fraction of the data's own sum of squares is an exact fit
 EXACT_FIT = 1e-12
+#: the smallest noise any data are taken to have, relative to each signal's RMS (the
+#: identifiability report's floor)
+REL_NOISE_FLOOR = 1e-3
+#: a Gauss–Newton step promising less than this many χ² units at ``REL_NOISE_FLOOR`` is below
+#: any data's resolution: for a near-exact fit the promise is the squared Mahalanobis distance to
+#: the optimum at that noise, so the optimum lies within √0.01 = 0.1 standard errors
+RESOLVED_CHI2 = 0.01
 #: IPOPT exits that are solutions by IPOPT's own tests
 IPOPT_SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -59,6 +70,8 @@ class NLPSolution:
     predicted_decrease: float = float("nan")
     reason: str = ""
     polished: bool = False  # finished by the single-shooting end game (transcription.MultipleShooting._polish)
+    resolved: bool = False  # converged to resolution only (chi2_left below RESOLVED_CHI2), not by the stationarity test
+    chi2_left: float = float("nan")  # what a Gauss-Newton step still promises, in χ² units at the noise floor
 
 
 def ipopt_options(verbose=False) -> dict:
@@ -78,6 +91,17 @@ def stationary_or_exact(cost: float, reference: float, dec: float, tol: float = 
     ``EXACT_FIT`` of ``reference``) or a Gauss–Newton model promising less than ``tol``
     relative decrease (``dec``, nan where it could not be computed: not stationary)."""
     return bool(cost <= EXACT_FIT * reference or (np.isfinite(dec) and dec < tol))
+
+
+def chi2_left(cost: float, reference: float, dec: float, n: int) -> float:
+    """What a Gauss–Newton step still promises (``dec``·``cost``, ``dec`` the relative
+    :func:`predicted_decrease`), in χ² units at the noise floor: one unit is the variance of
+    a residual sample at ``REL_NOISE_FLOOR`` of its signal's RMS, REL_NOISE_FLOOR²·``reference``/``n``
+    for ``n`` residual samples whose data have the sum of squares ``reference``. nan where the
+    decrease could not be computed. Below ``RESOLVED_CHI2`` the point is converged to resolution."""
+    if not (np.isfinite(dec) and reference > 0 and n > 0):
+        return float("nan")
+    return float(dec * cost / (REL_NOISE_FLOOR**2 * reference / n))
 
 
 def predicted_decrease(r, J, lower, upper, theta) -> float:

@@ -44,8 +44,8 @@ from .layout import NLPLayout, dm_sparse
 from .lifted import LiftedMaps
 from .objective import BalRoomObjective, Objective
 from .parametrization import Parametrization
-from .solver import (GAP_TOL, IPOPT_SOLVED, IterationRecorder, NLPSolution, ipopt_options, predicted_decrease,
-                     stationary_or_exact)
+from .solver import (GAP_TOL, IPOPT_SOLVED, RESOLVED_CHI2, IterationRecorder, NLPSolution, chi2_left, ipopt_options,
+                     predicted_decrease, stationary_or_exact)
 
 __all__ = ["FitCondition", "MultipleShooting", "NLPSolution", "Objective", "BalRoomObjective"]
 
@@ -322,6 +322,8 @@ class MultipleShooting:
         self._judge(sol, status in IPOPT_SOLVED)
         if self.polish and not sol.converged:
             self._polish(sol)
+        if not sol.converged:
+            self._judge_resolution(sol)
         sol.wall_s = time.perf_counter() - t0
         return sol
 
@@ -393,6 +395,18 @@ class MultipleShooting:
             sol.reason = (f"{sol.status}: not a stationary point (a Gauss-Newton step would still lower the "
                           f"objective by {100 * dec:.2g} %)" if np.isfinite(dec) else sol.status)
         sol.success = sol.converged
+
+    def _judge_resolution(self, sol):
+        """The last verdict of a solve its end game left short of the stationarity test:
+        converged *to resolution* when what a Gauss–Newton step still promises is below
+        ``RESOLVED_CHI2`` χ² units at the noise floor (``solver.chi2_left``; a near-exact fit of
+        noise-free data, whose relative test asks for a decrease below rounding). Judged only
+        after the end game, so where a fit goes is unchanged."""
+        d = np.asarray(self.obj.d)
+        sol.chi2_left = chi2_left(sol.objective, float(d @ d), sol.predicted_decrease, d.size)
+        if sol.max_gap_rel <= GAP_TOL and sol.chi2_left <= RESOLVED_CHI2:
+            sol.converged = sol.success = sol.resolved = True
+            sol.reason = ""
 
     def stationarity(self, theta_s) -> float:
         """Relative objective decrease a Gauss–Newton step within the bounds still promises

@@ -94,7 +94,7 @@ def cycle_deviation(x) -> dict:
     self-sustained oscillation or a drift; ≪ 1: a transient dying out); ``sustained``: a
     deviation above the identifiability report's 0.1 % floor whose change does not die out
     (``last_to_first`` at least :data:`SUSTAINED_RATIO`)."""
-    from ..fit.identifiability import REL_NOISE_FLOOR
+    from ..fit.solver import REL_NOISE_FLOOR
 
     x = np.asarray(x, float)
     mean = x.mean(axis=0)
@@ -116,7 +116,14 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
     measurement noise correlated in time, whose power above ``f_noise`` is below its average:
     50-ms correlated noise on a periodic truth gives 4.3, 20 ms 2.0; the ratio cannot tell these
     apart); ``peak_hz`` is where the deviation's power peaks (of the worst signal). Cycle
-    averaging (Eq. 7) and the A/B noise floor assume the first case."""
+    averaging (Eq. 7) and the A/B noise floor assume the first case. A signal whose cycles
+    deviate from their mean by less than the noise floor no data go below (``relative``, the
+    deviation's RMS over the mean cycle's, under ``REL_NOISE_FLOOR``: a noise-free trial whose
+    transient has decayed to 1e-5 of the sway) is periodic whatever its ratio: a change that
+    small cannot raise any data's noise floor. The worst signal is the largest ratio among the
+    others."""
+    from ..fit.solver import REL_NOISE_FLOOR
+
     worst, by = None, {}
     for tr in trials:
         if tr.cycles - skip < 2:  # one cycle cannot vary from the others: nothing to tell
@@ -129,15 +136,20 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
             P = cycle_deviation_power(x).sum(axis=0)
             level = float(np.mean(P[hi[1:]]))
             ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
-            rec = {"ratio": ratio, "peak_hz": float(f[1:][np.argmax(P)]), "later_over_earlier": later_over_earlier(x)}
+            ref = float(np.sqrt(np.mean(x.mean(axis=0) ** 2)))
+            dev = float(np.sqrt(np.mean((x - x.mean(axis=0)) ** 2)))
+            rel = dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0)
+            rec = {"ratio": ratio, "relative": rel, "peak_hz": float(f[1:][np.argmax(P)]),
+                   "later_over_earlier": later_over_earlier(x),
+                   "periodic": bool(ratio <= PERIODIC_RATIO or rel < REL_NOISE_FLOOR)}
             by[f"{tr.condition}:{k}"] = rec
-            if worst is None or ratio > worst[1]["ratio"]:
+            if worst is None or (not rec["periodic"], ratio) > (not worst[1]["periodic"], worst[1]["ratio"]):
                 worst = (f"{tr.condition}:{k}", rec)
     if worst is None:
         return {"ratio": None, "peak_hz": None, "signal": None, "periodic": None, "by_signal": by}
-    return {"ratio": worst[1]["ratio"], "peak_hz": worst[1]["peak_hz"], "signal": worst[0],
-            "later_over_earlier": worst[1]["later_over_earlier"],
-            "periodic": bool(worst[1]["ratio"] <= PERIODIC_RATIO), "by_signal": by}
+    return {"ratio": worst[1]["ratio"], "relative": worst[1]["relative"], "peak_hz": worst[1]["peak_hz"],
+            "signal": worst[0], "later_over_earlier": worst[1]["later_over_earlier"],
+            "periodic": worst[1]["periodic"], "by_signal": by}
 
 
 def periodicity_caveat(periodicity: dict) -> str | None:
