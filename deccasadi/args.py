@@ -9,7 +9,7 @@ import os
 import sys
 import warnings
 
-__all__ = ["ArgumentParser", "at_least", "guarded"]
+__all__ = ["ArgumentParser", "at_least", "guarded", "study_options"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -33,6 +33,20 @@ def at_least(lo, kind=int, strict=False):
 
     parse.__name__ = kind.__name__  # argparse names the type in its messages
     return parse
+
+
+def study_options(ap, quick: str, workers: bool = True, resume: str | None = None) -> None:
+    """The options the study scripts in ``problems/`` share, in one wording: ``--quick``
+    (``quick`` says what it makes smaller; the tests run every script with it), ``--workers``
+    (with ``workers``), ``--resume`` (``resume`` says what is kept; None: the script keeps
+    nothing) and ``--out``."""
+    ap.add_argument("--quick", action="store_true", help=f"{quick} (the tests' setting)")
+    if workers:
+        ap.add_argument("--workers", type=at_least(1), default=None,
+                        help="worker processes (default: one per core)")
+    if resume:
+        ap.add_argument("--resume", action="store_true", help=resume)
+    ap.add_argument("--out", required=True, help="run directory (result.json, report.md, figures)")
 
 
 def _one_line_warning(prog):

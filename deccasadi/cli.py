@@ -235,7 +235,8 @@ def build_parser():
     s.add_argument("--params", default="start",
                    help="preset name (start, subject1..subject6; default: start) or {name: value} JSON file")
     s.add_argument("--body", help="body JSON ({height, mass} or segment values)")
-    s.add_argument("--condition", required=True, choices=("low", "med", "high"))
+    s.add_argument("--condition", required=True, choices=("low", "med", "high"),
+                   help="the BalRoom-like condition: support-surface tilt 0.02, 0.03 or 0.04 rad peak")
     s.add_argument("--cycles", type=at_least(2), default=8, help="at least 2 (the first is dropped when averaging)")
     s.add_argument("--noise", type=at_least(0.0, float), default=0.0, help="measurement noise SD on LS and TS (rad)")
     s.add_argument("--seed", type=int, default=0, help="seed of the noise")
@@ -280,7 +281,7 @@ def build_parser():
 
     fr = sub.add_parser("fit-frf", help="fit tilt FRFs (the schema of freiburg_np_frf.csv), with baselines and the loop")
     fr.add_argument("frfs", help="FRF CSV: subject, eyes, segment, tilt_pp_deg, freq_hz, frf_re, frf_im")
-    fr.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
+    fr.add_argument("--eyes", choices=("open", "closed", "both"), default="both", help="eye conditions to fit")
     fr.add_argument("--subjects", help="comma-separated subset (the group fits and baselines use everybody)")
     fr.add_argument("--discover", action="store_true", help="try the effects on held-out amplitudes")
     fr.add_argument("--fitted", help="comma-separated parameters to fit per person (default: decided by the data)")

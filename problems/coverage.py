@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 from _common import problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -56,13 +56,12 @@ def _replicate(shared, index, payload):
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--presets", default="subject1,subject3")
-    ap.add_argument("--replicates", type=at_least(1), default=40)
-    ap.add_argument("--noise", type=at_least(0.0, float), default=2e-4)
-    ap.add_argument("--corr-time", type=at_least(0.0, float), default=0.1)
-    ap.add_argument("--workers", type=at_least(1), default=None)
-    ap.add_argument("--out", required=True)
+    study_options(ap, "3 replicates of one preset on 8-s cycles, two conditions, six parameters")
+    ap.add_argument("--presets", default="subject1,subject3", help="comma-separated presets to replicate")
+    ap.add_argument("--replicates", type=at_least(1), default=40, help="noisy replicates per preset")
+    ap.add_argument("--noise", type=at_least(0.0, float), default=2e-4, help="measurement noise SD (rad)")
+    ap.add_argument("--corr-time", type=at_least(0.0, float), default=0.1,
+                    help="the noise's exponential correlation time (s)")
     a = ap.parse_args(argv)
     import os
 

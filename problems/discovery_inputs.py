@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import discovery_zoo as zoo  # noqa: E402
 
 from deccasadi.model.parameters import FITTED  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, guarded, study_options  # noqa: E402
 
 #: (name, effect, seed, inputs): every other input the zoo does not vary, one change or two per case
 CASES = [
@@ -49,10 +49,8 @@ QUICK = [("two 4-s conditions, correlated noise 20 ms", "force_lag", 7,
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--workers", type=at_least(1), default=None)
-    ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
-    ap.add_argument("--out", required=True)
+    study_options(ap, "one case (force lag, two conditions of 4-s cycles, correlated noise, four base parameters)",
+                  resume="keep the cases already in OUT/cases.jsonl")
     a = ap.parse_args(argv)
     from deccasadi.data.io import ensure_writable_dir
     from deccasadi.fit.runner import run_tasks

@@ -42,7 +42,7 @@ from deccasadi.model.effects import EFFECTS, LIBRARY  # noqa: E402
 from deccasadi.loop.discover import intervals_given  # noqa: E402
 from deccasadi.loop.residuals import PERIODIC_RATIO  # noqa: E402
 from deccasadi.model.parameters import FITTED, REGISTRY, ParameterSet  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
 VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
@@ -234,18 +234,16 @@ def judge(rec) -> dict:
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
+    study_options(ap, "3 cases (one library effect, one outside, one clean) on 4-s cycles with four base parameters",
+                  resume="keep the cases already in OUT/cases.jsonl")
+    ap.add_argument("--seed", type=int, default=0, help="which zoo: the seed of its cases (truths, magnitudes, noise)")
     ap.add_argument("--period", type=at_least(0.0, float, strict=True), default=8.0,
                     help="cycle length of the generated conditions (s)")
-    ap.add_argument("--workers", type=at_least(1), default=None)
-    ap.add_argument("--resume", action="store_true", help="keep the cases already in OUT/cases.jsonl")
     ap.add_argument("--report-only", action="store_true",
                     help="with --resume: report the cases in the journal and run no more (a partial zoo)")
     ap.add_argument("--cases", default=None,
                     help="run only these case indices, e.g. 0-5,27 (each keeps its seed: a subset is the same "
                          "cases as in the whole zoo; add --resume to add them to an existing run directory)")
-    ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     import os
 

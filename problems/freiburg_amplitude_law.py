@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, guarded, study_options  # noqa: E402
 
 
 def main(argv=None):
@@ -35,11 +35,9 @@ def main(argv=None):
     ap.add_argument("--study", required=True, help="a freiburg_frf.py / fit-frf run directory")
     ap.add_argument("--scan", help="a freiburg_amplitude_scan.py run directory (its named parameters)")
     ap.add_argument("--candidates", help='per eyes: "closed:kd_a,kpas_a;open:g_ls" (or one list for both)')
-    ap.add_argument("--data", default=str(default_data_dir()))
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--workers", type=at_least(1), default=None)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--data", default=str(default_data_dir()), help="the Freiburg data folder (see its README)")
+    study_options(ap, "the candidates g_ls (or the given ones), two other people enough",
+                  resume="keep the fits already in the run directory's journal")
     args = ap.parse_args(argv)
     return run(args)
 

@@ -27,7 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, guarded, study_options  # noqa: E402
 
 QUICK_CANDIDATES = ("g_fs", "g_ls", "kp_a")
 #: the search model's 15 fitted parameters and the passive ankle and hip stiffness and damping
@@ -38,13 +38,11 @@ PASSIVE = ("kpas_a", "bpas_a", "kpas_h", "bpas_h")
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(default_data_dir()))
-    ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
+    ap.add_argument("--data", default=str(default_data_dir()), help="the Freiburg data folder (see its README)")
+    ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both", help="eye conditions to scan")
     ap.add_argument("--candidates", default=None, help="comma-separated parameters (default: the 15 fitted ones and the 4 passive ones)")
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--workers", type=at_least(1), default=None)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--out", required=True)
+    study_options(ap, "eyes closed, three candidates, few iterations",
+                  resume="keep the fits already in the run directory's journal")
     args = ap.parse_args(argv)
     return run(args)
 

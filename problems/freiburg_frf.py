@@ -22,22 +22,20 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, guarded, study_options  # noqa: E402
 
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=str(default_data_dir()))
-    ap.add_argument("--subjects", default="all")
-    ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both")
-    ap.add_argument("--quick", action="store_true", help="three people, eyes closed, fewer iterations")
-    ap.add_argument("--no-discover", action="store_true")
+    ap.add_argument("--data", default=str(default_data_dir()), help="the Freiburg data folder (see its README)")
+    ap.add_argument("--subjects", default="all", help="comma-separated people (the data's codes) or all")
+    ap.add_argument("--eyes", choices=("open", "closed", "both"), default="both", help="eye conditions to fit")
+    study_options(ap, "three people, eyes closed, fewer iterations, the prior from ten people",
+                  resume="keep the people already in OUT/people.jsonl")
+    ap.add_argument("--no-discover", action="store_true", help="no closing the loop (fits and baselines only)")
     ap.add_argument("--no-prior", action="store_true", help="maximum-likelihood person fits, no population prior")
-    ap.add_argument("--workers", type=at_least(1), default=None)
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--executor", choices=("local", "dask"), default="local")
-    ap.add_argument("--scheduler")
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--executor", choices=("local", "dask"), default="local", help="local processes or a Dask cluster")
+    ap.add_argument("--scheduler", help="Dask scheduler address (with --executor dask)")
     args = ap.parse_args(argv)
     return run(args)
 

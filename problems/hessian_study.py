@@ -20,15 +20,14 @@ from deccasadi.model.parameters import ParameterSet  # noqa: E402
 from deccasadi.sim.simulator import Simulator  # noqa: E402
 from deccasadi.model.stimuli import condition  # noqa: E402
 from deccasadi.fit.transcription import BalRoomObjective, FitCondition, MultipleShooting  # noqa: E402
-from deccasadi.args import ArgumentParser, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, guarded, study_options  # noqa: E402
 
 FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", required=True)
+    study_options(ap, "2 and 3 cycles only", workers=False)
     a = ap.parse_args(argv)
     from deccasadi.data.io import ensure_writable_dir
     from deccasadi.plots import save

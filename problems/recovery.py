@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.errors import FallError  # noqa: E402
@@ -48,15 +48,12 @@ def draw_truth(rng, td_min: float) -> dict:
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--truths", type=at_least(1), default=8)
-    ap.add_argument("--starts", type=at_least(1), default=4)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=at_least(1), default=None)
+    study_options(ap, "2 truths, 2 starts, 8-s cycles, 4 cycles, two conditions",
+                  resume="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")
+    ap.add_argument("--truths", type=at_least(1), default=8, help="random truths to recover")
+    ap.add_argument("--starts", type=at_least(1), default=4, help="random starts within ±30 %% of the start preset, per truth")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the truths and the starts")
     ap.add_argument("--method", default="ipopt", choices=METHODS, help="fitting method")
-    ap.add_argument("--resume", action="store_true",
-                    help="keep the starts already in OUT/truthK/starts.jsonl (the analysis is redone)")
-    ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     from deccasadi.fit.identifiability import analyze
     from deccasadi.loop.residuals import cycle_deviation

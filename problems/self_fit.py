@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -23,13 +23,12 @@ from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--preset", default="subject1")
-    ap.add_argument("--starts", type=at_least(1), default=5)
+    study_options(ap, "8-s cycles, 4 cycles, 2 starts", workers=False)
+    ap.add_argument("--preset", default="subject1", help="the truth (a preset)")
+    ap.add_argument("--starts", type=at_least(1), default=5, help="random starts within ±30 %% of the truth")
     ap.add_argument("--mc", type=at_least(0), default=0, help="noisy replicates for the coverage check")
-    ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4, help="measurement noise SD of the replicates (rad)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the starts and the noise")
     a = ap.parse_args(argv)
     from deccasadi.fit.identifiability import analyze
     from deccasadi.data.io import ensure_writable_dir

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 from _common import FULL, QUICK, synthetic_conditions  # noqa: E402
 
 from deccasadi.metrics import vaf  # noqa: E402
@@ -27,10 +27,9 @@ from deccasadi.sim.simulator import Simulator  # noqa: E402
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--preset", default="subject1")
-    ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4)
-    ap.add_argument("--out", required=True)
+    study_options(ap, "8-s cycles, 4 cycles", workers=False)
+    ap.add_argument("--preset", default="subject1", help="the parameter set (a preset)")
+    ap.add_argument("--noise", type=at_least(0.0, float), default=5e-4, help="measurement noise SD (rad)")
     a = ap.parse_args(argv)
     from deccasadi.data.io import ensure_writable_dir
     from deccasadi.plots import delta_vaf_bars, save

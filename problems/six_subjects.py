@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from deccasadi.args import ArgumentParser, at_least, guarded  # noqa: E402
+from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 from _common import FULL, QUICK, problem, synthetic_conditions  # noqa: E402
 
 from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
@@ -25,11 +25,10 @@ from deccasadi.model.parameters import FITTED, ParameterSet  # noqa: E402
 
 def main(argv=None):
     ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="two subjects, 8-s cycles, 4 cycles, 1 start")
-    ap.add_argument("--starts", type=at_least(1), default=None)
+    study_options(ap, "two subjects, 8-s cycles, 4 cycles, 1 start", workers=False)
+    ap.add_argument("--starts", type=at_least(1), default=None, help="random starts per subject (default 3)")
     ap.add_argument("--noise", type=at_least(0.0, float), default=2e-4, help="measurement noise SD (rad)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the noise and the starts")
     a = ap.parse_args(argv)
     from deccasadi.data.io import ensure_writable_dir
     from deccasadi.plots import save, sway_fit

@@ -217,3 +217,58 @@ def test_at_least_parses_numbers_at_or_above_a_bound():
                         (at_least(0.0, float), "nan"), (at_least(0.0, float), "-inf")):
         with pytest.raises(argparse.ArgumentTypeError):
             parse(text)
+
+
+def _parsers_of_every_command():
+    """The CLI's subcommand parsers and every study script's parser (captured at parse_args:
+    each script builds its parser inside ``main``)."""
+    import argparse
+    import importlib.util
+
+    from deccasadi import args as A
+    from deccasadi.cli import build_parser
+
+    top = build_parser()
+    sub = next(a for a in top._actions if isinstance(a, argparse._SubParsersAction))
+    out = {f"deccasadi {name}": p for name, p in sub.choices.items()}
+
+    class Captured(Exception):
+        pass
+
+    seen = {}
+
+    def capture(self, argv=None, namespace=None):
+        seen["parser"] = self
+        raise Captured
+
+    sys.path.insert(0, str(ROOT / "problems"))
+    try:
+        for path in sorted((ROOT / "problems").glob("[!_]*.py")):
+            spec = importlib.util.spec_from_file_location(f"_script_{path.stem}", path)
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            original = A.ArgumentParser.parse_args
+            A.ArgumentParser.parse_args = capture
+            try:
+                with pytest.raises(Captured):
+                    mod.main([])
+            finally:
+                A.ArgumentParser.parse_args = original
+            out[path.name] = seen.pop("parser")
+    finally:
+        sys.path.remove(str(ROOT / "problems"))
+    return out
+
+
+def test_every_option_of_every_command_says_what_it_is():
+    """`--help` of the CLI's commands and of every study script: each option has a help text
+    (the study scripts' shared options come from ``args.study_options``, one wording)."""
+    parsers = _parsers_of_every_command()
+    assert len([k for k in parsers if k.endswith(".py")]) == len(list((ROOT / "problems").glob("[!_]*.py")))
+    missing = [f"{name} {a.option_strings[0]}" for name, p in parsers.items() for a in p._actions
+               if a.option_strings and a.dest != "help" and not a.help]
+    assert not missing, missing
+    for name, p in parsers.items():
+        if name.endswith(".py"):
+            quick = next(a for a in p._actions if "--quick" in a.option_strings)
+            assert quick.help.endswith("(the tests' setting)"), name
