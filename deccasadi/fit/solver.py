@@ -10,8 +10,9 @@ at the level of rounding (a noise-free self-fit). A solve whose end game ends sh
 test is still converged *to resolution* when what the Gauss–Newton step still promises is
 below ``RESOLVED_CHI2`` χ² units at the noise floor no data go below (``REL_NOISE_FLOOR``,
 0.1 % of each signal's RMS): the optimum is then within a tenth of a standard error at that
-noise of the point (:func:`chi2_left`; a near-exact fit of noise-free data). IPOPT's own verdict, its final dual and
-primal infeasibility and the iteration count are reported next to it. A fit that stops
+noise of the point (:func:`chi2_left`; a near-exact fit of noise-free data). IPOPT's own
+verdict, its final dual and primal infeasibility and the iteration count are reported next
+to it. A fit that stops
 for any other reason ("Maximum_Iterations_Exceeded", "Restoration_Failed", a stall that is
 not stationary) is reported as not converged (docs/model.md, "Convergence").
 """

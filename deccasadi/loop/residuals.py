@@ -118,7 +118,7 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
     apart); ``peak_hz`` is where the deviation's power peaks (of the worst signal). Cycle
     averaging (Eq. 7) and the A/B noise floor assume the first case. A signal whose cycles
     deviate from their mean by less than the noise floor no data go below (``relative``, the
-    deviation's RMS over the mean cycle's, under ``REL_NOISE_FLOOR``: a noise-free trial whose
+    deviation's RMS over the zero-mean mean cycle's, under ``REL_NOISE_FLOOR``: a noise-free trial whose
     transient has decayed to 1e-5 of the sway) is periodic whatever its ratio: a change that
     small cannot raise any data's noise floor. The worst signal is the largest ratio among the
     others."""
@@ -136,8 +136,9 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
             P = cycle_deviation_power(x).sum(axis=0)
             level = float(np.mean(P[hi[1:]]))
             ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
-            ref = float(np.sqrt(np.mean(x.mean(axis=0) ** 2)))
-            dev = float(np.sqrt(np.mean((x - x.mean(axis=0)) ** 2)))
+            mean = x.mean(axis=0)
+            ref = float(np.sqrt(np.mean((mean - mean.mean()) ** 2)))  # the sway, a lean's offset aside
+            dev = float(np.sqrt(np.mean((x - mean) ** 2)))
             rel = dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0)
             rec = {"ratio": ratio, "relative": rel, "peak_hz": float(f[1:][np.argmax(P)]),
                    "later_over_earlier": later_over_earlier(x),
