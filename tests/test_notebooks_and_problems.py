@@ -219,7 +219,7 @@ def test_at_least_parses_numbers_at_or_above_a_bound():
             parse(text)
 
 
-def _parsers_of_every_command():
+def _parsers_of_every_command(monkeypatch):
     """The CLI's subcommand parsers and every study script's parser (captured at parse_args:
     each script builds its parser inside ``main``)."""
     import argparse
@@ -247,23 +247,19 @@ def _parsers_of_every_command():
             spec = importlib.util.spec_from_file_location(f"_script_{path.stem}", path)
             mod = importlib.util.module_from_spec(spec)
             spec.loader.exec_module(mod)
-            original = A.ArgumentParser.parse_args
-            A.ArgumentParser.parse_args = capture
-            try:
-                with pytest.raises(Captured):
-                    mod.main([])
-            finally:
-                A.ArgumentParser.parse_args = original
+            with monkeypatch.context() as m, pytest.raises(Captured):
+                m.setattr(A.ArgumentParser, "parse_args", capture)
+                mod.main([])
             out[path.name] = seen.pop("parser")
     finally:
         sys.path.remove(str(ROOT / "problems"))
     return out
 
 
-def test_every_option_of_every_command_says_what_it_is():
+def test_every_option_of_every_command_says_what_it_is(monkeypatch):
     """`--help` of the CLI's commands and of every study script: each option has a help text
     (the study scripts' shared options come from ``args.study_options``, one wording)."""
-    parsers = _parsers_of_every_command()
+    parsers = _parsers_of_every_command(monkeypatch)
     assert len([k for k in parsers if k.endswith(".py")]) == len(list((ROOT / "problems").glob("[!_]*.py")))
     missing = [f"{name} {a.option_strings[0]}" for name, p in parsers.items() for a in p._actions
                if a.option_strings and a.dest != "help" and not a.help]

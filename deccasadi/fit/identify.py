@@ -301,7 +301,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
             ok_status = True
         elif method in ("lsq_exact", "lsq_fd"):
             from .peers import single_shooting
-            from .solver import RESOLVED_CHI2, chi2_left, stationary_or_exact
+            from .solver import RESOLVED_CHI2, stationary_or_exact
 
             ms = prob.transcription(threads=options.get("threads", 2))
             off = time.perf_counter() - t0
@@ -309,9 +309,8 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
                                   max_nfev=options.get("max_nfev", 100))
             params = out["params"]
             dec = ms.stationarity(out["theta"])
-            d = np.asarray(ms.obj.d)
-            left = chi2_left(out["cost"], float(d @ d), dec, d.size)
-            stationary = stationary_or_exact(out["cost"], float(d @ d), dec)
+            left = ms.chi2_left(out["cost"], dec)
+            stationary = stationary_or_exact(out["cost"], float(np.sum(np.asarray(ms.obj.d) ** 2)), dec)
             resolved = not stationary and left <= RESOLVED_CHI2  # solver.py: converged to resolution
             ok_status = stationary or resolved
             rec.update(status=out["status"], iterations=out["simulations"], n_simulations=out["simulations"],

@@ -402,11 +402,16 @@ class MultipleShooting:
         ``RESOLVED_CHI2`` χ² units at the noise floor (``solver.chi2_left``; a near-exact fit of
         noise-free data, whose relative test asks for a decrease below rounding). Judged only
         after the end game, so where a fit goes is unchanged."""
-        d = np.asarray(self.obj.d)
-        sol.chi2_left = chi2_left(sol.objective, float(d @ d), sol.predicted_decrease, d.size)
+        sol.chi2_left = self.chi2_left(sol.objective, sol.predicted_decrease)
         if sol.max_gap_rel <= GAP_TOL and sol.chi2_left <= RESOLVED_CHI2:
             sol.converged = sol.success = sol.resolved = True
             sol.reason = ""
+
+    def chi2_left(self, cost: float, dec: float) -> float:
+        """``solver.chi2_left`` for this problem's data: what a Gauss–Newton step promising the
+        relative decrease ``dec`` of ``cost`` still gains, in χ² units at the noise floor."""
+        d = np.asarray(self.obj.d)
+        return chi2_left(cost, float(d @ d), dec, d.size)
 
     def stationarity(self, theta_s) -> float:
         """Relative objective decrease a Gauss–Newton step within the bounds still promises

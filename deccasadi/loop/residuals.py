@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..fit.solver import REL_NOISE_FLOOR
+
 __all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
            "cycle_deviation", "SUSTAINED_RATIO",
            "periodicity_caveat", "INPUT_CHANNELS", "PERIODIC_RATIO"]
@@ -86,6 +88,16 @@ def later_over_earlier(x, band=slice(None)) -> float | None:
     return power(x[-m:]) / early if early > 0 else None
 
 
+def relative_deviation(x, offset: bool) -> float:
+    """RMS of the cycles' ``x`` (cycles, samples) deviation from their mean cycle over the mean
+    cycle's RMS — with its offset (``offset``) or about its own mean (the sway, a lean aside);
+    inf when the mean cycle is zero and the cycles are not, 0 when both are."""
+    mean = x.mean(axis=0)
+    ref = float(np.sqrt(np.mean((mean if offset else mean - mean.mean()) ** 2)))
+    dev = float(np.sqrt(np.mean((x - mean) ** 2)))
+    return dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0)
+
+
 def cycle_deviation(x) -> dict:
     """How far noise-free cycles are from a periodic steady state, where ``cycle_variation``'s
     white-noise reference does not exist: ``x`` is (cycles, samples per cycle); ``relative`` is
@@ -94,14 +106,9 @@ def cycle_deviation(x) -> dict:
     self-sustained oscillation or a drift; ≪ 1: a transient dying out); ``sustained``: a
     deviation above the identifiability report's 0.1 % floor whose change does not die out
     (``last_to_first`` at least :data:`SUSTAINED_RATIO`)."""
-    from ..fit.solver import REL_NOISE_FLOOR
-
     x = np.asarray(x, float)
-    mean = x.mean(axis=0)
-    ref = float(np.sqrt(np.mean(mean ** 2)))
-    dev = float(np.sqrt(np.mean((x - mean) ** 2)))
     step = np.sqrt(np.mean(np.diff(x, axis=0) ** 2, axis=1)) if len(x) > 1 else np.zeros(0)
-    rel = dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0)
+    rel = relative_deviation(x, offset=True)
     ratio = float(step[-1] / step[0]) if len(step) and step[0] > 0 else None
     return {"relative": rel, "last_to_first": ratio,
             "sustained": bool(rel >= REL_NOISE_FLOOR and (ratio or 0.0) >= SUSTAINED_RATIO)}
@@ -122,8 +129,6 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
     transient has decayed to 1e-5 of the sway) is periodic whatever its ratio: a change that
     small cannot raise any data's noise floor. The worst signal is the largest ratio among the
     others."""
-    from ..fit.solver import REL_NOISE_FLOOR
-
     worst, by = None, {}
     for tr in trials:
         if tr.cycles - skip < 2:  # one cycle cannot vary from the others: nothing to tell
@@ -136,10 +141,7 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
             P = cycle_deviation_power(x).sum(axis=0)
             level = float(np.mean(P[hi[1:]]))
             ratio = float(np.mean(P) / level) if level > 0 else (np.inf if np.any(P) else 1.0)
-            mean = x.mean(axis=0)
-            ref = float(np.sqrt(np.mean((mean - mean.mean()) ** 2)))  # the sway, a lean's offset aside
-            dev = float(np.sqrt(np.mean((x - mean) ** 2)))
-            rel = dev / ref if ref > 0 else (np.inf if dev > 0 else 0.0)
+            rel = relative_deviation(x, offset=False)  # the sway, a lean's offset aside
             rec = {"ratio": ratio, "relative": rel, "peak_hz": float(f[1:][np.argmax(P)]),
                    "later_over_earlier": later_over_earlier(x),
                    "periodic": bool(ratio <= PERIODIC_RATIO or rel < REL_NOISE_FLOOR)}
