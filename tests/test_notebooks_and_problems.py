@@ -268,3 +268,21 @@ def test_every_option_of_every_command_says_what_it_is(monkeypatch):
         if name.endswith(".py"):
             quick = next(a for a in p._actions if "--quick" in a.option_strings)
             assert quick.help.endswith("(the tests' setting)"), name
+
+
+def test_every_study_script_runs_the_repository_package_not_an_installed_one(tmp_path):
+    """A study script in problems/ is part of the repository: it must import the package beside
+    it even when another ``deccasadi`` comes first on the path (an older install once ran the
+    recovery study with stale code). A decoy package that refuses to be imported is put on
+    PYTHONPATH; every script's ``--help`` must still work."""
+    decoy = tmp_path / "deccasadi"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the decoy deccasadi was imported')\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    bad = {}
+    for script in sorted((ROOT / "problems").glob("[!_]*.py")):
+        p = subprocess.run([sys.executable, str(script), "--help"], cwd=tmp_path, env=env, capture_output=True,
+                           text=True, timeout=300)
+        if p.returncode != 0 or "usage:" not in p.stdout:
+            bad[script.name] = (p.stderr.strip().splitlines() or ["(no stderr)"])[-1]
+    assert not bad, bad
