@@ -383,6 +383,56 @@ def test_a_fit_that_misses_an_effect_reports_lack_of_fit_and_wider_intervals(tru
     assert np.all(ident.std_errors >= naive.std_errors * 2)
 
 
+def test_below_the_floor_a_cycle_change_the_model_lacks_is_lack_of_fit_not_noise(truth):
+    """Noise-free data whose cycles carry a deterministic change the model does not make (a 1-Hz
+    sinusoid whose amplitude changes from cycle to cycle — what a truth's own oscillation looks
+    like at a fit that does not reproduce it), about 15 % of the 0.1 % floor: the cycles' spread
+    is then misfit, not noise (none was added; none shows above 10 Hz, where sway has none), and
+    the residual of the average is of its size (0.9x the spread's level). The report must say
+    lack of fit and call nothing identifiable (it took the spread as the noise: the recovery
+    study's truth 3 was called identifiable in W_f2 at 0.998, truth 0.464). White noise of the
+    same size, below the floor too, is noise: no lack of fit."""
+    from conftest import SMALL, simulator
+    from deccasadi.data.condition import FitCondition
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.model.stimuli import condition
+
+    sim = simulator(dt=0.01)
+    amps = np.array([1.5, -0.5, 0.5])  # cycles 1-3: mean 0.5, spread 1 (the average's noise level 0.58)
+
+    def conds(kind, rng):
+        out = []
+        for c in SMALL["conditions"]:
+            st = condition(c, dt=0.01, period=SMALL["period"])
+            K, n = 4, st.n
+            r = sim.run(truth, st, K)
+            t = np.arange(n) * st.dt
+            per = {}
+            for k in ("LS", "TS"):
+                y = getattr(r, k)[:K * n].reshape(K, n)[1:]
+                a = 4e-4 * np.sqrt(np.mean(y.mean(0) ** 2))  # s_res about 0.15 of the floor
+                if kind == "change":
+                    y = y + a * amps[:, None] * np.sin(2 * np.pi * 1.0 * t)[None, :]
+                else:
+                    y = y + a * 0.6 * rng.standard_normal(y.shape)
+                per[k] = y
+            out.append(FitCondition(c, st, {k: per[k].mean(0) for k in per},
+                                    cycles={"indices": list(range(1, K)), **per}))
+        return out
+
+    rng = np.random.default_rng(3)
+    at = {k: truth[k] for k in FIT6}
+    changed = analyze(IdentificationProblem(conds("change", rng), base=truth, fitted=FIT6, cycles=4), at,
+                      converged=True)
+    assert changed.sigma_floored
+    assert changed.lack_of_fit is not None and changed.lack_of_fit > 2
+    assert changed.identifiable == [] and any("lack of fit" in n for n in changed.notes)
+    white = analyze(IdentificationProblem(conds("white", rng), base=truth, fitted=FIT6, cycles=4), at,
+                    converged=True)
+    assert white.sigma_floored and white.noise_source == "cycles"
+    assert white.lack_of_fit is None and white.identifiable
+
+
 def test_a_parameter_on_its_bound_is_exactly_the_bound_and_passes_validation(make_small_problem, truth):
     """θ̃ on a log parameter's bound maps back to the bound itself, not to exp(log(bound)) a few
     ulps outside (a zoo case's base fit once failed validation with G_p,a = 5 + 1 ulp > 5)."""

@@ -45,6 +45,9 @@ IDENTIFIABLE_REL_SE = 0.10
 LACK_OF_FIT = 2.0
 #: ... and above this fraction of the 0.1 % floor (below it, the residual is rounding of an exact fit)
 LACK_OF_FIT_MIN = 0.01
+#: above this frequency (Hz) sway has next to no power: the cycles' spread there is measurement
+#: noise (``loop.residuals.cycle_variation``'s white level is taken there too)
+WHITE_ABOVE_HZ = 10.0
 #: χ²₁ quantiles: the likelihood-ratio threshold of one parameter's interval, by level
 #: (here and in the profile intervals, ``profile.py``)
 CHI2_1 = {0.68: 0.9889, 0.9: 2.7055, 0.95: 3.8415, 0.99: 6.6349}
@@ -183,6 +186,20 @@ def _at_bound(names, vals, bounds, rel=1e-4):
     return out
 
 
+def _white_level(problem, spectra) -> float | None:
+    """RMS per residual sample of a white noise at the level the noise spectra have above
+    ``WHITE_ABOVE_HZ``, or None when the fit's samples do not reach that band (fewer than 8 lines)."""
+    try:
+        step = problem.fit_every * problem.spec.dt
+    except AttributeError:
+        return None
+    f = np.abs(np.fft.fftfreq(len(spectra[0]), step))
+    hf = f >= WHITE_ABOVE_HZ
+    if hf.sum() < 8:
+        return None
+    return float(np.sqrt(np.mean([S[hf].mean() for S in spectra])))
+
+
 def _sandwich_middle(Jrel, spectra):
     """Σ_b Re(Ĵ_bᴴ diag(S_b) Ĵ_b)/ns: Jᵀ Σ J for block-stationary noise with spectra S_b."""
     ns = len(spectra[0])
@@ -254,6 +271,14 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
     s_res = float(np.sqrt(r @ r / max(N - p, 1)))
     lack_of_fit = None
     ref = max(sigma, LACK_OF_FIT_MIN * floor)
+    if source == "cycles" and sigma < floor:
+        # below the floor (noise-free data) the cycles' spread with the model's change removed can
+        # be misfit, not noise: a truth's own cycle-to-cycle change (a limit cycle, a drift) that
+        # the model at this point makes differently. Measurement noise is broadband; the spread's
+        # level where sway has none is the noise, and the rest of it does not excuse a residual
+        white = _white_level(problem, spectra)
+        if white is not None:
+            ref = max(white, LACK_OF_FIT_MIN * floor)
     if source != "residual" and s_res > LACK_OF_FIT * ref and N % max(1, n_blocks) == 0:
         lack_of_fit = s_res / ref
         spectra, source = residual_spectra(r, N // n_blocks), "residual"
@@ -314,7 +339,7 @@ def analyze(problem, params: dict, r=None, J=None, converged=None, reason: str =
         identifiable = []
     notes = {"cycles": "noise from the spread of the individual cycles about their mean (the model's own "
                        "cycle-to-cycle change removed): its spectrum enters the intervals (sandwich covariance)",
-             "residual": "noise from the residual's smoothed spectrum (no individual cycles given): a misfit "
+             "residual": "noise from the residual's smoothed spectrum (lack of fit, or no individual cycles given): a misfit "
                          "counts as noise, so the intervals are conservative",
              "white": "white noise from the residual's variance"}
     notes = [notes[source]]
