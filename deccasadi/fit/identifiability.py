@@ -46,7 +46,7 @@ LACK_OF_FIT = 2.0
 #: ... and above this fraction of the 0.1 % floor (below it, the residual is rounding of an exact fit)
 LACK_OF_FIT_MIN = 0.01
 #: above this frequency (Hz) sway has next to no power: the cycles' spread there is measurement
-#: noise (``loop.residuals.cycle_variation``'s white level is taken there too)
+#: noise (the one band: ``loop.residuals.cycle_variation`` takes its white level there too)
 WHITE_ABOVE_HZ = 10.0
 #: χ²₁ quantiles: the likelihood-ratio threshold of one parameter's interval, by level
 #: (here and in the profile intervals, ``profile.py``)

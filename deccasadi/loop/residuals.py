@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..fit.identifiability import WHITE_ABOVE_HZ
 from ..fit.solver import REL_NOISE_FLOOR
 
 __all__ = ["stimulus_lines", "attribute", "whiteness", "cross_correlation", "residual_analysis", "cycle_variation",
@@ -114,7 +115,7 @@ def cycle_deviation(x) -> dict:
             "sustained": bool(rel >= REL_NOISE_FLOOR and (ratio or 0.0) >= SUSTAINED_RATIO)}
 
 
-def cycle_variation(trials, skip: int = 1, f_noise: float = 10.0) -> dict:
+def cycle_variation(trials, skip: int = 1, f_noise: float = WHITE_ABOVE_HZ) -> dict:
     """Are the trials' cycles a periodic steady state? Per trial and sway signal, the deviation
     of each cycle (after the first ``skip``) from their mean, its power against that of a white
     measurement noise at the level of its power above ``f_noise`` Hz (where sway has next to
