@@ -65,7 +65,9 @@ def test_missing_and_misspelt_columns(tmp_path):
 
 def test_nan_and_infinite_values(tmp_path):
     p = _trial(tmp_path, LS=np.r_[np.zeros(10), np.nan, np.zeros(109)])
-    _expect(p, "'LS'", "row 12", "value is nan (not finite)")
+    # the message names the line an editor shows: the one holding the nan
+    line = 1 + next(i for i, ln in enumerate(p.read_text().splitlines()) if "nan" in ln.lower())
+    _expect(p, "'LS'", f"line {line}:", "value is nan (not finite)")
     p = _trial(tmp_path, name="inf.csv", Fh=np.r_[np.zeros(5), np.inf, np.zeros(114)])
     _expect(p, "'Fh'", "value is inf (not finite)")
 
@@ -78,7 +80,8 @@ def test_non_monotonic_and_non_uniform_time(tmp_path):
     a[0], b[0] = b[0], a[0]
     lines[k], lines[k + 1] = ",".join(a), ",".join(b)
     p.write_text("\n".join(lines))
-    _expect(p, "'t'", "not increasing")
+    # the first sample whose time is not after the previous one: file line k + 2 (1-based)
+    _expect(p, "'t'", f"not increasing at line {k + 2} ", " s -> ")
     p2 = _trial(tmp_path, name="nu.csv")
     lines = p2.read_text().splitlines()
     k = next(i for i, ln in enumerate(lines) if ln.startswith("t,")) + 6
@@ -86,7 +89,7 @@ def test_non_monotonic_and_non_uniform_time(tmp_path):
     v[0] = str(float(v[0]) + 0.03)
     lines[k] = ",".join(v)
     p2.write_text("\n".join(lines))
-    _expect(p2, "not uniformly sampled")
+    _expect(p2, "not uniformly sampled", f"at line {k + 1},")
 
 
 def test_sampling_rate_must_divide_the_cycle(tmp_path):

@@ -163,7 +163,10 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
         raise InputError(f"{where}: file is empty")
     lines = text.splitlines()
     header = [ln for ln in lines if ln.startswith("#")]
-    body = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+    # file line numbers (1-based) of the non-comment lines: messages name the line an editor shows
+    numbered = [(k, ln) for k, ln in enumerate(lines, start=1) if ln.strip() and not ln.startswith("#")]
+    body = [ln for _, ln in numbered]
+    line_of = [k for k, _ in numbered]  # line_of[0]: the column names, line_of[j]: data sample j - 1
     meta = _parse_header(header, where)
     side = path.with_suffix(".json")
     if side.exists():
@@ -188,14 +191,14 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
     if len(set(cols)) != len(cols):
         raise InputError(f"{where}: a column appears twice in the header")
     rows = []
-    for i, r in enumerate(reader, start=2):
+    for i, r in enumerate(reader, start=1):
         if len(r) != len(cols):
-            raise InputError(f"{where}: data row {i} has {len(r)} fields, expected {len(cols)}")
+            raise InputError(f"{where}: line {line_of[i]} has {len(r)} fields, expected {len(cols)}")
         try:
             rows.append([float(v) for v in r])
         except ValueError:
             bad = next(v for v in r if not _is_float(v))
-            raise InputError(f"{where}: data row {i}: {bad!r} is not a number") from None
+            raise InputError(f"{where}: line {line_of[i]}: {bad!r} is not a number") from None
     if len(rows) < 4:
         raise InputError(f"{where}: only {len(rows)} data rows")
     arr = np.array(rows)
@@ -204,16 +207,17 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
         bad = ~np.isfinite(data[c])
         if bad.any():
             i = int(np.argmax(bad))
-            raise InputError(f"{where}: column {c!r}, data row {i + 2}: value is {float(data[c][i])} (not finite)")
+            raise InputError(f"{where}: column {c!r}, line {line_of[i + 1]}: value is {float(data[c][i])} (not finite)")
     t = data.pop("t")
     dts = np.diff(t)
     if np.any(dts <= 0):
         i = int(np.argmax(dts <= 0))
-        raise InputError(f"{where}: column 't' is not increasing at data row {i + 3} ({t[i]!r} -> {t[i + 1]!r})")
+        raise InputError(f"{where}: column 't' is not increasing at line {line_of[i + 2]} "
+                         f"({float(t[i]):g} s -> {float(t[i + 1]):g} s)")
     dt = float(np.median(dts))
     if np.max(np.abs(dts - dt)) > 1e-6 * max(dt, 1e-9) + 1e-9:
         i = int(np.argmax(np.abs(dts - dt)))
-        raise InputError(f"{where}: column 't' is not uniformly sampled (step {dts[i]:g} s at data row {i + 3}, "
+        raise InputError(f"{where}: column 't' is not uniformly sampled (step {dts[i]:g} s at line {line_of[i + 2]}, "
                          f"median {dt:g} s)")
     for c in ANGLE_COLUMNS:
         mx = float(np.max(np.abs(data[c])))
