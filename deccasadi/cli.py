@@ -56,6 +56,12 @@ def cmd_simulate(args):
     t, data, meta = simulate_trial(params, body, args.condition, args.cycles, args.noise, args.seed, effects, evals,
                                    args.dt)
     meta["params"] = args.params
+    from .data.io import DEGREE_SUSPICION
+
+    top = max(float(np.max(np.abs(data[c]))) for c in ("LS", "TS"))
+    if top > DEGREE_SUSPICION:  # the trial reader would refuse the file it writes
+        raise InputError(f"--noise {args.noise:g}: the simulated sway reaches {top:.3g} rad, which a trial file "
+                         f"refuses as looking like degrees (above {DEGREE_SUSPICION} rad); nothing written")
     p = write_trial(args.out, t, data, meta)
     print(f"wrote {p} ({len(t)} samples, {args.cycles} cycles of {meta['period']:g} s, condition {args.condition})")
     return 0
@@ -76,6 +82,8 @@ def _run_dir(args):
         args.out = args.resume
     if not args.out:
         raise InputError("give --out RUN_DIR (or --resume RUN_DIR)")
+    if args.resume and not Path(args.out).is_dir():  # a typo would otherwise start a new run silently
+        raise InputError(f"{args.out}: no run directory to resume (start a run with --out {args.out})")
     return bool(args.resume)
 
 

@@ -51,6 +51,8 @@ def test_simulate_writes_a_readable_trial_with_noise_and_effect(tmp_path):
     (["fit", "missing.csv", "--workers", "0", "--out", "r"], ["argument --workers: must be ≥ 1"]),
     (["simulate", "--condition", "high", "--noise", "-1", "--out", "x.csv"], ["--noise"]),
     (["fit", "missing.csv", "--out", "r"], ["missing.csv", "no such file"]),
+    (["simulate", "--condition", "low", "--cycles", "2", "--noise", "10", "--out", "x.csv"],
+     ["--noise 10", "looking like degrees", "nothing written"]),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, words):
     r = subprocess.run([sys.executable, "-m", "deccasadi", *args], capture_output=True, text=True, cwd=tmp_path)
@@ -59,6 +61,22 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, words):
     assert len(lines) == 1 and "Traceback" not in r.stderr
     for w in words:
         assert w in lines[0]
+
+
+def test_discover_of_one_condition_and_resuming_a_run_that_does_not_exist_exit_2_before_any_fit(tmp_path):
+    """discover holds one condition out to test each candidate, so one condition is refused; a
+    --resume of a directory that does not exist (a typo) would otherwise start a new run silently."""
+    assert main(["simulate", "--params", "subject1", "--condition", "low", "--cycles", "2",
+                 "--out", str(tmp_path / "low.csv")]) == 0
+    for args, words in ((["discover", "low.csv", "--out", "r"], ["low.csv", "at least two conditions", "(low)"]),
+                        (["fit", "low.csv", "--resume", "nothere"], ["nothere", "no run directory to resume"])):
+        r = subprocess.run([sys.executable, "-m", "deccasadi", *args], capture_output=True, text=True, cwd=tmp_path,
+                           timeout=120)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1, r.stderr
+        for w in words:
+            assert w in lines[0], lines[0]
+    assert not (tmp_path / "r").exists() and not (tmp_path / "nothere").exists()
 
 
 def test_debug_shows_the_traceback(tmp_path):

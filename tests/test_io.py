@@ -92,6 +92,20 @@ def test_non_monotonic_and_non_uniform_time(tmp_path):
     _expect(p2, "not uniformly sampled", f"at line {k + 1},")
 
 
+def test_a_dead_sway_channel_or_a_trial_without_perturbation_is_refused_for_a_fit(tmp_path):
+    ok = _trial(tmp_path, name="ok.csv", cond="low")
+    for name, over, words in (("d.csv", {"TS": np.zeros(120)}, ["'TS'", "constant", "no sway"]),
+                              ("p.csv", {k: np.full(120, 0.01) for k in ("FS", "VS", "Fh", "Fs")}, ["no perturbation"])):
+        p = _trial(tmp_path, name=name, **over)
+        read_trial(p)  # the file itself is well formed
+        with pytest.raises(InputError) as e:
+            read_trials([ok, p])
+        assert str(p) in str(e.value) and all(w in str(e.value) for w in words), str(e.value)
+    # one stimulus channel moving is a perturbation (the others zero, as in a tilt-only trial)
+    tr = read_trials([ok, _trial(tmp_path, name="t.csv", **{k: np.zeros(120) for k in ("VS", "Fh", "Fs")})])
+    assert len(tr) == 2
+
+
 def test_sampling_rate_must_divide_the_cycle(tmp_path):
     t = np.arange(100) * 0.03
     d = {k: np.zeros(100) for k in ("FS", "VS", "Fh", "Fs", "LS", "TS")}
@@ -114,7 +128,7 @@ def test_missing_header_fields(tmp_path):
 def test_trials_of_different_lengths_or_repeated_conditions(tmp_path):
     a = _trial(tmp_path, "a.csv", n_cycles=3, cond="low")
     b = _trial(tmp_path, "b.csv", n_cycles=4, cond="med")
-    with pytest.raises(InputError, match="different lengths"):
+    with pytest.raises(InputError, match="a.csv: 12 s long, but .*b.csv is 16 s; .* same number of cycles"):
         read_trials([a, b])
     c = _trial(tmp_path, "c.csv", n_cycles=3, cond="low")
     with pytest.raises(InputError, match="given twice"):

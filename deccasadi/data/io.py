@@ -273,6 +273,14 @@ def read_trials(paths) -> list:
     trials = [read_trial(p) for p in paths]
     if not trials:
         raise InputError("no trial files given")
+    # a fit needs a response to a perturbation: a dead sway channel or a trial without any stimulus
+    # would give a fit of nothing (VAF undefined) rather than an error
+    for tr in trials:
+        for c in ("LS", "TS"):
+            if np.ptp(tr.data[c]) == 0.0:
+                raise InputError(f"{tr.path}: column {c!r} is constant ({tr.data[c][0]:g} rad): no sway recorded")
+        if all(np.ptp(tr.data[c]) == 0.0 for c in ("FS", "VS", "Fh", "Fs")):
+            raise InputError(f"{tr.path}: columns FS, VS, Fh and Fs are all constant: no perturbation in the trial")
     seen = {}
     for tr in trials:
         if tr.condition in seen:
@@ -284,9 +292,9 @@ def read_trials(paths) -> list:
                          f"{trials[0].period:g} s; all trials need the same cycle")
     lengths = {len(tr.t) * tr.dt for tr in trials}
     if max(lengths) - min(lengths) > 1e-6:
-        longest = max(trials, key=lambda tr: len(tr.t) * tr.dt)
-        raise InputError(f"{longest.path}: trials have different lengths "
-                         f"({', '.join(f'{len(tr.t) * tr.dt:g} s' for tr in trials)})")
+        short, long_ = (min(trials, key=lambda tr: len(tr.t) * tr.dt), max(trials, key=lambda tr: len(tr.t) * tr.dt))
+        raise InputError(f"{short.path}: {len(short.t) * short.dt:g} s long, but {long_.path} is "
+                         f"{len(long_.t) * long_.dt:g} s; the trials of one fit need the same number of cycles")
     return trials
 
 
