@@ -211,6 +211,11 @@ def cmd_fit_frf(args):
         return f"{m:.3f}" if m is not None and np.isfinite(m) else "none"
     print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf {med('frf_vaf_before')} -> {med('frf_vaf_after')} "
           f"(ceiling {med('ceiling')}, leave-one-out group mean {med('loo_group_mean')})")
+    failed = [r for r in res.get("people") or [] if not r.get("success")]
+    for r in failed[:3]:  # why, on the console too (every reason is in result.json)
+        print(f"  failed: {r.get('subject')} eyes {r.get('eyes')}: {r.get('reason')}")
+    if len(failed) > 3:
+        print(f"  ... and {len(failed) - 3} more failed (reasons in result.json)")
     print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
     return 0 if S["n_ok"] else 1
 

@@ -372,8 +372,11 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
              if sy else "")
     unex = "\n\n".join(f"eyes {e}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in (S.get(f"unexplained_{e}") or {}).items()
                                                if v is not None) for e in eyes)
+    failed = [r for r in res.get("people") or [] if not r.get("success")]
+    ftxt = (" Failed: " + "; ".join(f"{r.get('subject')} eyes {r.get('eyes')} ({r.get('reason')})" for r in failed) + "."
+            if failed else "")
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
-        ("Population", f"{S['n_ok']} of {S['n']} person-eye fits succeeded in {S['wall_s']:.0f} s. Fitted per person "
+        ("Population", f"{S['n_ok']} of {S['n']} person-eye fits succeeded in {S['wall_s']:.0f} s.{ftxt} Fitted per person "
          f"(decided by the identifiability at the group fit): {S['fitted']}.{prior_txt} Medians (IQR):\n\n" + tab,
          [f.name for f in figs[:1]]),
         ("Group-mean FRFs", "frf_vaf of the mean of the people's model FRFs against the measured group mean: " +
