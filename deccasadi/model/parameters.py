@@ -277,9 +277,14 @@ def check_value(name: str, value, where: str, body=None) -> float:
         lo, hi = p.bounds_for(body) if p.mgh is not None else (p.lower, p.upper)
         if not (lo <= v <= hi):
             raise InputError(
-                f"{where}: parameter {name!r} = {v:g} {p.unit} is outside its bounds [{lo:g}, {hi:g}]"
+                f"{where}: parameter {name!r} = {v:g}{_unit(p.unit)} is outside its bounds [{lo:g}, {hi:g}]"
             )
     return v
+
+
+def _unit(unit: str) -> str:
+    """' s', ' N·m/rad', …, or nothing for a dimensionless parameter (unit "1")."""
+    return "" if unit in ("", "1", "-") else f" {unit}"
 
 
 @dataclass(frozen=True)
