@@ -231,3 +231,55 @@ def test_held_out_shares_count_only_people_with_both_figures():
             {"heldout_frf_vaf": 0.9, "loo_group_mean": float("nan")}]
     assert _share_above(recs, "heldout_frf_vaf", "loo_group_mean") == 0.5
     assert _share_above(recs[2:], "heldout_frf_vaf", "loo_group_mean") is None
+
+
+def test_an_optimum_that_falls_in_time_gives_way_to_the_next_start_then_to_the_start(monkeypatch):
+    """The rounds begin at the best start's optimum *whose time-domain simulation stands*; when
+    every optimum falls, the first start (if it stands) is the answer, flagged ``status: start``
+    (before: the person's fit failed although another start or the start itself stood)."""
+    from types import SimpleNamespace
+
+    import deccasadi.experiments.frf_fit as ff
+    import deccasadi.fit.least_squares as ls
+    from deccasadi.errors import FallError
+
+    meas = {("hip", 1.0): np.full(11, 1.0 + 0j)}
+
+    class Model:  # one parameter; H = θ at every bin; the time domain falls above θ = 1.5
+        rounds, signals, signals_theta = 2, None, None
+        par = SimpleNamespace(n=1, theta_lower=np.array([-5.0]), theta_upper=np.array([5.0]),
+                              clip=lambda th: np.clip(th, -5, 5))
+
+        def update_signals(self, th):
+            if th[0] > 1.5:
+                raise FallError(f"falls at {th[0]}")
+            self.signals, self.signals_theta = True, np.asarray(th)
+            return {k: np.full(11, complex(th[0])) for k in meas}
+
+        def H(self, th, amplitudes=None):
+            return {k: np.full(11, complex(th[0])) for k in meas}
+
+        def params(self, th):
+            return {"x": float(th[0])}
+
+    optima = {}  # start -> (optimum, search cost): the best optimum (2.0) falls in time
+    monkeypatch.setattr(ff, "_residual", lambda *a, **k: None)
+    monkeypatch.setattr(ls, "ipopt_least_squares", lambda fun, s, lo, hi, max_iter=0: SimpleNamespace(
+        theta=np.array([optima[float(s[0])][0]]), cost=optima[float(s[0])][1], converged=True, status="ok",
+        iterations=3, predicted_decrease=0.0))
+    optima.update({0.5: (2.0, 0.0), 0.8: (0.9, 0.01)})
+    res = ff.fit_frf(Model(), meas, starts=[np.array([0.5]), np.array([0.8])], n_random=0)
+    assert res["params"]["x"] == pytest.approx(0.9) and res["status"] == "ok"
+    assert any("fall" in r for r in res["rounds"]) and res["frf_vaf"] == pytest.approx(1 - 0.01)
+    # every optimum falls, the search model's signals already at the first start (as in a person's
+    # fit from the group fit: its simulation not redone, so it was no candidate): the start stands
+    optima.update({0.5: (2.0, 0.0), 0.8: (3.0, 0.01)})
+    m = Model()
+    m.signals, m.signals_theta = True, np.array([0.5])
+    res = ff.fit_frf(m, meas, starts=[np.array([0.5]), np.array([0.8])], n_random=0)
+    assert res["params"]["x"] == pytest.approx(0.5) and res["status"] == "start" and not res["converged"]
+    assert res["frf_vaf"] == pytest.approx(1 - 0.25)
+    optima.update({1.6: (2.0, 0.0)})  # and when the start falls too, the fit fails as before
+    m.signals_theta = np.array([1.6])
+    with pytest.raises(FallError):
+        ff.fit_frf(m, meas, starts=[np.array([1.6])], n_random=0)

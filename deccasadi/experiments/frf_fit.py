@@ -381,7 +381,7 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         fun = _residual(model, {**measured, **{k: measured[k] - (H0[k] - Hs0[k]) for k in keys}}, keys, prior=prior)
     else:
         fun = _residual(model, measured, keys, prior=prior)
-    best, recs = None, []
+    done, recs = [], []
     for s in pts:
         try:
             res = ipopt_least_squares(fun, s, lo, hi, max_iter=max_iter)
@@ -389,19 +389,34 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
             recs.append({"success": False, "reason": f"{type(e).__name__}: {e}"[:200]})
             continue
         recs.append({"cost": res.cost, "converged": res.converged, "status": res.status, "iterations": res.iterations})
-        if best is None or res.cost < best.cost:
-            best = res
-    if best is None:
+        done.append(res)
+    if not done:
         raise InputError("FRF fit: every start failed (" + "; ".join(r.get("reason", "") for r in recs)[:300] + ")")
     chosen, trail = None, []
     if H0 is not None:  # the first start itself is a candidate (its simulation is already known)
         chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1}
-    fit = best
+    # the starts' optima by their search-model cost; the first whose time-domain simulation stands
+    # begins the rounds (the best one can fall where the quasi-linear model is stable: a dead zone
+    # or the nonlinear pendulum runs away, e.g. with a segment unconstrained by the data)
+    fit, H_first = None, None
+    for cand in sorted(done, key=lambda r: r.cost):
+        try:
+            H_first = model.update_signals(cand.theta)
+            fit = cand
+            break
+        except FallError as e:
+            trail.append({"round": 0, "fall": str(e), "search_cost": float(cand.cost)})
+    if fit is None and chosen is None:  # every optimum falls: the first start, if it stands, is the answer
+        try:
+            H0 = model.update_signals(starts[0])
+            chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1}
+        except FallError as e:
+            trail.append({"round": -1, "fall": str(e)})
     power = sum(float(np.nansum(np.abs(measured[k]) ** 2)) for k in keys)
     amps = tuple(sorted({a for _, a in keys}))
-    for rnd in range(rounds):
+    for rnd in range(rounds if fit is not None else 0):
         try:
-            H = model.update_signals(fit.theta)
+            H = H_first if rnd == 0 else model.update_signals(fit.theta)
         except FallError as e:
             trail.append({"round": rnd, "fall": str(e)})
             break
