@@ -187,6 +187,8 @@ def cmd_discover(args):
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
                        resume=args.resume, executor=args.executor, scheduler=args.scheduler, **kw)
     print(f"selected: {res['selected']}")
+    print(f"  {res['verdict']}")  # why (and every caveat), as in report.md
+    print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
     return 0
 
 
