@@ -60,8 +60,8 @@ def cmd_simulate(args):
 
     top = max(float(np.max(np.abs(data[c]))) for c in ("LS", "TS"))
     if top > DEGREE_SUSPICION:  # the trial reader would refuse the file it writes
-        raise InputError(f"--noise {args.noise:g}: the simulated sway reaches {top:.3g} rad, which a trial file "
-                         f"refuses as looking like degrees (above {DEGREE_SUSPICION} rad); nothing written")
+        raise InputError(f"{args.out}: the simulated sway reaches {top:.3g} rad (noise SD {args.noise:g} rad), which a "
+                         f"trial file refuses as looking like degrees (above {DEGREE_SUSPICION} rad); nothing written")
     p = write_trial(args.out, t, data, meta)
     print(f"wrote {p} ({len(t)} samples, {args.cycles} cycles of {meta['period']:g} s, condition {args.condition})")
     return 0

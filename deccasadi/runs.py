@@ -118,13 +118,11 @@ def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, work
     """CLI entry: read trials, discover, write ``out/result.json``, figures and ``report.md``
     (``kw`` go to :func:`discover`: fitted, base, n_refit, effects)."""
     from .data.io import ensure_writable_dir, read_trials
-    from .errors import InputError
+    from .loop.discover import check_conditions
     from .report import write_report, write_result
 
     trials = read_trials(paths)
-    if len(trials) < 2:  # the held-out condition is what stops a wrong effect that merely compensates
-        raise InputError(f"{trials[0].path}: discover needs trials of at least two conditions (one is held out to "
-                         f"test each candidate on data it was not fitted to); got one ({trials[0].condition})")
+    check_conditions(trials)  # before the run directory is made
     d = ensure_writable_dir(out)
     res = discover(trials, starts=starts, seed=seed, run_dir=d, resume=resume, progress=progress, workers=workers,
                    executor=executor, scheduler=scheduler, **kw)

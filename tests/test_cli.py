@@ -52,7 +52,7 @@ def test_simulate_writes_a_readable_trial_with_noise_and_effect(tmp_path):
     (["simulate", "--condition", "high", "--noise", "-1", "--out", "x.csv"], ["--noise"]),
     (["fit", "missing.csv", "--out", "r"], ["missing.csv", "no such file"]),
     (["simulate", "--condition", "low", "--cycles", "2", "--noise", "10", "--out", "x.csv"],
-     ["--noise 10", "looking like degrees", "nothing written"]),
+     ["x.csv", "noise SD 10 rad", "looking like degrees", "nothing written"]),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, words):
     r = subprocess.run([sys.executable, "-m", "deccasadi", *args], capture_output=True, text=True, cwd=tmp_path)

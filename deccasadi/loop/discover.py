@@ -446,6 +446,14 @@ def heldout_gain(before: float, after: float) -> float:
     return float((before - after) / before) if np.isfinite(after) else -np.inf
 
 
+def check_conditions(trials) -> None:
+    """Discovery holds one condition out to test each candidate on data it was not fitted to —
+    what stops a wrong effect that merely compensates (issue 13) — so it needs two or more."""
+    if len(trials) < 2:
+        raise InputError(f"{trials[0].path}: discover needs trials of at least two conditions (one is held out to "
+                         f"test each candidate on data it was not fitted to); got one ({trials[0].condition})")
+
+
 def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
              n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
              dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None, final_refit: bool = True) -> dict:
@@ -472,6 +480,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         raise InputError("discover: no trials given")
     if all(isinstance(t, (str, os.PathLike)) for t in trials):
         trials = read_trials(trials)
+    check_conditions(trials)
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
 
