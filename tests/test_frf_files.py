@@ -41,11 +41,12 @@ def test_polar_columns_are_read_as_gain_and_phase(tmp_path):
 @pytest.mark.parametrize("body,words", [
     ("", "empty"),
     ("subject,eyes,segment,freq_hz,frf_re,frf_im\nAB,open,hip,0.05,1,0\n", "missing column 'tilt_pp_deg'"),
-    (HEADER + "AB,half,hip,0.5,0.05,1,0\n", "row 2, column 'eyes'"),
-    (HEADER + "AB,open,knee,0.5,0.05,1,0\n", "row 2, column 'segment'"),
-    (HEADER + "AB,open,hip,0.5,0.07,1,0\n", "row 2, column 'freq_hz'"),
-    (HEADER + "AB,open,hip,0.5,0.05,x,0\n", "row 2, column 'frf_re'"),
-    (HEADER + "AB,open,hip,0.5,0.05,1,0\nAB,open,hip,0.5,0.05,2,0\n", "row 3"),
+    (HEADER + "AB,half,hip,0.5,0.05,1,0\n", "line 2, column 'eyes'"),
+    (HEADER + "AB,open,knee,0.5,0.05,1,0\n", "line 2, column 'segment'"),
+    (HEADER + "AB,open,hip,0.5,0.07,1,0\n", "line 2, column 'freq_hz'"),
+    (HEADER + "AB,open,hip,0.5,0.05,x,0\n", "line 2, column 'frf_re'"),
+    (HEADER + "AB,open,hip,0.5,0.05,1,0\nAB,open,hip,0.5,0.05,2,0\n", "line 3"),
+    (HEADER + "AB,open,hip,0.5,0.05,1,0\n\nAB,open,knee,0.5,0.15,1,0\n", "line 4, column 'segment'"),  # blank line 3
     (HEADER + "AB,open,hip,-1,0.05,1,0\n", "column 'tilt_pp_deg'"),
     (HEADER + "AB,open,hip,0.5,0.05,1\n", "number of fields"),
 ])

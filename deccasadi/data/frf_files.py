@@ -21,7 +21,7 @@ frf_re/frf_im  the complex FRF (deg per deg), or instead ``gain`` and ``phase_de
 
 Other columns (``sex``, ``trans_amp``, ``gain``/``phase_deg`` next to the complex values)
 are ignored. Any subset of people, eye conditions, segments, amplitudes and bins may be
-given. Every problem is refused with one line naming the file, the row and the field.
+given. Every problem is refused with one line naming the file, the line and the field.
 """
 from __future__ import annotations
 
@@ -66,47 +66,48 @@ def read_frf_file(path) -> dict:
                          f"(or gain, phase_deg instead of frf_re, frf_im)")
     out: dict = {}
     n = 0
-    for i, row in enumerate(rd, start=2):
+    for row in rd:
+        i = rd.line_num  # the file line an editor shows (blank lines, which csv skips, counted)
         n += 1
         if None in row or any(v is None for v in row.values()):
-            raise InputError(f"{where}: row {i} has a different number of fields than the header")
+            raise InputError(f"{where}: line {i} has a different number of fields than the header")
 
         def num(k):
             v = row[k].strip()
             try:
                 x = float(v)
             except ValueError:
-                raise InputError(f"{where}: row {i}, column {k!r}: {v!r} is not a number") from None
+                raise InputError(f"{where}: line {i}, column {k!r}: {v!r} is not a number") from None
             if not math.isfinite(x):
-                raise InputError(f"{where}: row {i}, column {k!r}: value is not finite ({v!r})")
+                raise InputError(f"{where}: line {i}, column {k!r}: value is not finite ({v!r})")
             return x
 
         subj = row["subject"].strip()
         if not subj:
-            raise InputError(f"{where}: row {i}, column 'subject' is empty")
+            raise InputError(f"{where}: line {i}, column 'subject' is empty")
         eyes = row["eyes"].strip()
         if eyes not in ("open", "closed"):
-            raise InputError(f"{where}: row {i}, column 'eyes': {eyes!r} (expected 'open' or 'closed')")
+            raise InputError(f"{where}: line {i}, column 'eyes': {eyes!r} (expected 'open' or 'closed')")
         seg = row["segment"].strip()
         if seg not in SEGMENTS:
-            raise InputError(f"{where}: row {i}, column 'segment': {seg!r} (expected 'hip' or 'shoulder')")
+            raise InputError(f"{where}: line {i}, column 'segment': {seg!r} (expected 'hip' or 'shoulder')")
         amp = num("tilt_pp_deg")
         if not 0 < amp <= 20:
-            raise InputError(f"{where}: row {i}, column 'tilt_pp_deg': {amp:g} deg outside (0, 20]")
+            raise InputError(f"{where}: line {i}, column 'tilt_pp_deg': {amp:g} deg outside (0, 20]")
         f = num("freq_hz")
         b = _bin_of(f)
         if b is None:
-            raise InputError(f"{where}: row {i}, column 'freq_hz': {f:g} Hz is not one of the lab's bins "
+            raise InputError(f"{where}: line {i}, column 'freq_hz': {f:g} Hz is not one of the lab's bins "
                              f"({', '.join(f'{x:.2f}' for x in F_BINS)})")
         if polar:
             H = num("gain") * np.exp(1j * np.radians(num("phase_deg")))
         else:
             H = complex(num("frf_re"), num("frf_im"))
         if abs(H) == 0:
-            raise InputError(f"{where}: row {i}: the FRF is zero")
+            raise InputError(f"{where}: line {i}: the FRF is zero")
         d = out.setdefault((subj, eyes), {}).setdefault((seg, round(amp, 6)), {})
         if b in d:
-            raise InputError(f"{where}: row {i}: {subj} {eyes} {seg} {amp:g} deg at {F_BINS[b]:.2f} Hz is given twice")
+            raise InputError(f"{where}: line {i}: {subj} {eyes} {seg} {amp:g} deg at {F_BINS[b]:.2f} Hz is given twice")
         d[b] = H
     if n == 0:
         raise InputError(f"{where}: no data rows")
