@@ -480,7 +480,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         raise InputError("discover: no trials given")
     if all(isinstance(t, (str, os.PathLike)) for t in trials):
         trials = read_trials(trials)
-    check_conditions(trials)
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
 
@@ -491,6 +490,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         if tr.cycles < 8:
             raise InputError(f"{tr.path}: discovery needs 8 cycles (fit on 2, 4, 6, 8; test on 3, 5, 7), "
                              f"the trial has {tr.cycles}")
+    check_conditions(trials)
     cyc = min(tr.cycles for tr in trials)
     periodicity = cycle_variation(trials)
     condsA = _conditions(trials, dt, CYCLES_A)
