@@ -56,12 +56,12 @@ def cmd_simulate(args):
     t, data, meta = simulate_trial(params, body, args.condition, args.cycles, args.noise, args.seed, effects, evals,
                                    args.dt)
     meta["params"] = args.params
-    from .data.io import DEGREE_SUSPICION
+    from .data.io import DEGREE_SUSPICION, looks_like_degrees
 
-    top = max(float(np.max(np.abs(data[c]))) for c in ("LS", "TS"))
-    if top > DEGREE_SUSPICION:  # the trial reader would refuse the file it writes
-        raise InputError(f"{args.out}: the simulated sway reaches {top:.3g} rad (noise SD {args.noise:g} rad), which a "
-                         f"trial file refuses as looking like degrees (above {DEGREE_SUSPICION} rad); nothing written")
+    deg = looks_like_degrees(data)
+    if deg:  # the trial reader would refuse the file it writes
+        raise InputError(f"{args.out}: the simulated {deg[0]} reaches {deg[1]:.3g} rad (noise SD {args.noise:g} rad), "
+                         f"which a trial file refuses as looking like degrees (above {DEGREE_SUSPICION} rad); nothing written")
     p = write_trial(args.out, t, data, meta)
     print(f"wrote {p} ({len(t)} samples, {args.cycles} cycles of {meta['period']:g} s, condition {args.condition})")
     return 0
@@ -213,7 +213,9 @@ def cmd_fit_frf(args):
         return f"{m:.3f}" if m is not None and np.isfinite(m) else "none"
     print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf {med('frf_vaf_before')} -> {med('frf_vaf_after')} "
           f"(ceiling {med('ceiling')}, leave-one-out group mean {med('loo_group_mean')})")
-    failed = [r for r in res.get("people") or [] if not r.get("success")]
+    from .runs import failed_fits
+
+    failed = failed_fits(res)
     for r in failed[:3]:  # why, on the console too (every reason is in result.json)
         print(f"  failed: {r.get('subject')} eyes {r.get('eyes')}: {r.get('reason')}")
     if len(failed) > 3:

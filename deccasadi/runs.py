@@ -113,6 +113,11 @@ def _profile_section(prof) -> list:
              + table(rows, ["parameter", "value", "lower", "upper", "refits"]) + ("\n\n" + notes if notes else ""), [])]
 
 
+def failed_fits(res: dict) -> list:
+    """The person-eye records of an FRF study that did not succeed (each with its ``reason``)."""
+    return [r for r in res.get("people") or [] if not r.get("success")]
+
+
 def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, workers=None, executor="local",
                  scheduler=None, **kw) -> dict:
     """CLI entry: read trials, discover, write ``out/result.json``, figures and ``report.md``
@@ -370,7 +375,7 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
              if sy else "")
     unex = "\n\n".join(f"eyes {e}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in (S.get(f"unexplained_{e}") or {}).items()
                                                if v is not None) for e in eyes)
-    failed = [r for r in res.get("people") or [] if not r.get("success")]
+    failed = failed_fits(res)
     ftxt = (" Failed: " + "; ".join(f"{r.get('subject')} eyes {r.get('eyes')} ({r.get('reason')})" for r in failed) + "."
             if failed else "")
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [

@@ -153,6 +153,16 @@ def _parse_header(lines, path):
     return meta
 
 
+def looks_like_degrees(data: dict):
+    """(column, its largest |value|) of the first angle column above :data:`DEGREE_SUSPICION`
+    rad — what a trial file refuses as degrees — or None."""
+    for c in ANGLE_COLUMNS:
+        mx = float(np.max(np.abs(data[c])))
+        if mx > DEGREE_SUSPICION:
+            return c, mx
+    return None
+
+
 def read_trial(path, expect_condition: str | None = None) -> Trial:
     """Read and validate a trial file. Every problem is one line naming the file,
     the column or row and what is wrong."""
@@ -219,10 +229,9 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
         i = int(np.argmax(np.abs(dts - dt)))
         raise InputError(f"{where}: column 't' is not uniformly sampled (step {dts[i]:g} s at line {line_of[i + 2]}, "
                          f"median {dt:g} s)")
-    for c in ANGLE_COLUMNS:
-        mx = float(np.max(np.abs(data[c])))
-        if mx > DEGREE_SUSPICION:
-            raise InputError(f"{where}: column {c!r} reaches {mx:.3g}, which looks like degrees; angles must be in rad")
+    deg = looks_like_degrees(data)
+    if deg:
+        raise InputError(f"{where}: column {deg[0]!r} reaches {deg[1]:.3g}, which looks like degrees; angles must be in rad")
     for k in ("condition", "period"):
         if k not in meta:
             raise InputError(f"{where}: header field {k!r} is missing (a '# {k}: ...' line or the sidecar JSON)")
