@@ -184,6 +184,8 @@ def cmd_discover(args):
         from .model.parameters import ParameterSet
 
         kw["base"] = ParameterSet.from_preset("start", Body.from_file(args.body))
+    if args.max_time is not None:
+        kw["max_time"] = args.max_time
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
                        resume=args.resume, executor=args.executor, scheduler=args.scheduler, **kw)
     print(f"selected: {res['selected']}")
@@ -293,6 +295,9 @@ def build_parser():
     di.add_argument("--starts", type=at_least(1), default=1, help="starts of the base fit (multistart)")
     di.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
+    di.add_argument("--max-time", type=at_least(0.0, float, strict=True), metavar="SECONDS",
+                    help="time budget: no refit starts after it (one begun runs to its end); the verdict names what "
+                         "was not evaluated, and --resume goes on from the fits done")
     _run_options(di, "fits")
     di.set_defaults(fn=cmd_discover)
 

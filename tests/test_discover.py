@@ -567,3 +567,41 @@ def test_a_refit_stuck_above_the_floor_is_run_again_from_the_start_set(tmp_path,
     text = "\n".join(body for _, body, _ in discovery_report_sections(res, [tmp_path / "a.png"] * 3))
     assert "restart" in text and ("not taken" in text) is (not r["won"]) and "taken" in text
     json.dumps(res["candidates"])  # the record stays JSON
+
+
+def test_a_time_budget_stops_discovery_between_fits_and_resuming_goes_on(tmp_path, monkeypatch):
+    """``max_time``: a budget spent by the base fit leaves the verdict undecided and names the
+    refits not run (no effect claimed, none ruled out); resumed with a budget that runs out after
+    the library refits, the effect is named from its fit on the fitting cycles and the final
+    estimate is named as not run; resumed without a budget, the run finishes — and no fit done
+    before is redone."""
+    from deccasadi.fit.runner import read_journal
+    from deccasadi.loop import discover as D
+
+    tau = 1.9 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=31)
+    kw = dict(fitted=FIT, base=base, n_refit=1, run_dir=tmp_path, workers=1)
+    with pytest.raises(D.InputError, match="max_time"):
+        D.discover(trials, max_time=-1, **kw)
+    res = D.discover(trials, max_time=1e-3, **kw)
+    assert res["selected"] is None and res["verdict"].startswith("undecided"), res["verdict"]
+    assert res["budget"]["complete"] is False and "library candidates (force_lag)" in res["budget"]["not_run"][0]
+    assert any("augmentations" in x for x in res["budget"]["not_run"]) and "time budget" in res["verdict"]
+    assert res["candidates"] == [] and res["final"] is None
+    n_base = len(read_journal(tmp_path / "base" / "starts.jsonl"))
+    # a budget that runs out once the library round is done (the runner's own deadline is far)
+    calls = []
+    monkeypatch.setattr(D, "_past", lambda d: calls.append(d) is None and len(calls) > 1)
+    res = D.discover(trials, max_time=1e6, resume=True, **kw)
+    assert res["selected"] == "force_lag" and res["final"] is None, res["verdict"]
+    assert res["budget"]["not_run"] == ["the final estimate of force_lag on every cycle (its values are the fit "
+                                        "on the fitting cycles')"]
+    a_fit = next(c for c in res["candidates"] if c["effect"] == "force_lag")
+    assert res["params"]["tau_f"] == a_fit["params"]["tau_f"] and abs(a_fit["params"]["tau_f"] / tau - 1) < 0.1
+    monkeypatch.undo()
+    journals = {p.name: len(read_journal(p)) for p in tmp_path.glob("refits_*.jsonl")}
+    res = D.discover(trials, resume=True, **kw)
+    assert res["selected"] == "force_lag" and res["budget"] is None and res["final"]["params"]
+    assert "time budget" not in res["verdict"] and abs(res["final"]["params"]["tau_f"] / tau - 1) < 0.1
+    assert len(read_journal(tmp_path / "base" / "starts.jsonl")) == n_base
+    assert {p: len(read_journal(tmp_path / p)) for p in journals} == journals

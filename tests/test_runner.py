@@ -301,3 +301,30 @@ def test_fingerprints_are_the_same_in_another_process_and_tell_values_apart(tmp_
     changed = [dict(v, f=[1, 2.000001, None, True]), dict(v, b={"x", "y"}),
                dict(v, p=ParameterSet.from_preset("start").replace(kp_a=0.5)), dict(v, f=[1.0, 2.0, None, True])]
     assert len({fingerprint(c) for c in changed} | {fingerprint(v)}) == 5
+
+
+def _nap(shared, i, p):
+    time.sleep(p)
+    return {"index": i, "success": True, "objective": float(i)}
+
+
+@pytest.mark.parametrize("mode", ["fresh", "persistent", "inprocess"])
+def test_no_task_starts_after_the_deadline_and_a_resumed_run_does_the_rest(tmp_path, monkeypatch, mode):
+    """A deadline stops the run between tasks: the tasks begun finish and are journalled, the
+    rest have no record (neither returned nor journalled), and resuming without the deadline
+    runs exactly those."""
+    if mode == "inprocess":
+        monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    workers = 1 if mode == "inprocess" else 2
+    kw = dict(workers=workers, run_dir=tmp_path, persistent=mode == "persistent")
+    tasks = [(i, 0.6) for i in range(6)]
+    assert run_tasks(_nap, "x", tasks, deadline=time.time() - 1, **kw) == []
+    assert read_journal(tmp_path / "starts.jsonl") == []
+    t0 = time.time()
+    recs = run_tasks(_nap, "x", tasks, deadline=time.time() + 0.3, **kw)
+    # the first task(s) started before it (one per worker) and ran to their end, past it
+    assert 1 <= len(recs) <= workers and time.time() - t0 >= 0.6
+    assert sorted(r["index"] for r in read_journal(tmp_path / "starts.jsonl")) == sorted(r["index"] for r in recs)
+    rest = run_tasks(_nap, "x", tasks, resume=True, **kw)
+    assert sorted(r["index"] for r in rest) == list(range(6))
+    assert len(read_journal(tmp_path / "starts.jsonl")) == 6  # the finished ones were not redone

@@ -188,6 +188,11 @@ def labelled(records, tasks, names):
     return records
 
 
+def _past(deadline) -> bool:
+    """Is the time ``deadline`` (``time.time()``; None: none) reached?"""
+    return deadline is not None and time.time() >= deadline
+
+
 def _crashed(index, reason, **extra):
     """The record of a task that did not run to its end (an exception, a dead worker)."""
     return {"index": index, "success": False, "crashed": True, "reason": reason, **extra}
@@ -195,7 +200,7 @@ def _crashed(index, reason, **extra):
 
 def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, progress=False, executor="local",
               scheduler=None, label="tasks", journal="starts.jsonl", persistent=False, identity=None,
-              journalled_only=False) -> list:
+              journalled_only=False, deadline=None) -> list:
     """Run ``fn(shared, index, payload, *args)`` for each ``(index, payload)`` in ``tasks``.
 
     ``persistent``: the local workers live for the whole run and take task after task (for
@@ -210,6 +215,9 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     fingerprints) is taken as it is.
     ``journalled_only``: return this run's records in the journal (``run_dir``, resumed) and run
     nothing — a partial report that never starts a task (crashed and foreign records are left out).
+    ``deadline``: a time (``time.time()``) after which no further task is started; a task begun
+    runs to its end (with Dask, the tasks unfinished when one finishes past it are cancelled). A task not run has no
+    record — neither returned nor journalled — so a resumed run does it.
     Returns the list of records (dicts with at least ``index`` and ``success``).
     """
     if journalled_only:
@@ -262,18 +270,20 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
 
     try:
         if executor == "dask":
-            _run_dask(fn, shared, todo, args, scheduler, finish)
+            _run_dask(fn, shared, todo, args, scheduler, finish, deadline)
         elif executor == "local":
             import multiprocessing as mp
 
             # a worker's own tasks run in it: a daemonic process cannot start children
             if mp.current_process().daemon or (workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1"):
                 for i, p in todo:  # an interrupt (Ctrl-C) still ends the run: the journal keeps what is done
+                    if _past(deadline):
+                        break
                     finish(_call(fn, shared, i, p, args, catch=Exception))
             elif persistent:
-                _run_pool(fn, shared, todo, args, max(1, int(workers)), finish)
+                _run_pool(fn, shared, todo, args, max(1, int(workers)), finish, deadline)
             else:
-                _run_local(fn, shared, todo, args, max(1, int(workers)), finish)
+                _run_local(fn, shared, todo, args, max(1, int(workers)), finish, deadline)
         else:
             from ..errors import InputError
 
@@ -326,16 +336,18 @@ class _worker_env:
                 os.environ[k] = v
 
 
-def _run_local(fn, shared, todo, args, workers, finish):
+def _run_local(fn, shared, todo, args, workers, finish, deadline=None):
     with _worker_env(workers):
-        _run_local_(fn, shared, todo, args, workers, finish)
+        _run_local_(fn, shared, todo, args, workers, finish, deadline)
 
 
-def _run_local_(fn, shared, todo, args, workers, finish):
+def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
     ctx = mp.get_context("spawn")
     queue = list(todo)
     active = {}  # connection -> (process, index, started)
     while queue or active:
+        if _past(deadline):
+            queue = []  # no further task starts; the active ones run to their end
         while queue and len(active) < workers:
             i, p = queue.pop(0)
             r, w = ctx.Pipe(duplex=False)
@@ -377,12 +389,12 @@ def _pool_worker(conn, fn, shared, args):
         conn.send(_call(fn, shared, index, payload, args))
 
 
-def _run_pool(fn, shared, todo, args, workers, finish):
+def _run_pool(fn, shared, todo, args, workers, finish, deadline=None):
     with _worker_env(workers):
-        _run_pool_(fn, shared, todo, args, workers, finish)
+        _run_pool_(fn, shared, todo, args, workers, finish, deadline)
 
 
-def _run_pool_(fn, shared, todo, args, workers, finish):
+def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
     ctx = mp.get_context("spawn")
     queue = list(todo)
     idle, busy = [], {}  # busy: connection -> (process, index, started)
@@ -396,6 +408,8 @@ def _run_pool_(fn, shared, todo, args, workers, finish):
 
     try:
         while queue or busy:
+            if _past(deadline):
+                queue = []
             while queue and len(busy) < workers:
                 conn, proc = idle.pop() if idle else spawn()
                 i, p = queue.pop(0)
@@ -434,7 +448,7 @@ def _run_pool_(fn, shared, todo, args, workers, finish):
                 proc.kill()
 
 
-def _run_dask(fn, shared, todo, args, scheduler, finish):
+def _run_dask(fn, shared, todo, args, scheduler, finish, deadline=None):
     from dask.distributed import Client, as_completed
 
     # an address (or a cluster object) of a running scheduler; without one, a local cluster
@@ -442,12 +456,17 @@ def _run_dask(fn, shared, todo, args, scheduler, finish):
     try:
         futs = {client.submit(fn, shared, i, p, *args, pure=False, key=f"deccasadi-{i}-{time.time_ns()}"): i
                 for i, p in todo}
+        pending = set(futs)
         for fut in as_completed(futs):
             i = futs[fut]
+            pending.discard(fut)
             try:
                 rec = fut.result()
             except Exception as e:  # a killed worker, a lost connection
                 rec = _crashed(i, f"dask: {type(e).__name__}: {e}"[:300])
             finish(rec)
+            if _past(deadline) and pending:  # the rest are not waited for: no record, redone on resume
+                client.cancel(list(pending))
+                break
     finally:
         client.close()  # closes our connection; a cluster given by address keeps running

@@ -446,6 +446,14 @@ def heldout_gain(before: float, after: float) -> float:
     return float((before - after) / before) if np.isfinite(after) else -np.inf
 
 
+class _OutOfTime(Exception):
+    """A round's fits did not all start before the discovery's deadline (``max_time``)."""
+
+
+def _past(deadline) -> bool:
+    return deadline is not None and time.time() >= deadline
+
+
 def check_conditions(trials) -> None:
     """Discovery holds one condition out to test each candidate on data it was not fitted to —
     what stops a wrong effect that merely compensates (issue 13) — so it needs two or more."""
@@ -456,7 +464,8 @@ def check_conditions(trials) -> None:
 
 def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
              n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
-             dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None, final_refit: bool = True) -> dict:
+             dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None, final_refit: bool = True,
+             max_time: float | None = None) -> dict:
     """Run the procedure of the module docstring on trials (trial objects or their files);
     returns the result dict.
 
@@ -466,6 +475,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     augmentations when no library effect is selected; ``final_refit``: refit the chosen model
     on every cycle of every condition for the reported values (``final``; the choice itself
     uses the splits only).
+
+    ``max_time``: a time budget (s) for the run. Checked between fits: no refit starts after
+    it (the base fit always runs; a fit begun runs to its end), and what was not evaluated is
+    named in ``budget`` and in the verdict, which is then undecided where the missing fits
+    would have decided. Nothing is lost: resumed from its run directory (``run_dir``,
+    ``resume=True``), the run keeps the finished fits and goes on.
     """
     from ..fit.identify import fit
     from ..fit.runner import run_tasks
@@ -478,10 +493,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     trials = list(trials)
     if not trials:
         raise InputError("discover: no trials given")
+    if max_time is not None and not (isinstance(max_time, (int, float)) and np.isfinite(max_time) and max_time > 0):
+        raise InputError(f"discover: max_time must be a positive number of seconds, got {max_time!r}")
     if all(isinstance(t, (str, os.PathLike)) for t in trials):
         trials = read_trials(trials)
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
+    deadline = None if max_time is None else time.time() + float(max_time)
+    not_run = []  # what the time budget left unevaluated (words)
 
     def lap(stage, t0):
         timing[stage] = round(time.perf_counter() - t0, 2)
@@ -500,7 +519,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     FITTED = tuple(fitted) if fitted else FITTED_ALL
     # the held-out condition: the largest support-surface tilt
     amp = [float(np.max(np.abs(c.stimulus.channels.get("FS", np.zeros(1))))) for c in condsAll]
-    ic = int(np.argmax(amp)) if len(condsAll) >= 2 else None
+    ic = int(np.argmax(amp))  # two or more conditions (check_conditions)
     keepC = [i for i in range(len(condsAll)) if i != ic]
     t = time.perf_counter()
     # 2. base fit on A
@@ -576,17 +595,19 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             recs = run_tasks(_refit_task, {"labels": labels, "threads": thr}, list(enumerate(specs)),
                              workers=nw, run_dir=run_dir, resume=resume,
                              progress=progress, label="candidate refits", journal=journal, executor=executor,
-                             scheduler=scheduler, identity=labels)
+                             scheduler=scheduler, identity=labels, deadline=deadline)
             fits.update({labels[r["index"]]: r for r in recs})
+            if any(lab not in fits for lab in labels):  # the budget ran out before they all started
+                raise _OutOfTime
 
         labels = [(name, "A") for name in names]
         specs = [task(name, "A") for name in names]
-        if ic is not None and not base_C:
+        if not base_C:
             pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc)
             labels.append(("base", "A-C"))
             specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}, "ipopt", NEAR_START))
         run(labels, specs, f"refits_{names[0]}.jsonl")
-        if ic is not None and not base_C:
+        if not base_C:
             rb = fits.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
             probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc)
@@ -664,7 +685,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                      passes=bool(dbic < -BIC_MARGIN and gainB > HELDOUT_GAIN),
                      heldout_condition_gain=None, heldout_condition_refit=False)
         # the held-out condition, for the candidates that pass on A and B
-        labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"] and ic is not None]
+        labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"]]
         for c in fitted_A:  # which were refitted without the held-out condition (the report's "not run")
             c["heldout_condition_refit"] = (c["effect"], "A-C") in labelsC
         run(labelsC, [task(name, "A-C") for name, _ in labelsC], f"refits_{names[0]}_C.jsonl")
@@ -673,7 +694,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             probE = probs[(name, "A")]
             rec = fits.get((name, "A")) or {}
             passes = c["passes"]
-            if ic is not None and passes:
+            if passes:
                 rc = fits.get((name, "A-C")) or {}
                 if rc.get("params"):
                     probCe = _problem([condsAll[ic]], base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
@@ -720,7 +741,15 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 
     # 5. refit the best library candidates (evidence at the null first)
     top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
-    candidates, ssrC0 = refit_round(top) if top else ([], None)
+    candidates, ssrC0, library_cut = [], None, False
+    try:
+        if top and _past(deadline):
+            raise _OutOfTime
+        if top:
+            candidates, ssrC0 = refit_round(top)
+    except _OutOfTime:  # the round's finished fits stay in its journals, for a resumed run
+        library_cut = True
+        not_run.append("the refits of the library candidates (" + ", ".join(top) + ")")
     passing = [c for c in candidates if c.get("passes")]
     t = lap("library_refits", t)
     selected, confidence, verdict, ambiguous = None, None, "", []
@@ -752,9 +781,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     # 7. the selected library effect's final estimate, on every cycle (2-8) of every condition: the
     # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
     final = None
-    if final_refit and selected is not None:
+    if final_refit and selected is not None and _past(deadline):
+        not_run.append(f"the final estimate of {selected} on every cycle (its values are the fit on the fitting "
+                       f"cycles')")
+    elif final_refit and selected is not None:
         final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                           progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)))
+                           progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)), deadline)
+        not_run += final.pop("not_run", [])
         fitted_all = final.pop("all_params", None)
         if fitted_all:
             after_params = fitted_all
@@ -794,9 +827,15 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
     # 8. beyond the library
     augmentation = None
-    if selected is None and augment:
-        top_aug = [d["effect"] for d in ranking if d["augmentation"] and d["p_value"] < 0.05][:n_augment]
-        aug_cands, _ = refit_round(top_aug) if top_aug else ([], None)
+    top_aug = [d["effect"] for d in ranking if d["augmentation"] and d["p_value"] < 0.05][:n_augment]
+    if selected is None and augment and top_aug and (not_run or _past(deadline)):
+        not_run.append("the refits of the augmentations beyond the library (" + ", ".join(top_aug) + ")")
+    elif selected is None and augment:
+        try:
+            aug_cands, _ = refit_round(top_aug) if top_aug else ([], None)
+        except _OutOfTime:
+            not_run.append("the refits of the augmentations beyond the library (" + ", ".join(top_aug) + ")")
+            aug_cands = []
         candidates += aug_cands
         aug_pass = [c for c in aug_cands if c.get("passes")]
         if aug_pass:
@@ -829,12 +868,17 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
         t = lap("augmentation_refits", t)
+    if library_cut:  # nothing was judged: no verdict either way
+        verdict = "undecided"
     if not verdict:
         top_in = max(resid["pooled"]["by_input"].items(), key=lambda kv: kv[1]) if resid["pooled"]["by_input"] else ("?", 0)
         verdict = (f"no candidate passes (BIC margin {BIC_MARGIN}, held-out gains {100 * HELDOUT_GAIN:.0f} %); the "
                    + (f"residual sits mostly off every stimulus's lines ({100 * top_in[1]:.0f} %), " if top_in[0] == "none"
                       else f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), ")
                    + f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
+    if not_run:
+        verdict += (f"; the time budget ({max_time:g} s) ran out before " + " and ".join(not_run)
+                    + (" — resuming the run directory keeps the fits done and goes on" if run_dir else ""))
     caveat = periodicity_caveat(periodicity)
     if caveat:
         verdict += f". Caveat: {caveat}"
@@ -870,9 +914,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "periodicity": periodicity,
         "oscillation": oscillation,
         "criterion": {"fit_on_cycles": [c + 1 for c in CYCLES_A], "heldout_cycles": [c + 1 for c in CYCLES_B],
-                      "heldout_condition": condsAll[ic].name if ic is not None else None,
+                      "heldout_condition": condsAll[ic].name,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT,
                       "retry_floor": RETRY_FLOOR},
+        "budget": None if max_time is None else {"max_time_s": float(max_time), "not_run": not_run,
+                                                  "complete": not not_run},
         "wall_s": time.perf_counter() - t_start,
         "timing_s": timing,
         "_spectra": resid["spectra"],
@@ -897,7 +943,7 @@ def intervals_given(iv, names) -> bool:
 
 
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
-               floor_all=None) -> dict:
+               floor_all=None, deadline=None) -> dict:
     """The chosen model refitted on every cycle (2-8) of every condition from its fit on the
     fitting cycles; if that leaves more than ``RETRY_FLOOR`` × the noise floor of the
     all-cycle averages (``floor_all``), also from the start set the base fit began from with
@@ -905,7 +951,8 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     for the missing effect they learnt in the base fit — on a zoo case this second start
     reached the truth's error where the first stayed 13× above it). The lower error wins; if
     it did not converge, IPOPT continues from it (``continued``). Its values and 95 %
-    intervals are reported."""
+    intervals are reported. A start the ``deadline`` (``time.time()``) stops is named in
+    ``not_run``."""
     from ..fit.identifiability import analyze
     from ..fit.runner import run_tasks
 
@@ -920,10 +967,15 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     # without a final fit); the second start is a whole fit from afar: IPOPT
     tasks = [(0, (prob.to_spec(), x0, "lsq_exact")), (1, (prob.to_spec(), x1, "ipopt"))]
 
+    not_run = []
+
     def run(i):
-        return run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": FINAL_MAX_NFEV}, tasks[i:i + 1],
+        recs = run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": FINAL_MAX_NFEV}, tasks[i:i + 1],
                          workers=1, run_dir=run_dir, resume=resume, progress=progress, label="final fit",
-                         journal=f"final_{i}.jsonl", identity=(labels, FINAL_MAX_NFEV))
+                         journal=f"final_{i}.jsonl", identity=(labels, FINAL_MAX_NFEV), deadline=deadline)
+        if not recs:
+            not_run.append(f"the final fit's start from the {labels[i][1]}")
+        return recs
 
     ends = {}  # index -> simulated error of the start's end (each simulated once)
 
@@ -962,7 +1014,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
         best = choose(recs)
     out = {"effect": name, "data": "cycles 2-8 of every condition", "objective_start": e0,
            "params_start": {pn: x0[pn] for pn in e.param_names}, "starts": [], "noise_floor": floor_all,
-           "second_start": bool(retry), "continued": bool(continued)}
+           "second_start": bool(retry), "continued": bool(continued), "not_run": not_run}
     for r in sorted(recs, key=lambda r: r["index"]):
         out["starts"].append({"start": labels[r["index"]][1], "objective": end_error(r), "status": r.get("status"),
                               "converged": bool(r.get("converged")), "reason": r.get("reason")})
