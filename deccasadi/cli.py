@@ -71,6 +71,8 @@ def _fit_options(args):
     opts = {"verbose": bool(getattr(args, "verbose", False))}
     if args.method == "thesis":
         opts["thesis"] = {"i": args.thesis_i, "j": args.thesis_j, "k": args.thesis_k, "l": args.thesis_l}
+    if getattr(args, "max_time", None) is not None:
+        opts["max_time"] = args.max_time
     return opts
 
 
@@ -236,6 +238,12 @@ def _run_options(p, finished: str):
     p.add_argument("--out", help="run directory (required unless --resume RUN_DIR)")
 
 
+def _max_time_option(p, what: str, said: str):
+    p.add_argument("--max-time", type=at_least(0.0, float, strict=True), metavar="SECONDS",
+                   help=f"time budget: no {what} begins after it (one begun runs to its end); {said}, and --resume "
+                        "goes on from the fits done")
+
+
 def build_parser():
     p = ArgumentParser(prog="deccasadi", description="Multisegmental DEC model of human balance in CasADi")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -287,6 +295,7 @@ def build_parser():
     f.add_argument("--thesis-j", type=at_least(1), default=1, help="--method thesis: best points explored j")
     f.add_argument("--thesis-k", type=at_least(0), default=1000, help="--method thesis: neighbours k of each explored point")
     f.add_argument("--thesis-l", type=at_least(0), default=5, help="--method thesis: gradient searches l from the best points")
+    _max_time_option(f, "start", "the message names the starts not run")
     _run_options(f, "starts")
     f.set_defaults(fn=cmd_fit)
 
@@ -295,9 +304,7 @@ def build_parser():
     di.add_argument("--starts", type=at_least(1), default=1, help="starts of the base fit (multistart)")
     di.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
-    di.add_argument("--max-time", type=at_least(0.0, float, strict=True), metavar="SECONDS",
-                    help="time budget: no refit starts after it (one begun runs to its end); the verdict names what "
-                         "was not evaluated, and --resume goes on from the fits done")
+    _max_time_option(di, "refit", "the verdict names what was not evaluated")
     _run_options(di, "fits")
     di.set_defaults(fn=cmd_discover)
 

@@ -145,6 +145,28 @@ def test_a_strong_prior_holds_the_fit_at_its_centre_and_a_weak_one_lets_the_data
         assert weak["params"][k] == pytest.approx(v, rel=0.005), k
 
 
+def test_a_map_fit_started_at_the_maximum_likelihood_fit_moves_towards_the_prior(frf_truth):
+    """A MAP fit's candidates are judged by the MAP objective, in time (Σ|ΔH|² of the simulation
+    plus the prior's rows): started at the exact maximum-likelihood fit (the truth, noise-free
+    data), a prior centred elsewhere must pull the estimate towards its centre — judged by
+    Σ|ΔH|² alone the start always won and was returned as the MAP estimate."""
+    m, truth, H = frf_truth
+    centre = np.zeros(m.par.n)  # the start set
+    th_ml = m.par.theta({**m.params(centre), **truth})
+    d0 = np.linalg.norm(th_ml - centre)
+    for wv, corrected in ((3.0, False), (0.3, True)):
+        # a weak prior moves the optimum less than the search model's own error (5e-4 of the
+        # power): only a first fit already corrected at the start finds it (the person fits)
+        w = np.full(m.par.n, wv)
+        res = fit_frf(m, H, starts=[th_ml], n_random=0, max_iter=60, prior=(centre, w), correct_start=corrected)
+        J_start = float(np.sum((w * th_ml) ** 2))  # Σ|ΔH|² = 0 at the truth
+        assert res["status"] != "start" and res["objective"] < J_start * (0.9 if wv > 1 else 0.999), wv
+        assert np.linalg.norm(res["theta"] - centre) < d0 * (0.9 if wv > 1 else 0.999) and res["frf_vaf"] < 1.0
+    # without a prior, the exact fit stays where it is
+    ml = fit_frf(m, H, starts=[th_ml], n_random=0, max_iter=60)
+    np.testing.assert_allclose(ml["theta"], th_ml, atol=1e-3)
+
+
 def test_cubic_describing_gain_of_a_sinusoid_is_three_quarters_of_its_amplitude_squared():
     """Statistical linearisation of φ³ for φ = A sin ωt: Σφ⁴/Σφ² = (3/8 A⁴)/(1/2 A²) = 3A²/4,
     the classic describing function of a cubic; zero signal: the small-signal gain 0."""

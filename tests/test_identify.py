@@ -505,3 +505,26 @@ def test_a_second_minimum_as_good_as_the_fit_widens_its_interval():
     far = analyze(Problem(), best, r=res(best), J=J, converged=True, alternatives=[{"t1": 1.5, "t2": 2.0}])
     assert set(far.identifiable) == {"t1", "t2"}
     np.testing.assert_allclose(far.ci95, plain.ci95)
+
+
+def test_a_time_budget_stops_the_multistart_between_starts_and_resuming_does_the_rest(make_small_problem, truth,
+                                                                                       tmp_path):
+    """``max_time``: the start begun runs to its end, the rest are named as not run (in the
+    result and its message) and have no journal line; resumed without a budget, exactly those
+    run, and the answer is the multistart's."""
+    from deccasadi.errors import InputError
+    from deccasadi.fit.identify import fit
+    from deccasadi.fit.runner import read_journal
+
+    prob = make_small_problem(("g_fs", "td_a"), truth, noise=1e-4, seed=3)
+    with pytest.raises(InputError, match="max_time"):
+        fit(prob, starts=3, max_time=0)
+    # a start (a fresh worker process, the model loaded and fitted) lasts far longer than 0.3 s
+    cut = fit(prob, starts=3, seed=1, workers=1, run_dir=tmp_path, max_time=0.3)
+    assert [r["index"] for r in cut["starts"]] == [0] and cut["not_run"] == [1, 2]
+    assert "2 of 3 start(s) not run" in cut["message"] and "not_run" in cut.to_json()
+    assert len(read_journal(tmp_path / "starts.jsonl")) == 1
+    full = fit(prob, starts=3, seed=1, workers=1, run_dir=tmp_path, resume=True)
+    assert sorted(r["index"] for r in full["starts"]) == [0, 1, 2] and full["not_run"] == []
+    assert len(read_journal(tmp_path / "starts.jsonl")) == 3 and "not run" not in full["message"]
+    assert full["objective"] <= cut["objective"]

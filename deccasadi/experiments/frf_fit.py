@@ -336,9 +336,12 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     the search model's remaining error there, D = H_time − H_search, is subtracted from the
     data, and the fit continues on measured − D — so that at convergence the *time-domain*
     model fits the data, not its quasi-linear image. Rounds stop when D is below ``tol``
-    (relative to the data's power) or the time-domain frf_vaf no longer improves. The result
-    is the round with the best time-domain frf_vaf (a round whose simulation falls is
-    skipped). Returns θ̃, params, the time-domain FRFs and frf_vaf, the search model's, and
+    (relative to the data's power) or the time-domain objective no longer improves. The result
+    is the candidate with the lowest time-domain objective — Σ|ΔH|² of the simulation, plus the
+    prior's rows with a ``prior`` (the MAP objective the fit minimises: judged by Σ|ΔH|² alone,
+    a start at the person's maximum-likelihood fit always beat the MAP optimum and was
+    reported as the MAP estimate) — among the rounds and the first start itself (a round
+    whose simulation falls is skipped). Returns θ̃, params, the time-domain FRFs and frf_vaf, the search model's, and
     the convergence of the final fit.
 
     ``correct_start``: the first fit already on measured − D of the first start (its
@@ -381,6 +384,11 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         fun = _residual(model, {**measured, **{k: measured[k] - (H0[k] - Hs0[k]) for k in keys}}, keys, prior=prior)
     else:
         fun = _residual(model, measured, keys, prior=prior)
+    def objective(theta, H):
+        """The time-domain objective: Σ|ΔH|² of the simulation, plus the prior's rows."""
+        pen = 0.0 if prior is None else float(np.sum((prior[1] * (np.asarray(theta, float) - prior[0])) ** 2))
+        return _sse(H, measured, keys) + pen
+
     done, recs = [], []
     for s in pts:
         try:
@@ -394,7 +402,8 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         raise InputError("FRF fit: every start failed (" + "; ".join(r.get("reason", "") for r in recs)[:300] + ")")
     chosen, trail = None, []
     if H0 is not None:  # the first start itself is a candidate (its simulation is already known)
-        chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1}
+        chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1,
+                  "objective": objective(starts[0], H0)}
     # the starts' optima by their search-model cost; the first whose time-domain simulation stands
     # begins the rounds (the best one can fall where the quasi-linear model is stable: a dead zone
     # or the nonlinear pendulum runs away, e.g. with a segment unconstrained by the data)
@@ -409,7 +418,8 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     if fit is None and chosen is None:  # every optimum falls: the first start, if it stands, is the answer
         try:
             H0 = model.update_signals(starts[0])
-            chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1}
+            chosen = {"theta": starts[0], "H": H0, "frf_vaf": frf_vaf(H0, measured, keys), "fit": None, "round": -1,
+                      "objective": objective(starts[0], H0)}
         except FallError as e:
             trail.append({"round": -1, "fall": str(e)})
     power = sum(float(np.nansum(np.abs(measured[k]) ** 2)) for k in keys)
@@ -420,14 +430,14 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         except FallError as e:
             trail.append({"round": rnd, "fall": str(e)})
             break
-        v_time = frf_vaf(H, measured, keys)
+        v_time, J_time = frf_vaf(H, measured, keys), objective(fit.theta, H)
         Hs = model.H(fit.theta, amplitudes=amps)
         D = {k: H[k] - Hs[k] for k in keys}
         gap = sum(float(np.nansum(np.abs(D[k][np.isfinite(measured[k])]) ** 2)) for k in keys) / power
-        trail.append({"round": rnd, "frf_vaf": v_time, "search_gap": gap, "status": fit.status})
-        improved = chosen is None or v_time > chosen["frf_vaf"] + 1e-6
-        if chosen is None or v_time > chosen["frf_vaf"]:
-            chosen = {"theta": fit.theta, "H": H, "frf_vaf": v_time, "fit": fit, "round": rnd}
+        trail.append({"round": rnd, "frf_vaf": v_time, "objective": J_time, "search_gap": gap, "status": fit.status})
+        improved = chosen is None or J_time < chosen["objective"] - 1e-6 * power
+        if chosen is None or J_time < chosen["objective"]:
+            chosen = {"theta": fit.theta, "H": H, "frf_vaf": v_time, "fit": fit, "round": rnd, "objective": J_time}
         if gap < tol or not improved or rnd == rounds - 1:
             break
         fun = _residual(model, {**measured, **{k: measured[k] - D[k] for k in keys}}, keys, prior=prior)
@@ -436,7 +446,7 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         raise FallError("FRF fit: every candidate falls in the time-domain simulation")
     f = chosen["fit"]
     return {"theta": chosen["theta"], "params": model.params(chosen["theta"]), "H": chosen["H"],
-            "frf_vaf": chosen["frf_vaf"], "cost": f.cost if f else None, "converged": bool(f and f.converged),
+            "frf_vaf": chosen["frf_vaf"], "objective": chosen["objective"], "cost": f.cost if f else None, "converged": bool(f and f.converged),
             "status": f.status if f else "start", "iterations": f.iterations if f else 0,
             "predicted_decrease": f.predicted_decrease if f else None, "starts": recs, "rounds": trail}
 
@@ -635,7 +645,11 @@ def person_fit(measured: dict, eyes: str, base, group_params: dict, fitted=FRF_S
             "noise_sd": float(prior[2])}}
     prior = None if prior is None else tuple(prior[:2])
     starts = [th_g] if start is None else [np.asarray(start, float), th_g]
-    full = fit_frf(m0, measured, keys, starts=starts, rng=rng, n_random=n_random, max_iter=max_iter, prior=prior)
+    # started at the person's maximum-likelihood fit (the first pass), a good time-domain fit: the
+    # first fit is corrected there, or it heads for the search model's optimum, worse in time than
+    # the start, and the rounds stop at once with the ML fit as the "MAP" estimate (88 of 98 people)
+    full = fit_frf(m0, measured, keys, starts=starts, rng=rng, n_random=n_random, max_iter=max_iter, prior=prior,
+                   correct_start=start is not None)
     rec.update(frf_vaf=full["frf_vaf"], params=full["params"], status=full["status"], converged=full["converged"],
                rounds=full["rounds"], H={f"{k[0]}_{k[1]}": full["H"][k] for k in full["H"]},
                residual={f"{k[0]}_{k[1]}": (measured[k] - full["H"][k]) for k in keys})

@@ -251,7 +251,7 @@ class IdentificationResult(OptimizeResult):
 
     def to_json(self) -> dict:
         keys = ("success", "status", "message", "method", "params", "objective", "vaf", "wall_s", "starts", "seed",
-                "identifiability", "n_failed", "failures", "settings")
+                "identifiability", "n_failed", "failures", "not_run", "settings")
         return jsonable({k: self[k] for k in keys if k in self})
 
     def other_converged(self) -> list:
@@ -335,13 +335,16 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
 
 
 def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, workers=None, run_dir=None, resume=False,
-        progress=False, start_points=None, executor="local", scheduler=None, **options) -> IdentificationResult:
+        progress=False, start_points=None, executor="local", scheduler=None, max_time=None,
+        **options) -> IdentificationResult:
     """Fit ``problem`` from ``starts`` random starts (or the given ``start_points``).
 
     ``workers`` processes run the starts (default: one per core, at most ``starts``);
     ``run_dir`` receives ``starts.jsonl`` as starts finish, and ``resume`` skips the
     starts already recorded there. ``executor="dask"`` with ``scheduler`` sends the
-    starts to a Dask cluster instead.
+    starts to a Dask cluster instead. ``max_time`` (s): no start begins after it (one begun
+    runs to its end); the starts not run are listed in ``not_run`` and the message, and a
+    resumed run does them.
     """
     from .runner import run_tasks
 
@@ -357,11 +360,17 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     options = dict(options)
     options.setdefault("threads", max(1, ncpu // workers))
     options.setdefault("seed", seed)
+    if max_time is not None and not (isinstance(max_time, (int, float)) and np.isfinite(max_time) and max_time > 0):
+        raise InputError(f"max_time must be a positive number of seconds, got {max_time!r}")
     t0 = time.perf_counter()
     tasks = [(i, s) for i, s in enumerate(start_points)]
     records = run_tasks(run_start, ps, tasks, method, options, workers=workers, run_dir=run_dir, resume=resume,
                         progress=progress, executor=executor, scheduler=scheduler, label=f"{method} starts",
-                        identity=(ps, method, {k: v for k, v in options.items() if k != "threads"}))
+                        identity=(ps, method, {k: v for k, v in options.items() if k != "threads"}),
+                        deadline=None if max_time is None else time.time() + float(max_time))
+    not_run = sorted(set(range(len(tasks))) - {r["index"] for r in records})
+    budget = (f"; {len(not_run)} of {len(tasks)} start(s) not run: the time budget ({max_time:g} s) ran out "
+              "(a resumed run does them)" if not_run else "")
     records = sorted(records, key=lambda r: r["index"])
     good = [r for r in records if r.get("success") and r.get("objective") is not None]
     # a start that hit the iteration limit still has a simulated objective: used if nothing converged
@@ -375,6 +384,7 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
                                          "smooth": problem.spec.smooth})
     failed = [r for r in records if not r.get("success")]
     res["n_failed"] = len(failed)
+    res["not_run"] = not_run
     res["failures"] = [{"index": r["index"], "reason": r.get("reason", "unknown")} for r in failed]
     if usable:
         best = min(usable, key=lambda r: r["objective"])
@@ -386,8 +396,10 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
                    + (f" (the best converged to resolution: a Gauss-Newton step would still lower the objective by "
                       f"{best['chi2_left']:.2g} χ² units at the 0.1 % noise floor)" if best.get("resolved") else "")
                    + f"; {len(failed)} failed"
-                   + (" (" + "; ".join(sorted({r.get('reason', '?') for r in failed}))[:300] + ")" if failed else ""))
+                   + (" (" + "; ".join(sorted({r.get('reason', '?') for r in failed}))[:300] + ")" if failed else "")
+                   + budget)
     else:
         res.update(success=False, status="all starts failed", params={}, objective=None, vaf={},
-                   message=f"all {len(records)} start(s) failed: " + "; ".join(sorted({r.get('reason', '?') for r in failed}))[:500])
+                   message=(f"all {len(records)} start(s) failed: " + "; ".join(sorted({r.get('reason', '?') for r in failed}))[:500]
+                            if records else "no start ran") + budget)
     return res
