@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled"]
+__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled", "past_deadline"]
 
 
 _MANTISSA_BITS = 33  # about 10 significant digits
@@ -188,7 +188,7 @@ def labelled(records, tasks, names):
     return records
 
 
-def _past(deadline) -> bool:
+def past_deadline(deadline) -> bool:
     """Is the time ``deadline`` (``time.time()``; None: none) reached?"""
     return deadline is not None and time.time() >= deadline
 
@@ -216,8 +216,9 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
     ``journalled_only``: return this run's records in the journal (``run_dir``, resumed) and run
     nothing — a partial report that never starts a task (crashed and foreign records are left out).
     ``deadline``: a time (``time.time()``) after which no further task is started; a task begun
-    runs to its end (with Dask, the tasks unfinished when one finishes past it are cancelled). A task not run has no
-    record — neither returned nor journalled — so a resumed run does it.
+    runs to its end (with Dask, where every task is submitted at once, the tasks unfinished when
+    one finishes past it are cancelled). A task not run has no record — neither returned nor
+    journalled — so a resumed run does it.
     Returns the list of records (dicts with at least ``index`` and ``success``).
     """
     if journalled_only:
@@ -277,7 +278,7 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
             # a worker's own tasks run in it: a daemonic process cannot start children
             if mp.current_process().daemon or (workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1"):
                 for i, p in todo:  # an interrupt (Ctrl-C) still ends the run: the journal keeps what is done
-                    if _past(deadline):
+                    if past_deadline(deadline):
                         break
                     finish(_call(fn, shared, i, p, args, catch=Exception))
             elif persistent:
@@ -346,7 +347,7 @@ def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
     queue = list(todo)
     active = {}  # connection -> (process, index, started)
     while queue or active:
-        if _past(deadline):
+        if past_deadline(deadline):
             queue = []  # no further task starts; the active ones run to their end
         while queue and len(active) < workers:
             i, p = queue.pop(0)
@@ -408,7 +409,7 @@ def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
 
     try:
         while queue or busy:
-            if _past(deadline):
+            if past_deadline(deadline):
                 queue = []
             while queue and len(busy) < workers:
                 conn, proc = idle.pop() if idle else spawn()
@@ -451,6 +452,8 @@ def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
 def _run_dask(fn, shared, todo, args, scheduler, finish, deadline=None):
     from dask.distributed import Client, as_completed
 
+    if past_deadline(deadline):  # as with local workers: nothing starts after it
+        return
     # an address (or a cluster object) of a running scheduler; without one, a local cluster
     client = Client(scheduler) if scheduler else Client(processes=True)
     try:
@@ -465,7 +468,7 @@ def _run_dask(fn, shared, todo, args, scheduler, finish, deadline=None):
             except Exception as e:  # a killed worker, a lost connection
                 rec = _crashed(i, f"dask: {type(e).__name__}: {e}"[:300])
             finish(rec)
-            if _past(deadline) and pending:  # the rest are not waited for: no record, redone on resume
+            if past_deadline(deadline) and pending:  # the rest are not waited for: no record, redone on resume
                 client.cancel(list(pending))
                 break
     finally:

@@ -65,6 +65,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
+from ..fit.runner import past_deadline as _past
 from ..data.io import read_trials, trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
@@ -448,10 +449,6 @@ def heldout_gain(before: float, after: float) -> float:
 
 class _OutOfTime(Exception):
     """A round's fits did not all start before the discovery's deadline (``max_time``)."""
-
-
-def _past(deadline) -> bool:
-    return deadline is not None and time.time() >= deadline
 
 
 def check_conditions(trials) -> None:
