@@ -446,7 +446,8 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
         raise FallError("FRF fit: every candidate falls in the time-domain simulation")
     f = chosen["fit"]
     return {"theta": chosen["theta"], "params": model.params(chosen["theta"]), "H": chosen["H"],
-            "frf_vaf": chosen["frf_vaf"], "objective": chosen["objective"], "cost": f.cost if f else None, "converged": bool(f and f.converged),
+            "frf_vaf": chosen["frf_vaf"], "objective": chosen["objective"], "cost": f.cost if f else None,
+            "converged": bool(f and f.converged),
             "status": f.status if f else "start", "iterations": f.iterations if f else 0,
             "predicted_decrease": f.predicted_decrease if f else None, "starts": recs, "rounds": trail}
 

@@ -346,7 +346,7 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     runs to its end); the starts not run are listed in ``not_run`` and the message, and a
     resumed run does them.
     """
-    from .runner import run_tasks
+    from .runner import deadline_after, run_tasks
 
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}")
@@ -360,14 +360,13 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     options = dict(options)
     options.setdefault("threads", max(1, ncpu // workers))
     options.setdefault("seed", seed)
-    if max_time is not None and not (isinstance(max_time, (int, float)) and np.isfinite(max_time) and max_time > 0):
-        raise InputError(f"max_time must be a positive number of seconds, got {max_time!r}")
+    deadline = deadline_after(max_time, "fit")
     t0 = time.perf_counter()
     tasks = [(i, s) for i, s in enumerate(start_points)]
     records = run_tasks(run_start, ps, tasks, method, options, workers=workers, run_dir=run_dir, resume=resume,
                         progress=progress, executor=executor, scheduler=scheduler, label=f"{method} starts",
                         identity=(ps, method, {k: v for k, v in options.items() if k != "threads"}),
-                        deadline=None if max_time is None else time.time() + float(max_time))
+                        deadline=deadline)
     not_run = sorted(set(range(len(tasks))) - {r["index"] for r in records})
     budget = (f"; {len(not_run)} of {len(tasks)} start(s) not run: the time budget ({max_time:g} s) ran out "
               "(a resumed run does them)" if not_run else "")

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import multiprocessing as mp
 import os
 import time
@@ -30,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled", "past_deadline"]
+__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled", "past_deadline", "deadline_after"]
 
 
 _MANTISSA_BITS = 33  # about 10 significant digits
@@ -186,6 +187,18 @@ def labelled(records, tasks, names):
                 if k is not None:
                     r.setdefault(k, v)
     return records
+
+
+def deadline_after(max_time, where: str):
+    """The deadline (``time.time()``) of a time budget of ``max_time`` s from now; None for
+    None; anything but a positive number is an InputError naming ``where``."""
+    if max_time is None:
+        return None
+    if isinstance(max_time, bool) or not isinstance(max_time, (int, float)) or not (math.isfinite(max_time) and max_time > 0):
+        from ..errors import InputError
+
+        raise InputError(f"{where}: max_time must be a positive number of seconds, got {max_time!r}")
+    return time.time() + float(max_time)
 
 
 def past_deadline(deadline) -> bool:

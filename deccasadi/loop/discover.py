@@ -65,7 +65,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
-from ..fit.runner import past_deadline as _past
+from ..fit.runner import deadline_after, past_deadline as _past
 from ..data.io import read_trials, trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
@@ -490,13 +490,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     trials = list(trials)
     if not trials:
         raise InputError("discover: no trials given")
-    if max_time is not None and not (isinstance(max_time, (int, float)) and np.isfinite(max_time) and max_time > 0):
-        raise InputError(f"discover: max_time must be a positive number of seconds, got {max_time!r}")
+    deadline = deadline_after(max_time, "discover")
     if all(isinstance(t, (str, os.PathLike)) for t in trials):
         trials = read_trials(trials)
     t_start = time.perf_counter()
     timing = {}  # wall time of each stage, s
-    deadline = None if max_time is None else time.time() + float(max_time)
     not_run = []  # what the time budget left unevaluated (words)
 
     def lap(stage, t0):
@@ -824,15 +822,16 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
     # 8. beyond the library
     augmentation = None
-    top_aug = [d["effect"] for d in ranking if d["augmentation"] and d["p_value"] < 0.05][:n_augment]
-    if selected is None and augment and top_aug and (not_run or _past(deadline)):
-        not_run.append("the refits of the augmentations beyond the library (" + ", ".join(top_aug) + ")")
-    elif selected is None and augment:
+    if selected is None and augment:
+        top_aug = [d["effect"] for d in ranking if d["augmentation"] and d["p_value"] < 0.05][:n_augment]
+        aug_cands = []
         try:
-            aug_cands, _ = refit_round(top_aug) if top_aug else ([], None)
+            if top_aug and (not_run or _past(deadline)):  # the budget is spent (or ran out before)
+                raise _OutOfTime
+            if top_aug:
+                aug_cands, _ = refit_round(top_aug)
         except _OutOfTime:
             not_run.append("the refits of the augmentations beyond the library (" + ", ".join(top_aug) + ")")
-            aug_cands = []
         candidates += aug_cands
         aug_pass = [c for c in aug_cands if c.get("passes")]
         if aug_pass:
