@@ -209,7 +209,7 @@ def cmd_fit_frf(args):
         fitted = check_fitted([x.strip() for x in args.fitted.split(",") if x.strip()], "--fitted")
     res = run_fit_frf(args.frfs, args.out, eyes=eyes, discover=args.discover, subjects=subjects, workers=args.workers,
                       resume=args.resume, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
-                      fitted=fitted, prior=not args.no_prior)
+                      fitted=fitted, prior=not args.no_prior, max_time=args.max_time)
     S = res["summary"]
 
     def med(key):  # a median, or "none" when no person has the figure (e.g. no other person: no baseline)
@@ -217,15 +217,18 @@ def cmd_fit_frf(args):
         return f"{m:.3f}" if m is not None and np.isfinite(m) else "none"
     print(f"{S['n_ok']}/{S['n']} person-eye fits; median frf_vaf {med('frf_vaf_before')} -> {med('frf_vaf_after')} "
           f"(ceiling {med('ceiling')}, leave-one-out group mean {med('loo_group_mean')})")
-    from .runs import failed_fits
+    from .runs import budget_sentence, failed_fits
 
     failed = failed_fits(res)
     for r in failed[:3]:  # why, on the console too (every reason is in result.json)
         print(f"  failed: {r.get('subject')} eyes {r.get('eyes')}: {r.get('reason')}")
     if len(failed) > 3:
         print(f"  ... and {len(failed) - 3} more failed (reasons in result.json)")
+    cut = budget_sentence(S.get("budget"))
+    if cut:
+        print(f"  {cut}")
     print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
-    return 0 if S["n_ok"] else 1
+    return 0 if S["n_ok"] or cut else 1  # nothing fitted because the budget ran out is not a failure
 
 
 def _run_options(p, finished: str):
@@ -317,6 +320,7 @@ def build_parser():
     fr.add_argument("--no-prior", action="store_true",
                     help="maximum-likelihood person fits (default: MAP under a population prior from everybody's fits)")
     fr.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
+    _max_time_option(fr, "person fit", "the report names the fits not run")
     _run_options(fr, "people")
     fr.set_defaults(fn=cmd_fit_frf)
 

@@ -261,13 +261,23 @@ def _before_after_figure(res):
 
 
 
+def budget_sentence(budget) -> str:
+    """What a time budget (a result's ``budget``: max_time_s, not_run, complete) left unrun, in
+    one sentence; empty when there was none or it was enough."""
+    if not budget or budget.get("complete"):
+        return ""
+    return (f"The time budget ({budget['max_time_s']:g} s) ran out before " + " and ".join(budget["not_run"])
+            + "; a resumed run (--resume) does them.")
+
+
 def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None, workers=None, resume=False,
                 progress=True, executor="local", scheduler=None, fitted=None, max_iter=40, options=None, prior=True,
-                prior_people=None) -> dict:
+                prior_people=None, max_time=None) -> dict:
     """``deccasadi fit-frf``: fit the DEC model to the tilt FRFs in ``path`` (the schema of
     ``freiburg_np_frf.csv``, ``data/frf_files.py``) and write ``out/result.json`` (people,
     group fits, summary), ``people.jsonl`` (one line per person as it finishes; ``--resume``
-    continues), figures and ``report.md``."""
+    continues), figures and ``report.md``. ``max_time`` (s): the study's time budget
+    (``frf_study``); what it left unrun is said in the report and ``summary["budget"]``."""
     import numpy as np
 
     from .data.io import ensure_writable_dir
@@ -281,7 +291,7 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
     # a study-level problem with the data names the file
     res = frf_study(data, eyes=eyes, discover=discover, workers=workers, run_dir=d, resume=resume,
                     progress=progress, executor=executor, scheduler=scheduler, fitted=fitted, max_iter=max_iter,
-                    subjects=subjects, prior=prior, prior_people=prior_people,
+                    subjects=subjects, prior=prior, prior_people=prior_people, max_time=max_time,
                     where="FRF study" if path is None else f"{path}: FRF study")
     eyes = tuple(res["group"])  # the requested eye conditions the data hold
     S = res["summary"]
@@ -364,7 +374,7 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
                  + ", ".join(f"{v} eyes {k}" for k, v in (pri.get("ml_fits") or {}).items()) + "; "
                  + f"{pri.get('people_with_prior')} person-eye fits had one); the maximum-likelihood fits themselves score a "
                  f"median in-sample frf_vaf of {ml_med:.3f}." if pri.get("used") and ml_med is not None else
-                 " Maximum-likelihood person fits (no population prior).")
+                 " Maximum-likelihood person fits (no population prior)." if S["n"] else "")
     sy = S.get("systematic_heldout") or {}
     sytxt = ("What of the held-out amplitude's error the people share (each person's prediction times the *other* "
              "people's least-squares complex factor per signal and bin, systematic_heldout): "
@@ -378,6 +388,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
     failed = failed_fits(res)
     ftxt = (" Failed: " + "; ".join(f"{r.get('subject')} eyes {r.get('eyes')} ({r.get('reason')})" for r in failed) + "."
             if failed else "")
+    btxt = budget_sentence(S.get("budget"))
+    ftxt += f" {btxt}" if btxt else ""
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
         ("Population", f"{S['n_ok']} of {S['n']} person-eye fits succeeded in {S['wall_s']:.0f} s.{ftxt} Fitted per person "
          f"(decided by the identifiability at the group fit): {S['fitted']}.{prior_txt} Medians (IQR):\n\n" + tab,

@@ -165,10 +165,64 @@ def test_study_inputs_are_checked_before_any_fit_and_crashed_records_keep_their_
     data = {("AB", "open"): {("hip", 0.5): H, ("hip", 1.0): H}}
     for kw, words in (({"subjects": ["ZZ"]}, "no subject 'ZZ' (known: AB)"),
                       ({"fitted": ["g_xx"]}, "FRF study: unknown parameter 'g_xx'"),
-                      ({"eyes": "shut"}, "eyes 'shut' is not 'open' or 'closed'")):
+                      ({"eyes": "shut"}, "eyes 'shut' is not 'open' or 'closed'"),
+                      ({"population_effects": ["cubic_stiffness"]},
+                       "FRF study: unknown effect 'cubic_stiffness'; known: activation_lag,")):
         with pytest.raises(InputError, match=words.replace("(", r"\(").replace(")", r"\)")):
             frf_study(data, **kw)
     tasks = [(0, ("AB", "open", {})), (1, ("CD", "closed", {}))]
     recs = labelled([{"index": 0, "success": True, "subject": "AB", "eyes": "open"}, _crashed(1, "died")], tasks,
                      ("subject", "eyes"))
     assert [(r["subject"], r["eyes"]) for r in recs] == [("AB", "open"), ("CD", "closed")] and recs[1]["crashed"]
+
+
+def test_a_study_cut_by_its_time_budget_names_what_it_left_and_a_resumed_run_finishes_it(tmp_path, freiburg_dir,
+                                                                                        monkeypatch):
+    """The budget is checked between fits. Cut in the first pass, no person is fitted (a prior
+    from part of the first pass would be another prior); cut in the person pass, the people
+    fitted are reported and the others named, the population tests not made; a resumed run
+    without a budget does the rest and ends as a run that had none."""
+    from deccasadi.experiments.freiburg import load_freiburg
+    from deccasadi.experiments.frf_fit import frf_study
+    from deccasadi.fit import runner
+
+    data = {k: v for k, v in load_freiburg(path=freiburg_dir / "freiburg_np_frf.csv").items() if k[1] == "closed"}
+    subs = sorted({s for s, _ in data})[:7]
+    data = {k: v for k, v in data.items() if k[0] in subs}
+    kw = dict(eyes=("closed",), discover=True, effects=(), workers=1, run_dir=tmp_path, group_starts=2,
+              subjects=subs[:2], prior_people=7, population_effects=("ankle_stiffness_cubic",), max_iter=3)
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")  # in this process, so the deadline can be moved
+    started = []
+    real = runner.past_deadline
+
+    def deadline_after_tasks(n):  # the budget runs out once n fits of the run have started
+        def past(deadline):
+            if deadline is None:
+                return False
+            started.append(1)
+            return len(started) > n
+        return past
+
+    monkeypatch.setattr(runner, "past_deadline", deadline_after_tasks(3))  # 3 of the 7 first-pass fits
+    cut = frf_study(data, max_time=1e6, **kw)
+    B = cut["summary"]["budget"]
+    assert B["complete"] is False and "4 of 7 first-pass" in B["not_run"][0] and cut["people"] == []
+    assert cut["summary"]["prior"]["used"] is False and "population-effect tests" in B["not_run"][-1]
+    started.clear()
+    monkeypatch.setattr(runner, "past_deadline", deadline_after_tasks(5))  # the other 4, then one person
+    part = frf_study(data, max_time=1e6, resume=True, **kw)
+    B = part["summary"]["budget"]
+    assert [r["subject"] for r in part["people"]] == subs[:1] and part["summary"]["prior"]["used"] is True
+    assert f"the fits of 1 of 2 person-eye conditions ({subs[1]} eyes closed)" in B["not_run"][0]
+    assert "population_effects" not in part["summary"] and "population-effect tests" in B["not_run"][-1]
+    monkeypatch.setattr(runner, "past_deadline", real)
+    import warnings
+
+    with warnings.catch_warnings():  # every journalled fit is this run's (the workers' cache is not an input)
+        warnings.filterwarnings("error", message=".*written by another run")
+        rest = frf_study(data, resume=True, **kw)
+    assert rest["summary"]["budget"] is None and [r["subject"] for r in rest["people"]] == subs[:2]
+    assert rest["people"][0]["frf_vaf"] == part["people"][0]["frf_vaf"]  # read back, not redone
+    assert set(rest["summary"]["population_effects"]["closed"]) == {"ankle_stiffness_cubic"}
+    with pytest.raises(InputError, match="max_time must be a positive number"):
+        frf_study(data, max_time=0, **kw)

@@ -1083,10 +1083,17 @@ def _share_above(records, key, baseline):
     return float(np.mean([a > b for a, b in pairs])) if pairs else None
 
 
+def _identity(shared: dict) -> dict:
+    """What a study's tasks depend on: ``shared`` without the workers' cache of search models
+    (run in this process, the tasks add it to ``shared`` itself, and a resumed run that read
+    every first-pass fit back would fingerprint otherwise than the run that made them)."""
+    return {k: v for k, v in shared.items() if k != "cache"}
+
+
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
-              prior_people=None, population_effects=FRF_POPULATION_EFFECTS, where="FRF study") -> dict:
+              prior_people=None, population_effects=FRF_POPULATION_EFFECTS, where="FRF study", max_time=None) -> dict:
     """The whole FRF analysis of a data set (``load_freiburg`` form): group fits, the fitted set
     decided by the data, per-person fits with held-out amplitudes and the loop, baselines and
     population tests. ``subjects`` limits the per-person fits (the group fits and the
@@ -1095,14 +1102,22 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     maximum-likelihood fits of everybody (or of the first ``prior_people`` people per eye
     condition, plus the ones fitted). Returns plain data (``people``, ``group``, ``summary``);
     figures and the report are written by the application layer (``runs.run_fit_frf``).
-    ``where`` begins the one-line errors (the application layer names the data file)."""
+    ``where`` begins the one-line errors (the application layer names the data file).
+    ``max_time`` (s): a time budget, checked between fits (the group fits always run; a fit
+    begun runs to its end). What it leaves unrun is named in ``summary["budget"]``: a cut first
+    pass runs no person fit (the prior needs every first-pass fit), a cut person pass reports
+    the people fitted, and the population tests are then not made; ``resume`` goes on from the
+    journals."""
     import os
     import time
 
-    from ..fit.runner import labelled, run_tasks
+    from ..fit.runner import deadline_after, labelled, past_deadline, run_tasks
+    from ..model.effects import check_effect_name
     from ..model.parameters import ParameterSet, check_fitted
 
     t0 = time.perf_counter()
+    deadline = deadline_after(max_time, where)
+    not_run = []  # what the time budget left unrun (words)
     base = base or ParameterSet.from_preset("start")
     eyes = (eyes,) if isinstance(eyes, str) else tuple(eyes)
     bad = [e for e in eyes if e not in ("open", "closed")]
@@ -1118,6 +1133,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             raise InputError(f"{where}: no subject {unknown[0]!r} (known: {', '.join(sorted({k[0] for k in data}))})")
     if fitted is not None:
         fitted = check_fitted(fitted, where)
+    for name in (*effects, *population_effects):
+        check_effect_name(name, where)
     nvar = {e: noise_variance(data, e) for e in eyes}
     for e in eyes:  # before the group fit: the noise estimate needs the amplitude replicate
         if not np.isfinite(nvar[e]):
@@ -1150,7 +1167,12 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         mtasks = [(i, (s, e, data[(s, e)])) for i, (s, e) in enumerate(pkeys)]
         mrecs = run_tasks(ml_task, shared, mtasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
                           executor=executor, scheduler=scheduler, label="prior fits", journal="prior.jsonl",
-                          persistent=True)
+                          persistent=True, deadline=deadline,
+                          identity=_identity(shared))
+        missing = len(mtasks) - len({r["index"] for r in mrecs})
+        if missing:
+            not_run.append(f"{missing} of {len(mtasks)} first-pass (maximum-likelihood) fits and so every person's "
+                           "fit (the population prior needs all of the first pass)")
         pop_fits = {name: {(r["subject"], r["eyes"]): r["population_fits"][name]["params"] for r in mrecs
                            if r.get("success") and "params" in (r.get("population_fits") or {}).get(name, {})}
                     for name in population_effects}
@@ -1158,7 +1180,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             if r.get("success"):
                 ml[(r["subject"], r["eyes"])] = np.asarray(r["theta"], float)
                 ml_vaf[(r["subject"], r["eyes"])] = r["frf_vaf"]
-        for e in eyes:
+        for e in eyes if not missing else ():  # a cut first pass makes no prior (nobody is fitted)
             th_e = {s: t for (s, ee), t in ml.items() if ee == e}
             n_prior[e] = len(th_e)
             fb = float(np.sqrt(nvar[e]))
@@ -1168,10 +1190,21 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                     if pr is not None:
                         priors[(s, e)] = pr
         shared.update(priors=priors, ml=ml)
-    recs = run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume, progress=progress,
-                     executor=executor, scheduler=scheduler, label="people", journal="people.jsonl", persistent=True)
+    recs = [] if not_run else run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume,
+                                        progress=progress, executor=executor, scheduler=scheduler, label="people",
+                                        journal="people.jsonl", persistent=True, deadline=deadline,
+                                        identity=_identity(shared))
     recs = sorted(labelled(recs, tasks, ("subject", "eyes")), key=lambda r: r["index"])
+    if not not_run and len(recs) < len(tasks):
+        done = {r["index"] for r in recs}
+        left = [f"{s} eyes {e}" for i, (s, e, _) in tasks if i not in done]
+        not_run.append(f"the fits of {len(left)} of {len(tasks)} person-eye conditions ("
+                       + ", ".join(left[:5]) + (", ..." if len(left) > 5 else "") + ")")
     prec = []
+    if population_effects and prior and (not_run or past_deadline(deadline)):
+        # tests over some of the people would not be the study's tests: made whole or not at all
+        population_effects = ()
+        not_run.append("the population-effect tests")
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
         # fits with it (same eye condition; the first pass's people, like the prior), except where
@@ -1193,8 +1226,13 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         if ptasks:
             prec = run_tasks(population_effect_task, shared, ptasks, workers=workers, run_dir=run_dir, resume=resume,
                              progress=progress, executor=executor, scheduler=scheduler, label="population effects",
-                             journal="population_effects.jsonl", persistent=True)
+                             journal="population_effects.jsonl", persistent=True, deadline=deadline,
+                             identity=_identity(shared))
             prec = labelled(prec, ptasks, ("subject", "eyes", None, "effect"))
+            if len(prec) < len(ptasks):
+                not_run.append(f"{len(ptasks) - len(prec)} of {len(ptasks)} population-effect fits (so the "
+                               "population-effect tests)")
+                population_effects = ()
     for r in recs:  # baselines (need everybody's data)
         s, e = r["subject"], r["eyes"]
         r["frf_vaf_ml"] = ml_vaf.get((s, e))  # the first pass's fit without the prior
@@ -1210,7 +1248,9 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     ok = [r for r in recs if r.get("success")]
     summary = {"n": len(recs), "n_ok": len(ok), "wall_s": time.perf_counter() - t0, "fitted": fitted_by_eyes,
                "group_frf_vaf_fit": {e: group[e]["frf_vaf"] for e in eyes},
-               "prior": {"used": bool(priors), "people_with_prior": len(priors), "ml_fits": n_prior}}
+               "prior": {"used": bool(priors), "people_with_prior": len(priors), "ml_fits": n_prior},
+               "budget": None if max_time is None else {"max_time_s": float(max_time), "not_run": not_run,
+                                                        "complete": not not_run}}
     for tag, sub in [("all", ok)] + [(e, [r for r in ok if r["eyes"] == e]) for e in eyes]:
         summary[tag] = {"ceiling": _summary_stats(r["ceiling"] for r in sub),
                         "loo_group_mean": _summary_stats(r["loo_group_mean"] for r in sub),

@@ -530,19 +530,27 @@ def moderate_values(names) -> dict:
     return {k: v for n in names for k, v in EFFECTS[n].moderate.items()}
 
 
+def check_effect_name(name, where: str) -> str:
+    """``name`` if it is a library effect, else an InputError naming ``where`` (with the
+    nearest name and the known ones)."""
+    if name not in EFFECTS:
+        import difflib
+
+        close = difflib.get_close_matches(str(name), EFFECTS, n=1)
+        library = [n for n in EFFECTS if not n.startswith("aug_")]
+        raise InputError(f"{where}: unknown effect {name!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                         + f"; known: {', '.join(library)}"
+                         + (f" and {len(EFFECTS) - len(library)} aug_* augmentations" if len(library) < len(EFFECTS) else ""))
+    return name
+
+
 def parse_effect_arg(arg: str) -> tuple[str, dict]:
     """``NAME`` or ``NAME:PARAM=VALUE[,PARAM=VALUE]`` → (name, {param: value}).
 
     A bare name takes the effect's moderate magnitude.
     """
     name, _, rest = arg.partition(":")
-    name = name.strip()
-    if name not in EFFECTS:
-        import difflib
-
-        close = difflib.get_close_matches(name, EFFECTS, n=1)
-        raise InputError(f"--effect: unknown effect {name!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
-                         + f"; known: {', '.join(EFFECTS)}")
+    name = check_effect_name(name.strip(), "--effect")
     e = EFFECTS[name]
     vals = dict(e.moderate)
     if rest:

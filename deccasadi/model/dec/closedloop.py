@@ -68,18 +68,13 @@ class ModelSpec:
     scheme: str = "midpoint"
 
     def __post_init__(self):
-        from ..effects import EFFECTS
+        from ..effects import check_effect_name
 
         if not (1e-4 <= self.dt <= 0.05):
             raise InputError(f"model: dt = {self.dt!r} s outside [0.0001, 0.05]")
         eff = tuple(self.effects)
         for e in eff:
-            if e not in EFFECTS:
-                import difflib
-
-                close = difflib.get_close_matches(e, EFFECTS, n=1)
-                raise InputError(f"model: unknown effect {e!r}" + (f" (did you mean {close[0]!r}?)" if close else "")
-                                 + f"; known: {', '.join(EFFECTS)}")
+            check_effect_name(e, "model")
         if len(set(eff)) != len(eff):
             raise InputError("model: an effect is given twice")
         object.__setattr__(self, "effects", tuple(sorted(eff)))
