@@ -32,6 +32,9 @@ def error_vector(sim: dict, meas: dict, weights=None, relative: bool = True) -> 
     parts = []
     for k in ("LS", "TS"):
         d = np.asarray(sim[k], float) - np.asarray(meas[k], float)
+        if w[k] == 0:  # a signal not fitted (e.g. a segment not measured, zeros): no 0/0
+            parts.append(np.zeros_like(d))
+            continue
         if relative:
             d = d / np.linalg.norm(meas[k])
         parts.append(w[k] * d)

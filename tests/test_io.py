@@ -266,3 +266,32 @@ def test_header_fields_that_contradict_the_data_are_refused(tmp_path):
         p = write_trial(tmp_path / "bad.csv", t, d, {"condition": "low", "period": 1.0, **meta})
         with pytest.raises(InputError, match=f"^{p}: {words}"):
             read_trial(p)
+
+
+def test_a_segment_not_measured_is_fitted_with_its_weight_zero(tmp_path):
+    """A user who measured only the legs fills TS with zeros: refused for a fit (the hint says how),
+    read with weights={"TS": 0}, and then the objective is the legs' alone — 0 at the truth, finite
+    elsewhere, relative or not (the relative form divided 0 by 0 before) — and a fit of a gain from
+    20 % off comes back to the truth."""
+    from deccasadi.cli import main
+    from deccasadi.data.io import read_trial, write_trial
+    from deccasadi.fit.identify import IdentificationProblem
+
+    paths = []
+    for cond in ("low", "high"):
+        p = tmp_path / f"{cond}.csv"
+        assert main(["simulate", "--condition", cond, "--cycles", "3", "--out", str(p)]) == 0
+        tr = read_trial(p)
+        paths.append(write_trial(p, tr.t, {**tr.data, "TS": np.zeros(len(tr.t))}, tr.meta))
+    with pytest.raises(InputError, match=r"column 'TS' is constant .*weights=\{'TS': 0\}"):
+        IdentificationProblem.from_trials(paths)
+    truth = ParameterSet.from_preset("start")
+    for relative in (True, False):
+        prob = IdentificationProblem.from_trials(paths, weights={"TS": 0}, relative=relative, fitted=["kp_a"],
+                                                 cycles=3, spec=None)
+        at = prob.evaluate({"kp_a": truth["kp_a"]})["objective"]  # the file's rounding only
+        off = prob.evaluate({"kp_a": 1.2 * truth["kp_a"]})["objective"]
+        assert np.isfinite(off) and off > 1e4 * at, (at, off)
+    prob = IdentificationProblem.from_trials(paths, weights={"TS": 0}, fitted=["kp_a"], cycles=3)
+    res = prob.fit(starts=1, start_points=[{"kp_a": 1.2 * truth["kp_a"]}])
+    assert res["params"]["kp_a"] == pytest.approx(truth["kp_a"], rel=1e-4)

@@ -277,8 +277,10 @@ def _is_float(v):
         return False
 
 
-def read_trials(paths) -> list:
-    """Read several trial files; they must be distinct conditions with equal periods."""
+def read_trials(paths, unweighted=()) -> list:
+    """Read several trial files; they must be distinct conditions with equal periods.
+    ``unweighted``: sway signals ("LS", "TS") the fit weights 0, which may be constant (a
+    segment not measured, filled with zeros)."""
     trials = [read_trial(p) for p in paths]
     if not trials:
         raise InputError("no trial files given")
@@ -286,8 +288,9 @@ def read_trials(paths) -> list:
     # would give a fit of nothing (VAF undefined) rather than an error
     for tr in trials:
         for c in ("LS", "TS"):
-            if np.ptp(tr.data[c]) == 0.0:
-                raise InputError(f"{tr.path}: column {c!r} is constant ({tr.data[c][0]:g} rad): no sway recorded")
+            if c not in unweighted and np.ptp(tr.data[c]) == 0.0:
+                raise InputError(f"{tr.path}: column {c!r} is constant ({tr.data[c][0]:g} rad): no sway recorded "
+                                 f"(a segment not measured is fitted with weights={{{c!r}: 0}})")
         if all(np.ptp(tr.data[c]) == 0.0 for c in ("FS", "VS", "Fh", "Fs")):
             raise InputError(f"{tr.path}: columns FS, VS, Fh and Fs are all constant: no perturbation in the trial")
     seen = {}

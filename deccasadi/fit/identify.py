@@ -153,7 +153,7 @@ class IdentificationProblem:
         (they must agree)."""
         from ..data.io import read_trials, trials_body
 
-        trials = read_trials(paths)
+        trials = read_trials(paths, unweighted=[k for k, w in (kw.get("weights") or {}).items() if w == 0])
         spec = spec or ModelSpec()
         if body is None:
             body = trials_body(trials)
