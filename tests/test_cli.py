@@ -70,7 +70,8 @@ def test_discover_of_one_condition_and_resuming_a_run_that_does_not_exist_exit_2
                  "--out", str(tmp_path / "low.csv")]) == 0
     for args, words in ((["discover", "low.csv", "--out", "r"], ["low.csv", "at least two conditions", "(low)"]),
                         (["fit", "low.csv", "--resume", "nothere"], ["nothere", "no run directory to resume"]),
-                        (["discover", "low.csv", "low.csv", "--max-time", "0", "--out", "r"], ["--max-time", "> 0.0"])):
+                        (["discover", "low.csv", "low.csv", "--max-time", "0", "--out", "r"], ["--max-time", "> 0.0"]),
+                        (["fit-frf", "f.csv", "--max-time", "-5", "--out", "r"], ["--max-time", "> 0.0"])):
         r = subprocess.run([sys.executable, "-m", "deccasadi", *args], capture_output=True, text=True, cwd=tmp_path,
                            timeout=120)
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
