@@ -207,14 +207,15 @@ def test_a_study_cut_by_its_time_budget_names_what_it_left_and_a_resumed_run_fin
     cut = frf_study(data, max_time=1e6, **kw)
     B = cut["summary"]["budget"]
     assert B["complete"] is False and "4 of 7 first-pass" in B["not_run"][0] and cut["people"] == []
-    assert cut["summary"]["prior"]["used"] is False and "population-effect tests" in B["not_run"][-1]
+    assert cut["summary"]["prior"]["used"] is False and B["not_run"][-1] == "the population tests"
     started.clear()
     monkeypatch.setattr(runner, "past_deadline", deadline_after_tasks(5))  # the other 4, then one person
     part = frf_study(data, max_time=1e6, resume=True, **kw)
     B = part["summary"]["budget"]
     assert [r["subject"] for r in part["people"]] == subs[:1] and part["summary"]["prior"]["used"] is True
     assert f"the fits of 1 of 2 person-eye conditions ({subs[1]} eyes closed)" in B["not_run"][0]
-    assert "population_effects" not in part["summary"] and "population-effect tests" in B["not_run"][-1]
+    assert {"population_effects", "population_tests"}.isdisjoint(part["summary"])
+    assert B["not_run"][-1] == "the population tests"
     monkeypatch.setattr(runner, "past_deadline", real)
     import warnings
 
@@ -224,5 +225,6 @@ def test_a_study_cut_by_its_time_budget_names_what_it_left_and_a_resumed_run_fin
     assert rest["summary"]["budget"] is None and [r["subject"] for r in rest["people"]] == subs[:2]
     assert rest["people"][0]["frf_vaf"] == part["people"][0]["frf_vaf"]  # read back, not redone
     assert set(rest["summary"]["population_effects"]["closed"]) == {"ankle_stiffness_cubic"}
+    assert "population_tests" in rest["summary"]
     with pytest.raises(InputError, match="max_time must be a positive number"):
         frf_study(data, max_time=0, **kw)

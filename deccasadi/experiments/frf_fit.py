@@ -1200,11 +1200,14 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         left = [f"{s} eyes {e}" for i, (s, e, _) in tasks if i not in done]
         not_run.append(f"the fits of {len(left)} of {len(tasks)} person-eye conditions ("
                        + ", ".join(left[:5]) + (", ..." if len(left) > 5 else "") + ")")
+    people_cut = bool(not_run)  # the tests over people need all of them: made whole or not at all
+    if people_cut and discover:
+        not_run.append("the population tests")
     prec = []
-    if population_effects and prior and (not_run or past_deadline(deadline)):
-        # tests over some of the people would not be the study's tests: made whole or not at all
+    if population_effects and prior and (people_cut or past_deadline(deadline)):
         population_effects = ()
-        not_run.append("the population-effect tests")
+        if not people_cut:
+            not_run.append("the population-effect tests")
     if population_effects and prior:
         # third pass: each population effect at the median of the other people's maximum-likelihood
         # fits with it (same eye condition; the first pass's people, like the prior), except where
@@ -1302,7 +1305,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                 un[f"{seg} {bname}"] = num / den if den else None
         summary[f"unexplained_{e}"] = un
     summary["systematic_heldout"] = systematic_heldout(ok, data)
-    if discover:
+    if discover and not people_cut:
         summary["population_tests"] = population_tests(ok, effects)
     if population_effects and prior:
         summary["population_effects"] = {e: population_effect_tests(ok, [p for p in prec if p["eyes"] == e],
