@@ -303,7 +303,7 @@ def build_parser():
     f.set_defaults(fn=cmd_fit)
 
     di = sub.add_parser("discover", help="fit, trace the residual to a missing effect, add it")
-    di.add_argument("trials", nargs="+", help="trial CSVs of at least two conditions, 8 cycles each")
+    di.add_argument("trials", nargs="+", help="trial CSVs of at least two conditions, 8 cycles or more each")
     di.add_argument("--starts", type=at_least(1), default=1, help="starts of the base fit (multistart)")
     di.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")

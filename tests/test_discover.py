@@ -38,13 +38,13 @@ def test_whiteness_and_cross_correlation():
     assert cross_correlation(np.roll(u, 5) + 0.1 * w, u)["lag_steps"] == 5
 
 
-def _trials(effect=None, values=None, seed=0, period=4.0):
+def _trials(effect=None, values=None, seed=0, period=4.0, cycles=8, noise=2e-4):
     body = Body.winter()
     truth = ParameterSet.from_preset("subject2", body)
     out = []
     for i, c in enumerate(("low", "high")):
         eff = (effect,) if effect else ()
-        t, d, m = simulate_trial(truth, body, c, 8, 2e-4, seed + i, eff, values or {}, period=period)
+        t, d, m = simulate_trial(truth, body, c, cycles, noise, seed + i, eff, values or {}, period=period)
         out.append(Trial(f"<{c}>", t, d, m))
     # the fitted base parameters start from the thesis' start values, the rest are known
     base = truth.replace(**{k: ParameterSet.from_preset("start")[k] for k in FIT})
@@ -605,3 +605,22 @@ def test_a_time_budget_stops_discovery_between_fits_and_resuming_goes_on(tmp_pat
     assert "time budget" not in res["verdict"] and abs(res["final"]["params"]["tau_f"] / tau - 1) < 0.1
     assert len(read_journal(tmp_path / "base" / "starts.jsonl")) == n_base
     assert {p: len(read_journal(tmp_path / p)) for p in journals} == journals
+
+
+def test_trials_with_more_than_eight_cycles_are_split_whole_and_the_floor_counts_them():
+    """Twelve cycles: every even-numbered cycle is fitted (2 … 12) and every odd one after the
+    first held out (3 … 11) — before, cycles 9 to 12 were left out of the split — and the
+    noise floor is the A average's own noise, N·σ²/6 relative to the signal power (the 4-and-3
+    weights of eight cycles would give 1.5× that); force lag is still named."""
+    import deccasadi.loop.discover as D
+
+    assert D.cycle_split(8) == ((1, 3, 5, 7), (2, 4, 6)) and D.cycle_split(9) == ((1, 3, 5, 7), (2, 4, 6, 8))
+    sigma, tau = 2e-4, 1.6 * EFFECTS["force_lag"].moderate["tau_f"]
+    trials, base = _trials("force_lag", {"tau_f": tau}, seed=5, cycles=12, noise=sigma)
+    res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False)
+    assert res["criterion"]["fit_on_cycles"] == [2, 4, 6, 8, 10, 12] and res["criterion"]["heldout_cycles"] == [3, 5, 7, 9, 11]
+    condsA = D._conditions(trials, 0.01, D.cycle_split(12)[0])
+    expected = sum(len(c.measured[k]) * sigma**2 / 6 / float(np.sum(c.measured[k] ** 2)) for c in condsA for k in ("LS", "TS"))
+    assert res["noise_floor"] == pytest.approx(expected, rel=0.2)
+    assert res["selected"] == "force_lag", res["verdict"]
+    assert abs(res["params"]["tau_f"] / tau - 1) < 0.1

@@ -226,7 +226,7 @@ def test_bad_problem_and_discovery_arguments_are_one_line(tmp_path):
         IdentificationProblem.from_trials([p], weights={"LS": -1})
     with pytest.raises(InputError, match="discover: no trials given"):
         discover([])
-    with pytest.raises(InputError, match=f"^{p}: discovery needs 8 cycles"):
+    with pytest.raises(InputError, match=f"^{p}: discovery needs at least 8 cycles"):
         discover([str(p)])
 
 

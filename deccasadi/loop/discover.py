@@ -3,7 +3,8 @@
 Procedure (``discover``; docs/model.md, "Discovery")
 -----------------------------------------------------
 1. **Split the data.** Cycles 2, 4, 6, 8 (set A) are for fitting, cycles 3, 5, 7 (set B)
-   are held out: A and B see the same periodic steady state with independent noise, so
+   are held out (with more cycles, every even-numbered one is in A, every odd one after the
+   first in B): A and B see the same periodic steady state with independent noise, so
    ‖avg_A − avg_B‖² estimates the noise floor. With two or more conditions, the condition
    with the largest support-surface tilt is also held out (set C): a candidate is refitted
    on the other conditions and must predict it — data that *differ* from the fitted ones,
@@ -69,11 +70,16 @@ from ..fit.runner import deadline_after, past_deadline as _past
 from ..data.io import read_trials, trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
-__all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "EQUIVALENCES", "score_candidates",
+__all__ = ["discover", "lm_score", "score_step_start", "CYCLES_A", "CYCLES_B", "cycle_split", "EQUIVALENCES", "score_candidates",
            "intervals_given"]
 
-CYCLES_A = (1, 3, 5, 7)  # 0-based: cycles 2, 4, 6, 8
-CYCLES_B = (2, 4, 6)  # cycles 3, 5, 7
+def cycle_split(cycles: int) -> tuple:
+    """(A, B): the 0-based cycles fitted (the even-numbered ones, 2, 4, …) and held out (the
+    odd ones after the first, which is dropped: the transient from rest), of ``cycles``."""
+    return tuple(range(1, cycles, 2)), tuple(range(2, cycles, 2))
+
+
+CYCLES_A, CYCLES_B = cycle_split(8)  # 0-based: cycles 2, 4, 6, 8 and 3, 5, 7 (8 cycles, the thesis' trials)
 BIC_MARGIN = 10.0
 HELDOUT_GAIN = 0.10
 CONFIDENT = 0.75
@@ -502,13 +508,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         return time.perf_counter()
     for tr in trials:
         if tr.cycles < 8:
-            raise InputError(f"{tr.path}: discovery needs 8 cycles (fit on 2, 4, 6, 8; test on 3, 5, 7), "
+            raise InputError(f"{tr.path}: discovery needs at least 8 cycles (fit on 2, 4, 6, 8; test on 3, 5, 7), "
                              f"the trial has {tr.cycles}")
     check_conditions(trials)
     cyc = min(tr.cycles for tr in trials)
+    cA, cB = cycle_split(cyc)  # (a trial with more cycles than another: its surplus in the final fit only)
     periodicity = cycle_variation(trials)
-    condsA = _conditions(trials, dt, CYCLES_A)
-    condsB = _conditions(trials, dt, CYCLES_B)
+    condsA = _conditions(trials, dt, cA)
+    condsB = _conditions(trials, dt, cB)
     condsAll = _conditions(trials, dt, None)
     start_set = base if base is not None else ParameterSet.from_preset("start", trials_body(trials))
     FITTED = tuple(fitted) if fitted else FITTED_ALL
@@ -531,13 +538,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     before = {"objective": e0, "vaf": v0}
     ssrA0 = _ssr_against(probA, base_fit["params"], condsA)[0]
     ssrB0 = _ssr_against(probA, base_fit["params"], condsB)[0]
-    floor = _noise_floor(condsA, condsB)
+    floor = _noise_floor(condsA, condsB, len(cA), len(cB))
+    wA = (1 / len(cA)) / (1 / len(cA) + 1 / len(cB))  # A's share of the variance of avg_A − avg_B
     # noise variance per signal (relative to its power) from the A/B split, for spreads
     sigma2_rel = {}
     for a, b in zip(condsA, condsB):
         for k in ("LS", "TS"):
             d = a.measured[k] - b.measured[k]
-            sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * (1 / 4) / (1 / 4 + 1 / 3) / float(np.mean(a.measured[k] ** 2) + 1e-300)
+            sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * wA / float(np.mean(a.measured[k] ** 2) + 1e-300)
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
     lib = list(effects or LIBRARY)
@@ -773,15 +781,15 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                        f"{100 * confidence:.0f} % of the reducible error: not claimed")
     equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
                     and any(a["effect"] in q["effects"] for a in ambiguous)]
-    # 7. the selected library effect's final estimate, on every cycle (2-8) of every condition: the
-    # splits were for choosing; the reported values use all the data (tighter by about √(7/4))
+    # 7. the selected library effect's final estimate, on every cycle (2 on) of every condition: the
+    # splits were for choosing; the reported values use all the data (tighter by about √(7/4) on 8 cycles)
     final = None
     if final_refit and selected is not None and _past(deadline):
         not_run.append(f"the final estimate of {selected} on every cycle (its values are the fit on the fitting "
                        f"cycles')")
     elif final_refit and selected is not None:
         final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                           progress, floor * len(CYCLES_A) / (len(CYCLES_A) + len(CYCLES_B)), deadline)
+                           progress, floor * len(cA) / (len(cA) + len(cB)), deadline)
         not_run += final.pop("not_run", [])
         fitted_all = final.pop("all_params", None)
         if fitted_all:
@@ -800,8 +808,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             est = final.get("params") or {}
             if all(pn in est and chosen["intervals"][pn][0] <= est[pn] <= chosen["intervals"][pn][1] for pn in names):
                 final["intervals"] = chosen["intervals"]
-                final["intervals_from"] = ("the fit on the fitting cycles (2, 4, 6, 8), at its values: the final fit "
-                                           "did not converge, so it gives none")
+                final["intervals_from"] = (f"the fit on the fitting cycles ({', '.join(str(c + 1) for c in cA)}), at its "
+                                           "values: the final fit did not converge, so it gives none")
             else:
                 final["no_intervals"] = ("the final fit did not converge, so it gives none, and the intervals of the "
                                          "fit on the fitting cycles (at its values) do not contain its estimate")
@@ -886,7 +894,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         resid_after = residual_analysis(_problem(condsAll, base_params.replace(**ea.null()), FITTED + ea.param_names,
                                                  (after_effect,), cyc), after_params)
     return {
-        "baseline": {**before, "fit_cycles": [c + 1 for c in CYCLES_A], "objective_fit": ssrA0,
+        "baseline": {**before, "fit_cycles": [c + 1 for c in cA], "objective_fit": ssrA0,
                      "objective_heldout": ssrB0, "objective_heldout_condition": ssrC0,
                      "params": base_fit["params"], "status": base_fit.get("status"),
                      "converged": bool(base_fit.get("success"))},
@@ -909,7 +917,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "noise_floor": floor,
         "periodicity": periodicity,
         "oscillation": oscillation,
-        "criterion": {"fit_on_cycles": [c + 1 for c in CYCLES_A], "heldout_cycles": [c + 1 for c in CYCLES_B],
+        "criterion": {"fit_on_cycles": [c + 1 for c in cA], "heldout_cycles": [c + 1 for c in cB],
                       "heldout_condition": condsAll[ic].name,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT,
                       "retry_floor": RETRY_FLOOR},
@@ -940,7 +948,7 @@ def intervals_given(iv, names) -> bool:
 
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
                floor_all=None, deadline=None) -> dict:
-    """The chosen model refitted on every cycle (2-8) of every condition from its fit on the
+    """The chosen model refitted on every cycle (2 on) of every condition from its fit on the
     fitting cycles; if that leaves more than ``RETRY_FLOOR`` × the noise floor of the
     all-cycle averages (``floor_all``), also from the start set the base fit began from with
     the effect at that fit's values (the base parameters then start free of the compensation
@@ -1008,7 +1016,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
         labels.append(("final", "continued from the best end"))
         recs = recs + run(2)
         best = choose(recs)
-    out = {"effect": name, "data": "cycles 2-8 of every condition", "objective_start": e0,
+    out = {"effect": name, "data": f"cycles 2-{cycles} of every condition", "objective_start": e0,
            "params_start": {pn: x0[pn] for pn in e.param_names}, "starts": [], "noise_floor": floor_all,
            "second_start": bool(retry), "continued": bool(continued), "not_run": not_run}
     for r in sorted(recs, key=lambda r: r["index"]):
