@@ -105,9 +105,9 @@ def test_one_person_has_no_leave_one_out_baseline_and_the_report_says_so(tmp_pat
 
 
 def test_a_resumed_study_reads_its_own_journals_back(tmp_path, freiburg_dir):
-    """The person fits' shared inputs hold the population prior computed from the first pass:
-    resumed, that pass is read back from JSON and the group fit is recomputed, and both must
-    fingerprint as the live run's did — nothing redone, no warning, the same result."""
+    """The person fits' shared inputs hold the population prior computed from the first pass
+    and the group fit: resumed, both are read back from JSON, and they must fingerprint as the
+    live run's did — nothing redone, no warning, the same result (the group fit too)."""
     import warnings
 
     from deccasadi.experiments.freiburg import load_freiburg
@@ -122,12 +122,15 @@ def test_a_resumed_study_reads_its_own_journals_back(tmp_path, freiburg_dir):
     first = frf_study(data, **kw)
     assert first["summary"]["prior"]["used"] is True
     lines = {p.name: p.read_text() for p in tmp_path.glob("*.jsonl")}
-    assert set(lines) == {"prior.jsonl", "people.jsonl"}
+    assert set(lines) == {"group.jsonl", "prior.jsonl", "people.jsonl"}
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message=".*written by another run")
         again = frf_study(data, resume=True, **kw)
     assert {p.name: p.read_text() for p in tmp_path.glob("*.jsonl")} == lines  # nothing redone
     assert again["people"][0]["frf_vaf"] == first["people"][0]["frf_vaf"]
+    g0, g1 = first["group"]["closed"], again["group"]["closed"]
+    assert g1["params"] == g0["params"] and g1["frf_vaf"] == g0["frf_vaf"] and g1["H"].keys() == g0["H"].keys()
+    assert all(np.array_equal(g1["H"][k], g0["H"][k]) for k in g0["H"])
 
 
 def test_a_file_without_the_amplitude_replicate_is_refused_before_any_fit(tmp_path):

@@ -1067,6 +1067,30 @@ def fit_group(data: dict, eyes: str, base, fitted=FRF_SEARCH_FITTED, max_iter: i
             "status": g["status"], "converged": g["converged"]}
 
 
+def group_task(shared, index, payload) -> dict:
+    """One eye condition's group fit (:func:`fit_group`) as a task of the study (journalled, so
+    a resumed study reads it back; the two eye conditions run side by side); never raises: a
+    fall is recorded and raised by the study."""
+    (eyes,) = payload
+    rec = {"index": index, "eyes": eyes}
+    try:
+        g = fit_group(shared["data"], eyes, shared["base"], max_iter=shared["max_iter"], n_random=shared["n_random"],
+                      seed=shared["seed"])
+        rec.update(success=True, params=g["params"], frf_vaf=g["frf_vaf"], status=g["status"],
+                   converged=g["converged"], H={f"{k[0]}_{k[1]:g}": v for k, v in g["H"].items()})
+    except FallError as e:
+        rec.update(success=False, reason=str(e))
+    return rec
+
+
+def _group_from_record(rec: dict, data: dict) -> dict:
+    """:func:`fit_group`'s result from its task's record (live or read back from the journal)."""
+    G = group_mean(data, rec["eyes"])
+    H = {(k.rsplit("_", 1)[0], float(k.rsplit("_", 1)[1])): as_complex(v) for k, v in rec["H"].items()}
+    return {"params": dict(rec["params"]), "frf_vaf": rec["frf_vaf"], "H": H, "measured": G,
+            "status": rec["status"], "converged": rec["converged"]}
+
+
 def _summary_stats(x) -> dict:
     x = np.array([v for v in x if v is not None and np.isfinite(v)], float)
     if not len(x):
@@ -1141,8 +1165,15 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             raise InputError(f"{where}, eyes {e}: no person has one segment's FRF at two tilt amplitudes (the noise "
                              "estimate, the noise ceiling and the held-out amplitude need the replicate; --eyes leaves a condition out)")
     group, fitted_by_eyes, ident = {}, {}, {}
+    gshared = {"data": data, "base": base, "max_iter": 4 * max_iter, "n_random": group_starts - 2, "seed": seed}
+    grecs = run_tasks(group_task, gshared, [(i, (e,)) for i, e in enumerate(eyes)], run_dir=run_dir, resume=resume,
+                      workers=min(len(eyes), workers or os.cpu_count() or 1), executor=executor, scheduler=scheduler,
+                      label="group fits", journal="group.jsonl")
+    for r in sorted(grecs, key=lambda r: r["index"]):
+        if not r.get("success"):
+            raise FallError(r.get("reason") or f"FRF study: the group fit for eyes {eyes[r['index']]} failed")
+        group[r["eyes"]] = _group_from_record(r, data)
     for e in eyes:
-        group[e] = fit_group(data, e, base, max_iter=4 * max_iter, n_random=group_starts - 2, seed=seed)
         g = group[e]
         if fitted is not None:
             fitted_by_eyes[e] = fitted
