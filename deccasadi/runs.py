@@ -264,10 +264,12 @@ def _before_after_figure(res):
 def budget_sentence(budget) -> str:
     """What a time budget (a result's ``budget``: max_time_s, not_run, complete) left unrun, in
     one sentence; empty when there was none or it was enough."""
+    from .fit.runner import budget_words
+
     if not budget or budget.get("complete"):
         return ""
-    return (f"The time budget ({budget['max_time_s']:g} s) ran out before " + " and ".join(budget["not_run"])
-            + "; a resumed run (--resume) does them.")
+    words = budget_words(budget["max_time_s"], budget["not_run"])
+    return words[0].upper() + words[1:] + "; a resumed run (--resume) does them."
 
 
 def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None, workers=None, resume=False,

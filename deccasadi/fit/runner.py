@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled", "past_deadline", "deadline_after"]
+__all__ = ["run_tasks", "read_journal", "repair_journal", "fingerprint", "labelled", "past_deadline", "deadline_after",
+           "budget_words"]
 
 
 _MANTISSA_BITS = 33  # about 10 significant digits
@@ -199,6 +200,12 @@ def deadline_after(max_time, where: str):
 
         raise InputError(f"{where}: max_time must be a positive number of seconds, got {max_time!r}")
     return time.time() + float(max_time)
+
+
+def budget_words(max_time, not_run) -> str:
+    """"the time budget (… s) ran out before …": what a budget of ``max_time`` s left unrun
+    (``not_run``, a list of phrases), as the results of fit-frf and discover say it."""
+    return f"the time budget ({max_time:g} s) ran out before " + " and ".join(not_run)
 
 
 def past_deadline(deadline) -> bool:

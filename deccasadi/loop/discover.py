@@ -66,7 +66,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
-from ..fit.runner import deadline_after, past_deadline as _past
+from ..fit.runner import budget_words, deadline_after, past_deadline as _past
 from ..data.io import read_trials, trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
 
@@ -134,13 +134,18 @@ def _ssr_against(prob, params, conds, with_averages=False) -> tuple:
     return (e, v, avgs) if with_averages else (e, v)
 
 
+def _a_share(nA: int, nB: int) -> float:
+    """The A average's share of the noise variance of avg_A − avg_B (nA and nB cycles)."""
+    return (1 / nA) / (1 / nA + 1 / nB)
+
+
 def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
     """Expected E_tot of a perfect model on the A averages (relative units, Eq. 7)."""
     f = 0.0
     for a, b in zip(condsA, condsB):
         for k in ("LS", "TS"):
             d = a.measured[k] - b.measured[k]
-            f += float(np.sum(d**2)) * (1 / nA) / (1 / nA + 1 / nB) / float(np.sum(a.measured[k] ** 2))
+            f += float(np.sum(d**2)) * _a_share(nA, nB) / float(np.sum(a.measured[k] ** 2))
     return f
 
 
@@ -539,13 +544,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     ssrA0 = _ssr_against(probA, base_fit["params"], condsA)[0]
     ssrB0 = _ssr_against(probA, base_fit["params"], condsB)[0]
     floor = _noise_floor(condsA, condsB, len(cA), len(cB))
-    wA = (1 / len(cA)) / (1 / len(cA) + 1 / len(cB))  # A's share of the variance of avg_A − avg_B
     # noise variance per signal (relative to its power) from the A/B split, for spreads
     sigma2_rel = {}
     for a, b in zip(condsA, condsB):
         for k in ("LS", "TS"):
             d = a.measured[k] - b.measured[k]
-            sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * wA / float(np.mean(a.measured[k] ** 2) + 1e-300)
+            sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * _a_share(len(cA), len(cB)) / float(np.mean(a.measured[k] ** 2) + 1e-300)
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
     lib = list(effects or LIBRARY)
@@ -881,7 +885,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                       else f"residual sits mostly at the {top_in[0]} lines ({100 * top_in[1]:.0f} %), ")
                    + f"{100 * resid['pooled']['by_band'].get('low', 0):.0f} % below {resid['f_split_hz']} Hz")
     if not_run:
-        verdict += (f"; the time budget ({max_time:g} s) ran out before " + " and ".join(not_run)
+        verdict += ("; " + budget_words(max_time, not_run)
                     + (" — resuming the run directory keeps the fits done and goes on" if run_dir else ""))
     caveat = periodicity_caveat(periodicity)
     if caveat:
