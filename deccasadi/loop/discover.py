@@ -134,19 +134,18 @@ def _ssr_against(prob, params, conds, with_averages=False) -> tuple:
     return (e, v, avgs) if with_averages else (e, v)
 
 
-def _a_share(nA: int, nB: int) -> float:
-    """The A average's share of the noise variance of avg_A − avg_B (nA and nB cycles)."""
-    return (1 / nA) / (1 / nA + 1 / nB)
-
-
-def _noise_floor(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> float:
-    """Expected E_tot of a perfect model on the A averages (relative units, Eq. 7)."""
-    f = 0.0
+def _relative_noise(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> dict:
+    """{(condition, signal): the noise variance of the A average relative to the signal's
+    power}, from avg_A − avg_B (nA and nB cycles; A's share of its variance (1/nA)/(1/nA + 1/nB)).
+    Their sum is the noise floor: the expected E_tot of a perfect model on the A averages
+    (relative units, Eq. 7)."""
+    share = (1 / nA) / (1 / nA + 1 / nB)
+    out = {}
     for a, b in zip(condsA, condsB):
         for k in ("LS", "TS"):
             d = a.measured[k] - b.measured[k]
-            f += float(np.sum(d**2)) * _a_share(nA, nB) / float(np.sum(a.measured[k] ** 2))
-    return f
+            out[(a.name, k)] = float(np.sum(d ** 2)) * share / float(np.sum(a.measured[k] ** 2) + 1e-300)
+    return out
 
 
 def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
@@ -543,13 +542,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     before = {"objective": e0, "vaf": v0}
     ssrA0 = _ssr_against(probA, base_fit["params"], condsA)[0]
     ssrB0 = _ssr_against(probA, base_fit["params"], condsB)[0]
-    floor = _noise_floor(condsA, condsB, len(cA), len(cB))
-    # noise variance per signal (relative to its power) from the A/B split, for spreads
-    sigma2_rel = {}
-    for a, b in zip(condsA, condsB):
-        for k in ("LS", "TS"):
-            d = a.measured[k] - b.measured[k]
-            sigma2_rel[(a.name, k)] = float(np.mean(d ** 2)) * _a_share(len(cA), len(cB)) / float(np.mean(a.measured[k] ** 2) + 1e-300)
+    # noise variance per signal (relative to its power) from the A/B split: for spreads, and the floor
+    sigma2_rel = _relative_noise(condsA, condsB, len(cA), len(cB))
+    floor = float(sum(sigma2_rel.values()))
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
     lib = list(effects or LIBRARY)
