@@ -118,7 +118,7 @@ class FRFModel:
         #: lab's windows (recorded by :meth:`update_signals`; the describing gains follow from it)
         self.signals = None
         self.signals_theta = None
-        self._const_gains = {}
+        self._const_gains, self._stacked, self._pooled = {}, {}, {}
         dt = self.spec.dt
 
         def U(z):
@@ -147,18 +147,29 @@ class FRFModel:
         p[self.par.pidx] = self.par.values(theta)
         return p
 
-    def gains(self, p, amp, tr, derivatives=False):
-        """Describing gains of every dead zone for trial (amp, tr) at the parameter vector p,
-        from the recorded input signals, and (with ``derivatives``) their derivatives w.r.t. the
-        fitted parameters (physical units), (len(DESCRIBED), n). A dead zone whose gain and
-        threshold are both fixed has a constant gain (computed once per recording). With the
-        cubic ankle stiffness on, its describing gain κ = Σφ⁴/Σφ² of the recorded ankle angle
-        φ (held between recordings like the dead zones' input signals: no derivative)."""
+    def pooled_gains(self, p, amp, derivatives=False):
+        """Describing gains of every dead zone at the parameter vector p, averaged over
+        amplitude ``amp``'s translation trials (the lab pools their FRFs; at the pooled gains
+        the model's FRF equals the mean of the trials' FRFs to first order in the gains'
+        spread), from the recorded input signals, and (with ``derivatives``) their derivatives
+        w.r.t. the fitted parameters (physical units), (len(DESCRIBED), n). A dead zone whose
+        gain and threshold are both fixed has a constant gain (computed once per recording).
+        With the cubic ankle stiffness on, its describing gain κ = Σφ⁴/Σφ² of the recorded
+        ankle angle φ (held between recordings like the dead zones' input signals: no
+        derivative). The last result per amplitude is kept: a fit asks for the same gains
+        twice at each point (its FRFs and its stability)."""
         if self.signals is None:
             raise InputError("FRFModel: no recorded signals yet (call update_signals)")
+        p = np.asarray(p, float)
+        key = p.tobytes()
+        last = self._pooled.get(amp)
+        if last is not None and last[0] == key and (last[2] is not None or not derivatives):
+            return last[1], (last[2] if derivatives else None)
         names = self.model.param_names
-        sig = self.signals[(amp, tr)]
-        const = self._const_gains.setdefault((amp, tr), {})
+        if amp not in self._stacked:  # (trials, samples) per signal: one call per dead zone
+            self._stacked[amp] = {k: np.vstack([self.signals[(amp, tr)][k] for tr in self.translations])
+                                  for k in self.signals[(amp, self.translations[0])]}
+        sig, const = self._stacked[amp], self._const_gains.setdefault(amp, {})
         g, dg = {}, np.zeros((len(DESCRIBED), len(self.fitted))) if derivatives else None
         for j, thr in enumerate(THRESHOLDS):
             pre = PRE_GAIN[thr]
@@ -168,29 +179,20 @@ class FRFModel:
                 continue
             gv = p[names.index(pre)] if pre else 1.0
             k, kg, kT = recorded_gain(sig[thr], gv, p[names.index(thr)], self.spec, thr)
-            g[thr] = float(k[0])
+            g[thr] = float(np.mean(k))
             if not varies:
                 const[thr] = g[thr]
             elif derivatives:
                 if pre in self.fitted:
-                    dg[j, self.fitted.index(pre)] = kg[0]
+                    dg[j, self.fitted.index(pre)] = np.mean(kg)
                 if thr in self.fitted:
-                    dg[j, self.fitted.index(thr)] = kT[0]
+                    dg[j, self.fitted.index(thr)] = np.mean(kT)
         for k, v in SMALL_SIGNAL.items():
-            g[k] = float(cubic_gain(sig[k])[0]) if k in sig else v
+            if k not in const:
+                const[k] = float(np.mean(cubic_gain(sig[k]))) if k in sig else v
+            g[k] = const[k]
+        self._pooled[amp] = (key, g, dg)
         return g, dg
-
-    def pooled_gains(self, p, amp, derivatives=False):
-        """The describing gains of amplitude ``amp``'s trials, averaged over its translation
-        trials (the lab pools their FRFs; at the pooled gains the model's FRF equals the mean of
-        the trials' FRFs to first order in the gains' spread)."""
-        gs, dgs = [], []
-        for tr in self.translations:
-            g, dg = self.gains(p, amp, tr, derivatives)
-            gs.append(g)
-            dgs.append(dg)
-        g = {k: float(np.mean([x[k] for x in gs])) for k in DESCRIBED}
-        return g, (np.mean(dgs, axis=0) if derivatives else None)
 
     def H(self, theta, derivatives=False, amplitudes=None):
         """{(segment, amp): complex (11,)} and, with ``derivatives``, {(segment, amp): (11, n)}
@@ -271,7 +273,7 @@ class FRFModel:
         time-domain FRFs of that simulation."""
         H, self.signals = self.simulate(theta)
         self.signals_theta = np.array(theta, float)
-        self._const_gains = {}
+        self._const_gains, self._stacked, self._pooled = {}, {}, {}
         return H
 
 

@@ -53,13 +53,16 @@ class _Cache:
 
 def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping: float = 1e-10,
                         damping_rel: float = 1e-3, tol: float = STATIONARY_TOL, verbose: bool = False,
-                        stall_iter: int = 5) -> LeastSquaresResult:
+                        stall_iter: int = 5, stuck_iter: int = 10) -> LeastSquaresResult:
     """Solve min ‖r(θ)‖² within [lower, upper]; ``fun(θ, jac=True) -> (r, J or None)`` (numpy;
     J is asked for only where IPOPT needs derivatives).
 
     Stops at a stationary point (predicted relative decrease < ``tol``, checked whenever the
-    objective fell by less than 1e-4 relative over ``stall_iter`` iterations) or by IPOPT's
-    own tests or iteration limit."""
+    objective fell by less than 1e-4 relative over ``stall_iter`` iterations), when stuck (the
+    lowest objective improved by less than 1e-6 relative over ``stuck_iter`` iterations: the
+    line search finds no descent; 0 turns it off) or by IPOPT's own tests or iteration limit.
+    The result is the iterate with the lowest objective (IPOPT's last one can be a watchdog
+    trial step, far worse)."""
     theta0 = np.clip(np.asarray(theta0, float), lower, upper)
     n = len(theta0)
     cache = _Cache(fun)
@@ -89,7 +92,7 @@ def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping:
                                             ("lam_g", dense(0))], [("hess_gamma_x_x", hs)], hess),
     }
     t0 = time.perf_counter()
-    rec = IterationRecorder(n, 0, n, stall_tol=1e-4, stall_iter=stall_iter, tol=tol,
+    rec = IterationRecorder(n, 0, n, stall_tol=1e-4, stall_iter=stall_iter, tol=tol, stuck_iter=stuck_iter,
                             check=lambda x: predicted_decrease(*cache(x), lower, upper, x))
     rec.t_start = t0
     X = ca.MX.sym("x", n)
@@ -104,8 +107,14 @@ def ipopt_least_squares(fun, theta0, lower, upper, max_iter: int = 100, damping:
     st = solver.stats()
     th = np.clip(np.asarray(sol["x"]).ravel(), lower, upper)
     r, J = cache(th)
+    if rec.history:  # the best iterate, where IPOPT's last is worse
+        _, th_b, f_b = min(rec.history, key=lambda e: e[2])
+        if f_b < float(r @ r):
+            th = np.clip(th_b, lower, upper)
+            r, J = cache(th)
     dec = rec.stationary if rec.stationary is not None else predicted_decrease(r, J, lower, upper, th)
-    status = "Stationary" if rec.stationary is not None else str(st.get("return_status"))
+    status = ("Stationary" if rec.stationary is not None else "Stuck" if rec.stuck
+              else str(st.get("return_status")))
     cost = float(r @ r)
     cost0 = float(np.sum(cache(theta0, jac=False)[0] ** 2))
     # exact: at rounding level of where it started

@@ -137,19 +137,27 @@ class IterationRecorder(ca.Callback):
     ``handover`` stop too (``handed_over``: the caller finishes with its end game, e.g. the
     single-shooting polish of ``MultipleShooting.solve``), else go on (the next check after
     another ``stall_iter`` iterations), until IPOPT's own tests or its iteration limit end
-    the solve."""
+    the solve.
 
-    def __init__(self, nv, ng, nth, stall_tol=0.01, stall_iter=5, check=None, tol=STATIONARY_TOL, handover=False):
+    Stuck (with ``stuck_iter`` > 0): the lowest objective seen improved by less than
+    ``stuck_tol``·f over the last ``stuck_iter`` iterations — the line search finds no descent
+    (e.g. at a kink of a penalty the Gauss–Newton model does not see, where IPOPT backtracks
+    to steps of 1e-17 and its watchdog's trial steps come back): stop (``stuck``), whatever
+    the stationarity test says; the caller takes the best iterate (``history``)."""
+
+    def __init__(self, nv, ng, nth, stall_tol=0.01, stall_iter=5, check=None, tol=STATIONARY_TOL, handover=False,
+                 stuck_iter=0, stuck_tol=1e-6):
         ca.Callback.__init__(self)
         self.nv, self.ng, self.nth, self.tol = nv, ng, nth, float(tol)
         self.handover = bool(handover)
+        self.stuck_iter, self.stuck_tol = int(stuck_iter), float(stuck_tol)
         self.stall_tol, self.stall_iter, self.check = float(stall_tol), int(stall_iter), check
         self.reset()
         self.construct("iter_cb", {})
 
     def reset(self):
         self.history, self.t_start, self.stationary, self._next_check = [], None, None, 0
-        self.handed_over = False
+        self.handed_over = self.stuck = False
 
     def get_n_in(self):
         return ca.nlpsol_n_out()
@@ -179,6 +187,13 @@ class IterationRecorder(ca.Callback):
         t = time.perf_counter() - (self.t_start or time.perf_counter())
         h = self.history
         h.append((t, x[:self.nth].copy(), f))
+        s = self.stuck_iter
+        if s > 0 and len(h) > s:
+            best_before = min(e[2] for e in h[:-s])
+            best = min(best_before, min(e[2] for e in h[-s:]))
+            if best_before - best < self.stuck_tol * abs(best):
+                self.stuck = True
+                return [1]
         k = self.stall_iter
         if len(h) > k and self.stall_tol > 0 and len(h) >= self._next_check:
             f_old = h[-1 - k][2]
