@@ -305,3 +305,30 @@ def test_an_optimum_that_falls_in_time_gives_way_to_the_next_start_then_to_the_s
     m.signals_theta = np.array([1.6])
     with pytest.raises(FallError):
         ff.fit_frf(m, meas, starts=[np.array([1.6])], n_random=0)
+
+
+@pytest.mark.parametrize("eyes", ["open", "closed"])
+def test_search_model_derivatives_match_finite_differences(eyes):
+    """The search FRFs' derivatives (the adjoint of the solve for the core states, through the
+    delay weights, the dead zones' recorded gains and the cubic stiffness' gain) against
+    central differences, for a delay, PD gains, sensory weights, a threshold, a low-pass corner
+    and an effect's parameter."""
+    fitted = ("td_a", "td_h", "kp_a", "kd_h", "g_ls", "t_ls", "g_fs", "fc_ih", "g_ih", "k3_a")
+    base = ParameterSet.from_preset("start").replace(g_fs=1.5, t_fs=0.004, k3_a=2e5)
+    m = FRFModel(eyes, fitted, base, effects=("ankle_stiffness_cubic",))
+    th = np.random.default_rng(3).normal(0, 0.05, m.par.n)
+    m.update_signals(th)
+    H, dH = m.H(th, derivatives=True)
+    h = 1e-6
+    for i in range(m.par.n):
+        d = np.zeros(m.par.n)
+        d[i] = h
+        Hp, Hm = m.H(th + d), m.H(th - d)
+        for k in H:
+            fd = (Hp[k] - Hm[k]) / (2 * h)
+            np.testing.assert_allclose(dH[k][:, i], fd, rtol=1e-4, atol=1e-6 * np.abs(H[k]).max(),
+                                       err_msg=f"{eyes} {k} d/d{m.fitted[i]}")
+    # the gains' parameters enter: a zero derivative would pass a finite difference of a
+    # model that ignores them, so each column must move some FRF
+    for i in range(m.par.n):
+        assert max(np.abs(dH[k][:, i]).max() for k in H) > 1e-6 * max(np.abs(H[k]).max() for k in H), m.fitted[i]

@@ -299,9 +299,6 @@ class LinearizedLoop:
                 dJg = res[4].reshape(J0.shape[0], J0.shape[1], len(DESCRIBED), order="F")
                 dJ = dJ + np.einsum("abg,gq->abq", dJg, np.asarray(dgains, float))
             dwp = res[3]
-            dAx, dAT, dAu = dJ[:n, :n], dJ[:n, n:n + nT], dJ[:n, n + nT:]
-            dCx, dCT, dCu = dJ[n:n + 2, :n], dJ[n:n + 2, n:n + nT], dJ[n:n + 2, n + nT:]
-            dGx, dGT, dGu = dJ[n + 2:, :n], dJ[n + 2:, n:n + nT], dJ[n + 2:, n + nT:]
         # all frequencies at once: leading axis f
         I_n, I_T = np.eye(n), np.eye(nT)
         nf = len(zs)
@@ -322,28 +319,25 @@ class LinearizedLoop:
         H = y @ Mo.T
         if not derivatives:
             return H
-        # forward derivatives of every step above, all parameters and frequencies at once
+        # derivatives by the adjoint of the solve for x_c (two outputs, many parameters): with
+        # s = [x_c; T; U] (the columns of J0) and dX·s the parameter derivative of each block
+        # applied to it, eliminating dx_c = K⁻¹(dR − dK x_c) and dM = P⁻¹(dW (I + G_T M) + W dG_T M)
+        # leaves  dy = Λ (dA s) + dC s + Γ [dW (G s) + W (dG s)],
+        # Λ = (C_x + C_T M G_x) K⁻¹,  Γ = (Λ A_T + C_T) P⁻¹  (docs/model.md, "Freiburg: the
+        # quasi-linear search model")
         dW = np.zeros((nf, nT, 2, npar), complex)
         for i in range(nT):
             dW[:, i, lines[i], :] = Zj @ dwp[i * D:(i + 1) * D, :]
-        dP = -(np.einsum("fijq,jk->fikq", dW, GT) + np.einsum("fij,jkq->fikq", Wsel, dGT))
-        rhs = dW - np.einsum("fijq,fjk->fikq", dP, M)
-        dM = np.linalg.solve(P, rhs.reshape(nf, nT, -1)).reshape(nf, nT, 2, npar)
-        MGx = M @ Gx[None]  # (f, nT, n)
-        MGuU = np.einsum("fij,fj->fi", M, GuU)  # (f, nT)
-        AM = AT[None] @ M  # (f, n, 2)
-        ATdMGx = np.moveaxis(AT[None, None] @ np.moveaxis(dM, 3, 1) @ Gx[None, None], 1, 3)  # (f, n, n, q)
-        dK = -(dAx[None] + np.einsum("ijq,fjk->fikq", dAT, MGx, optimize=True) + ATdMGx
-               + np.einsum("fij,jkq->fikq", AM, dGx, optimize=True))
-        dGuU = np.einsum("ijq,fj->fiq", dGu, Uz)
-        dMGuU = np.einsum("fjkq,fk->fjq", dM, GuU)
-        dR = (np.einsum("ijq,fj->fiq", dAu, Uz) + np.einsum("ijq,fj->fiq", dAT, MGuU)
-              + AT[None] @ dMGuU + AM @ dGuU)
-        dxc = np.linalg.solve(K, dR - np.einsum("fijq,fj->fiq", dK, xc))
-        dGxU = np.einsum("ijq,fj->fiq", dGx, xc) + np.einsum("ij,fjq->fiq", Gx, dxc) + dGuU
-        dT = np.einsum("fijq,fj->fiq", dM, GxU) + np.einsum("fij,fjq->fiq", M, dGxU)
-        dy = (np.einsum("ijq,fj->fiq", dCx, xc) + np.einsum("ij,fjq->fiq", Cx, dxc)
-              + np.einsum("ijq,fj->fiq", dCT, T) + np.einsum("ij,fjq->fiq", CT, dT)
-              + np.einsum("ijq,fj->fiq", dCu, Uz))
+        sv = np.concatenate([xc, T, Uz], axis=1)  # (f, n + nT + nu)
+        X = np.ascontiguousarray(dJ.transpose(1, 0, 2)).reshape(dJ.shape[1], -1)  # (cols, rows·q), real
+        dJs = (sv.real @ X + 1j * (sv.imag @ X)).reshape(nf, dJ.shape[0], npar)  # dJ·s: (f, rows, q)
+        dAs, dCs, dGs = dJs[:, :n], dJs[:, n:n + 2], dJs[:, n + 2:]
+        L = Cx[None] + CT[None] @ M @ Gx[None]  # (f, 2, n)
+        Lam = np.swapaxes(np.linalg.solve(np.swapaxes(K, 1, 2), np.swapaxes(L, 1, 2)), 1, 2)  # (f, 2, n)
+        B = Lam @ AT[None] + CT[None]  # (f, 2, nT)
+        Gam = np.swapaxes(np.linalg.solve(np.swapaxes(P, 1, 2), np.swapaxes(B, 1, 2)), 1, 2)  # (f, 2, nT)
+        gs = GxU + T @ GT.T  # G s: (f, 2)
+        inner = np.einsum("fijq,fj->fiq", dW, gs) + Wsel @ dGs  # (f, nT, q)
+        dy = Lam @ dAs + dCs + Gam @ inner  # (f, 2, q)
         dH = np.einsum("ki,fiq->fkq", Mo, dy)
         return H, dH
