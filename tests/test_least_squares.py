@@ -29,7 +29,6 @@ def test_an_iteration_limit_short_of_the_optimum_is_not_converged():
     assert not res.converged and res.cost > 1e-6
 
 
-
 def quantised(th, jac=True):
     """x reaches the residual only in steps of 1e-3 (like a simulation whose output moves in
     steps): near x = 2 no step along the (smooth) Jacobian lowers the objective, so IPOPT's

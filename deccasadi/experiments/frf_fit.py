@@ -118,7 +118,7 @@ class FRFModel:
         #: lab's windows (recorded by :meth:`update_signals`; the describing gains follow from it)
         self.signals = None
         self.signals_theta = None
-        self._const_gains, self._stacked, self._pooled = {}, {}, {}
+        self._forget_gains()
         dt = self.spec.dt
 
         def U(z):
@@ -166,9 +166,6 @@ class FRFModel:
         if last is not None and last[0] == key and (last[2] is not None or not derivatives):
             return last[1], (last[2] if derivatives else None)
         names = self.model.param_names
-        if amp not in self._stacked:  # (trials, samples) per signal: one call per dead zone
-            self._stacked[amp] = {k: np.vstack([self.signals[(amp, tr)][k] for tr in self.translations])
-                                  for k in self.signals[(amp, self.translations[0])]}
         sig, const = self._stacked[amp], self._const_gains.setdefault(amp, {})
         g, dg = {}, np.zeros((len(DESCRIBED), len(self.fitted))) if derivatives else None
         for j, thr in enumerate(THRESHOLDS):
@@ -273,8 +270,17 @@ class FRFModel:
         time-domain FRFs of that simulation."""
         H, self.signals = self.simulate(theta)
         self.signals_theta = np.array(theta, float)
-        self._const_gains, self._stacked, self._pooled = {}, {}, {}
+        self._forget_gains()
         return H
+
+    def _forget_gains(self):
+        """A new recording: the constant gains and the last pooled gains are the old one's; the
+        translation trials' signals are stacked per amplitude, (trials, samples) per signal, so
+        that each dead zone's gain is one call (:meth:`pooled_gains`)."""
+        self._const_gains, self._pooled = {}, {}
+        sig = self.signals or {}
+        self._stacked = {a: {k: np.vstack([sig[(a, tr)][k] for tr in self.translations]) for k in sig[(a, tr0)]}
+                         for a, tr0 in {(a, self.translations[0]) for a, _ in sig}}
 
 
 #: a loop that is unstable by this much (Σ |λ| − 0.9995 over the eigenvalues beyond it)

@@ -324,7 +324,7 @@ class LinearizedLoop:
         # applied to it, eliminating dx_c = K⁻¹(dR − dK x_c) and dM = P⁻¹(dW (I + G_T M) + W dG_T M)
         # leaves  dy = Λ (dA s) + dC s + Γ [dW (G s) + W (dG s)],
         # Λ = (C_x + C_T M G_x) K⁻¹,  Γ = (Λ A_T + C_T) P⁻¹  (docs/model.md, "Freiburg: the
-        # quasi-linear search model")
+        # quasi-linear search model", "Cost of a fit")
         dW = np.zeros((nf, nT, 2, npar), complex)
         for i in range(nT):
             dW[:, i, lines[i], :] = Zj @ dwp[i * D:(i + 1) * D, :]
