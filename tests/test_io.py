@@ -61,6 +61,10 @@ def test_missing_and_misspelt_columns(tmp_path):
     _expect(p, "'TS'", "misspelt")
     p.write_text(txt.replace("LS,Ts", "LS"))
     _expect(p, "missing column")
+    # no hint when nothing spare is there: 'VS' is a column of its own, not a misspelt 'TS'
+    with pytest.raises(InputError) as e:
+        read_trial(p)
+    assert "(found" not in str(e.value)
 
 
 def test_nan_and_infinite_values(tmp_path):

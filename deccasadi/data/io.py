@@ -190,7 +190,8 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
     cols = [c.strip() for c in next(reader)]
     for c in COLUMNS:
         if c not in cols:
-            close = difflib.get_close_matches(c, cols, n=1, cutoff=0.5)
+            spare = [x for x in cols if x not in COLUMNS]
+            close = difflib.get_close_matches(c, spare, n=1, cutoff=0.5)
             hint = f" (found {close[0]!r}: misspelt?)" if close else ""
             raise InputError(f"{where}: missing column {c!r}{hint}; expected columns {', '.join(COLUMNS)}")
     unknown = [c for c in cols if c not in COLUMNS]
