@@ -41,8 +41,7 @@ class IntervalFunctions:
         self._compile, self._phi_sens = compile, None
         phi = self.symbolic()
         self.phi_symbolic = self.bind(phi, "ms_phi_sym")
-        self.phi_core = compiled(phi) if compile else phi
-        self.phi = self.bind(self.phi_core, "ms_phi_bound")
+        self._phi_fn, self._phi_core, self._phi = phi, None, None  # compiled on first use
         self._jacobian, self._sensitivities = jacobian, sensitivities
         self._phi_jac_core = self._phi_jac = None
         self._jac_fn = self._sens_fn = None  # (Function, cache key), built before compiling
@@ -73,15 +72,33 @@ class IntervalFunctions:
             self._sens_fn = (f, key)
         return self._sens_fn
 
+    @property
+    def phi_core(self) -> ca.Function:
+        """``(x, U, th, pb, sc) -> out``: one interval's outputs, compiled on first use."""
+        if self._phi_core is None:
+            self._phi_core = compiled(self._phi_fn) if self._compile else self._phi_fn
+        return self._phi_core
+
+    @property
+    def phi(self) -> ca.Function:
+        """``phi_core`` with this problem's base values and scales bound: ``(x, U, th)``."""
+        if self._phi is None:
+            self._phi = self.bind(self.phi_core, "ms_phi_bound")
+        return self._phi
+
     def prefetch(self):
         """Start compiling the sensitivity Functions a fit will ask for (``phi_jac`` for the NLP,
-        ``phi_sens`` for the convergence test), side by side in the background; their first use
-        waits for its own build only."""
+        ``phi_sens`` for the convergence test) in the background, the NLP's first: on a cold
+        cache the multiple-shooting sensitivities (the longest build) compile while the interval
+        Function ``phi_core`` is compiled and used, and ``phi_sens``, needed only at the end,
+        starts after ``phi_core`` so that the first two do not share the cores with it. A first
+        use waits for its own build only."""
         if not self._compile:
             return
         if self._jacobian and self._phi_jac_core is None:
             jac, key = self._jac_function()
             prefetch(jac, key=key)
+        self.phi_core  # noqa: B018 — compiled now, beside the sensitivities' build
         if self._phi_sens is None:
             f, key = self._sens_function()
             prefetch(f, key=key)
@@ -264,10 +281,8 @@ def _sensitivity_step(m, par, ncx) -> ca.Function:
 
 def _stack_blocks(SY, L, ncol):
     """Column l of ``SY`` (2·ncol x L) is vec of the 2 x ncol output Jacobian of step l;
-    return them stacked as rows 2l + s of a (2L x ncol) matrix (one gather)."""
-    l, c, s = np.meshgrid(np.arange(L), np.arange(ncol), np.arange(2), indexing="ij")
-    dst = (c * (2 * L) + 2 * l + s).ravel()
-    src = (l * 2 * ncol + 2 * c + s).ravel()
-    idx = np.empty(2 * ncol * L, dtype=np.int64)
-    idx[dst] = src
-    return ca.reshape(ca.vec(SY)[idx.tolist()], 2 * L, ncol)
+    return them stacked as rows 2l + s of a (2L x ncol) matrix. By strided slices and
+    transposes, not one gather: a gather's index list (2·ncol·L entries) was most of the
+    generated C (4.4 of 4.8 MB) and a second of gcc on a cold cache."""
+    rows = [ca.reshape(SY[s::2, :].T, 1, L * ncol) for s in (0, 1)]  # (s, l + L c)
+    return ca.reshape(ca.vertcat(*rows), 2 * L, ncol)  # s + 2l + 2L c
