@@ -528,3 +528,41 @@ def test_a_time_budget_stops_the_multistart_between_starts_and_resuming_does_the
     assert sorted(r["index"] for r in full["starts"]) == [0, 1, 2] and full["not_run"] == []
     assert len(read_journal(tmp_path / "starts.jsonl")) == 3 and "not run" not in full["message"]
     assert full["objective"] <= cut["objective"]
+
+
+def test_cold_cache_builds_start_in_order_and_carry_no_index_list(make_small_problem, truth, tmp_path,
+                                                                  monkeypatch):
+    """A cold solve's critical build, the multiple-shooting sensitivities, starts first; the
+    interval Function compiles beside it, and the end game's single-shooting sensitivities only
+    after that. The sensitivities' C holds no constant as long as the output Jacobian (the row
+    ordering was once a gather whose index list was most of the file)."""
+    import re
+
+    import casadi as ca
+
+    import deccasadi.sim.compile as comp
+
+    if comp.have_compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("DECCASADI_CACHE", str(tmp_path / "cache"))
+    events = []
+    start, finish = comp._start_build, comp._finish_build
+    monkeypatch.setattr(comp, "_start_build", lambda fn, *a: events.append(("start", fn.name())) or start(fn, *a))
+    monkeypatch.setattr(comp, "_finish_build", lambda b, so: events.append(("done", so.name)) or finish(b, so))
+    prob = make_small_problem(FIT6, truth)
+    ms = MultipleShooting(prob.simulator, prob.objective(), prob.base, FIT6)
+    events.clear()
+    ms.intervals.prefetch()
+    assert [e for e, _ in events] == ["start", "start", "done", "start"], events
+    assert [n for _, n in events[:2]] == ["ms_phi_jac", "ms_phi"] and events[3][1] == "ss_phi_sens", events
+    assert events[2][1].startswith("ms_phi_") and not events[2][1].startswith("ms_phi_jac"), events
+    assert ms.intervals.phi_jac_core is not None and ms.intervals.phi_sens is not None  # the builds finish
+    assert not comp._PENDING
+    jac, _ = ms.intervals._jac_function()
+    cg = ca.CodeGenerator("probe_jac.c", {"with_header": False})
+    cg.add(jac)
+    cg.generate(str(tmp_path) + "/")
+    src = (tmp_path / "probe_jac.c").read_text()
+    sizes = [int(n) for n in re.findall(r"static const casadi_int casadi_s\d+\[(\d+)\]", src)]
+    ncol = ms.model.nx + len(FIT6)
+    assert sizes and max(sizes) < 2 * ncol * ms.L, (max(sizes), 2 * ncol * ms.L)
