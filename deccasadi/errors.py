@@ -53,3 +53,13 @@ def read_json(path):
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+
+
+def check_comma_separated(cols, where: str, what: str) -> None:
+    """A CSV header read as one column that holds another separator (``;`` from a spreadsheet
+    in a comma-decimal locale, a tab, ``|``): say so, instead of a missing column."""
+    if len(cols) == 1:
+        sep = next((c for c in ";\t|" if c in cols[0]), None)
+        if sep is not None:
+            raise InputError(f"{where}: the header is one column ({cols[0][:60]!r}): the file is separated by "
+                             f"{sep!r}; {what} are comma-separated")

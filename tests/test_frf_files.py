@@ -11,6 +11,7 @@ from deccasadi.data.frf_files import read_frf_file, write_frf_file
 from deccasadi.errors import InputError
 
 HEADER = "subject,eyes,segment,tilt_pp_deg,freq_hz,frf_re,frf_im\n"
+BOTH = "subject,eyes,segment,tilt_pp_deg,freq_hz,frf_re,frf_im,gain,phase_deg\n"
 
 
 def run(*args):
@@ -38,6 +39,15 @@ def test_polar_columns_are_read_as_gain_and_phase(tmp_path):
     assert h == pytest.approx(-2j, abs=1e-12)
 
 
+def test_both_forms_that_agree_to_their_rounding_are_read(tmp_path):
+    """gain/phase_deg beside the complex values, rounded (0.03 %, 0.02 deg) or left empty: read,
+    the complex values used."""
+    p = tmp_path / "both.csv"
+    p.write_text(BOTH + "AB,open,hip,1,0.40,1,1,1.414,45.02\nAB,open,hip,1,0.55,0,-2,,\n")
+    d = read_frf_file(p)[("AB", "open")][("hip", 1.0)]
+    assert d[3] == 1 + 1j and d[4] == -2j
+
+
 @pytest.mark.parametrize("body,words", [
     ("", "empty"),
     ("subject,eyes,segment,freq_hz,frf_re,frf_im\nAB,open,hip,0.05,1,0\n", "missing column 'tilt_pp_deg'"),
@@ -49,6 +59,10 @@ def test_polar_columns_are_read_as_gain_and_phase(tmp_path):
     (HEADER + "AB,open,hip,0.5,0.05,1,0\n\nAB,open,knee,0.5,0.15,1,0\n", "line 4, column 'segment'"),  # blank line 3
     (HEADER + "AB,open,hip,-1,0.05,1,0\n", "column 'tilt_pp_deg'"),
     (HEADER + "AB,open,hip,0.5,0.05,1\n", "number of fields"),
+    (HEADER.replace(",", ";") + "AB;open;hip;0.5;0.05;1;0\n", "separated by ';'"),
+    # both forms, not the same FRF: an edited gain, a phase written in radians
+    (BOTH + "AB,open,hip,0.5,0.05,1,1,2.828,45\n", "line 2: frf_re, frf_im"),
+    (BOTH + "AB,open,hip,0.5,0.05,1,1,1.414,0.785\n", "disagree"),
 ])
 def test_malformed_frf_files_are_refused_with_one_line(tmp_path, body, words):
     p = tmp_path / "bad.csv"

@@ -19,9 +19,10 @@ freq_hz        the centre of one of the lab's 11 bins (0.05, 0.15, 0.30, 0.40, 0
 frf_re/frf_im  the complex FRF (deg per deg), or instead ``gain`` and ``phase_deg``
 =============  =======================================================================
 
-Other columns (``sex``, ``trans_amp``, ``gain``/``phase_deg`` next to the complex values)
-are ignored. Any subset of people, eye conditions, segments, amplitudes and bins may be
-given. Every problem is refused with one line naming the file, the line and the field.
+Other columns (``sex``, ``trans_amp``) are ignored; ``gain``/``phase_deg`` next to the complex
+values must agree with them (within :data:`POLAR_TOL` of |H|: rounding passes, an edited gain,
+a phase in radians or a gain in dB does not), since only the complex values are used. Any
+subset of people, eye conditions, segments, amplitudes and bins may be given. Every problem is refused with one line naming the file, the line and the field.
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, read_text
+from ..errors import InputError, check_comma_separated, read_text
 from .frf import F_BINS
 
 __all__ = ["read_frf_file", "FRF_COLUMNS", "SEGMENTS", "write_frf_file"]
@@ -40,6 +41,7 @@ __all__ = ["read_frf_file", "FRF_COLUMNS", "SEGMENTS", "write_frf_file"]
 FRF_COLUMNS = ("subject", "eyes", "segment", "tilt_pp_deg", "freq_hz", "frf_re", "frf_im")
 SEGMENTS = ("hip", "shoulder")
 BIN_TOL = 5e-3  # Hz
+POLAR_TOL = 0.01  # |H − gain·e^{i·phase}| / |H| allowed where both forms are given
 
 
 def _bin_of(f: float):
@@ -62,8 +64,10 @@ def read_frf_file(path) -> dict:
                                                                        {"frf_re", "frf_im"})
     missing = sorted(need - set(cols))
     if missing:
+        check_comma_separated(cols, where, "FRF files")
         raise InputError(f"{where}: missing column {missing[0]!r}; expected {', '.join(FRF_COLUMNS)} "
                          f"(or gain, phase_deg instead of frf_re, frf_im)")
+    both = not polar and {"gain", "phase_deg"} <= set(cols)
     out: dict = {}
     n = 0
     for row in rd:
@@ -103,6 +107,8 @@ def read_frf_file(path) -> dict:
             H = num("gain") * np.exp(1j * np.radians(num("phase_deg")))
         else:
             H = complex(num("frf_re"), num("frf_im"))
+            if both:
+                _check_polar(row, H, where, i)
         if abs(H) == 0:
             raise InputError(f"{where}: line {i}: the FRF is zero")
         d = out.setdefault((subj, eyes), {}).setdefault((seg, round(amp, 6)), {})
@@ -112,6 +118,22 @@ def read_frf_file(path) -> dict:
     if n == 0:
         raise InputError(f"{where}: no data rows")
     return out
+
+
+def _check_polar(row, H, where, i):
+    """Where a row gives both forms, gain/phase_deg must describe the complex value used (an
+    empty or non-numeric gain or phase is not a second description: nothing to check)."""
+    try:
+        g, ph = float(row["gain"]), float(row["phase_deg"])
+    except (TypeError, ValueError):
+        return
+    if not (math.isfinite(g) and math.isfinite(ph)):
+        return
+    dev = abs(H - g * np.exp(1j * np.radians(ph))) / abs(H)
+    if dev > POLAR_TOL:
+        raise InputError(f"{where}: line {i}: frf_re, frf_im (gain {abs(H):.4g}, phase {np.degrees(np.angle(H)):.1f} deg) "
+                         f"and gain, phase_deg ({g:.4g}, {ph:.1f} deg) disagree by {100 * dev:.0f} % of |H|; "
+                         f"give one form or make them agree")
 
 
 def write_frf_file(path, data: dict) -> Path:

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, read_json, read_text
+from ..errors import InputError, check_comma_separated, read_json, read_text
 
 __all__ = ["Trial", "read_trial", "write_trial", "COLUMNS", "ensure_writable_dir"]
 
@@ -188,6 +188,7 @@ def read_trial(path, expect_condition: str | None = None) -> Trial:
         raise InputError(f"{where}: no data rows (only comments)")
     reader = csv.reader(_io.StringIO("\n".join(body)))
     cols = [c.strip() for c in next(reader)]
+    check_comma_separated(cols, where, "trial files")
     for c in COLUMNS:
         if c not in cols:
             spare = [x for x in cols if x not in COLUMNS]
