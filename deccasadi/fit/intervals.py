@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 
 import casadi as ca
-import numpy as np
 
 from ..errors import InputError
 from ..model.dec import INPUTS
