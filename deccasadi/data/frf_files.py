@@ -22,7 +22,8 @@ frf_re/frf_im  the complex FRF (deg per deg), or instead ``gain`` and ``phase_de
 Other columns (``sex``, ``trans_amp``) are ignored; ``gain``/``phase_deg`` next to the complex
 values must agree with them (within :data:`POLAR_TOL` of |H|: rounding passes, an edited gain,
 a phase in radians or a gain in dB does not), since only the complex values are used. Any
-subset of people, eye conditions, segments, amplitudes and bins may be given. Every problem is refused with one line naming the file, the line and the field.
+subset of people, eye conditions, segments, amplitudes and bins may be given. Every problem is
+refused with one line naming the file, the line and the field.
 """
 from __future__ import annotations
 
@@ -131,9 +132,9 @@ def _check_polar(row, H, where, i):
         return
     dev = abs(H - g * np.exp(1j * np.radians(ph))) / abs(H)
     if dev > POLAR_TOL:
-        raise InputError(f"{where}: line {i}: frf_re, frf_im (gain {abs(H):.4g}, phase {np.degrees(np.angle(H)):.1f} deg) "
-                         f"and gain, phase_deg ({g:.4g}, {ph:.1f} deg) disagree by {100 * dev:.0f} % of |H|; "
-                         f"give one form or make them agree")
+        raise InputError(f"{where}: line {i}: frf_re, frf_im (gain {abs(H):.4g}, phase "
+                         f"{np.degrees(np.angle(H)):.1f} deg) and gain, phase_deg ({g:.4g}, {ph:.1f} deg) "
+                         f"disagree by {100 * dev:.0f} % of |H|; give one form or make them agree")
 
 
 def write_frf_file(path, data: dict) -> Path:
