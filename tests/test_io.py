@@ -61,14 +61,14 @@ def test_missing_and_misspelt_columns(tmp_path):
     _expect(p, "'TS'", "misspelt")
     p.write_text(txt.replace("LS,Ts", "LS"))
     _expect(p, "missing column")
-    # a spreadsheet's semicolons: the header is one column, and the message says why
-    body = [ln if ln.startswith("#") else ln.replace(",", ";") for ln in txt.splitlines()]
-    p.write_text("\n".join(body) + "\n")
-    _expect(p, "separated by ';'", "trial files are comma-separated")
     # no hint when nothing spare is there: 'VS' is a column of its own, not a misspelt 'TS'
     with pytest.raises(InputError) as e:
         read_trial(p)
     assert "(found" not in str(e.value)
+    # a spreadsheet's semicolons: the header is one column, and the message says why
+    body = [ln if ln.startswith("#") else ln.replace(",", ";") for ln in txt.splitlines()]
+    p.write_text("\n".join(body) + "\n")
+    _expect(p, "separated by ';'", "trial files are comma-separated")
 
 
 def test_nan_and_infinite_values(tmp_path):

@@ -278,9 +278,9 @@ class FRFModel:
         translation trials' signals are stacked per amplitude, (trials, samples) per signal, so
         that each dead zone's gain is one call (:meth:`pooled_gains`)."""
         self._const_gains, self._pooled = {}, {}
-        sig = self.signals or {}
-        self._stacked = {a: {k: np.vstack([sig[(a, tr)][k] for tr in self.translations]) for k in sig[(a, tr0)]}
-                         for a, tr0 in {(a, self.translations[0]) for a, _ in sig}}
+        sig, trs = self.signals or {}, self.translations
+        self._stacked = {a: {k: np.vstack([sig[(a, tr)][k] for tr in trs]) for k in sig[(a, trs[0])]}
+                         for a in {a for a, _ in sig}}
 
 
 #: a loop that is unstable by this much (Σ |λ| − 0.9995 over the eigenvalues beyond it)
