@@ -176,6 +176,39 @@ def frf_vaf_against_ceiling(people: list, title="Per-person frf_vaf against what
     return fig
 
 
+def population_z(people: list, threshold: float, title="Each person against the other people"):
+    """Per fitted parameter, every person-eye's z against the other people's maximum-likelihood
+    fits (``population_comparison``), eyes closed and open side by side; the lines at
+    ±``threshold`` mark what is called atypical, those points named."""
+    plt = _plt()
+    recs = [p for p in people if p.get("population_comparison")]
+    names = sorted({n for p in recs for n in p["population_comparison"]})
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.75 * len(names) + 2), 4.4))
+    rng = np.random.default_rng(0)
+    for dx, (eyes, mk, col) in zip((-0.17, 0.17), (("closed", "o", "tab:blue"), ("open", "s", "tab:orange"))):
+        for i, n in enumerate(names):
+            z = [(p["population_comparison"][n]["z"], p["subject"]) for p in recs
+                 if p["eyes"] == eyes and n in p["population_comparison"]]
+            if not z:
+                continue
+            x = i + dx + rng.uniform(-0.07, 0.07, len(z))
+            ax.scatter(x, [np.clip(v, -8, 8) for v, _ in z], marker=mk, s=10, color=col, alpha=0.7,
+                       label=f"eyes {eyes}" if i == 0 else None)
+            for xi, (v, s) in zip(x, z):
+                if abs(v) >= threshold:
+                    ax.annotate(s, (xi, np.clip(v, -8, 8)), fontsize=6, xytext=(3, 0), textcoords="offset points")
+    for y in (-threshold, threshold):
+        ax.axhline(y, color="k", ls=":", lw=0.8)
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=45, fontsize=8)
+    ax.set_ylabel("z against the other people (clipped at ±8)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
 def singular_values(sv, title="Singular values of the relative output sensitivity"):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.6))

@@ -284,8 +284,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
 
     from .data.io import ensure_writable_dir
     from .experiments.freiburg import load_freiburg
-    from .experiments.frf_fit import frf_study
-    from .plots import bode, frf_vaf_against_ceiling, save
+    from .experiments.frf_fit import ATYPICAL_Z, PRIOR_MIN_PEOPLE, frf_study
+    from .plots import bode, frf_vaf_against_ceiling, population_z, save
     from .report import table, write_report, write_result
 
     d = ensure_writable_dir(out)
@@ -298,6 +298,8 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
     eyes = tuple(res["group"])  # the requested eye conditions the data hold
     S = res["summary"]
     figs = [save(frf_vaf_against_ceiling(res["people"]), d / "frf_vaf_vs_ceiling.png")]
+    zfig = ([save(population_z(res["people"], ATYPICAL_Z), d / "population_z.png")]
+            if any(p.get("population_comparison") for p in res["people"]) else [])
     for e, g in res["group"].items():
         if "H_people_before" not in g:
             continue
@@ -392,6 +394,24 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
             if failed else "")
     btxt = budget_sentence(S.get("budget"))
     ftxt += f" {btxt}" if btxt else ""
+    atyp = []
+    for e in eyes:
+        a = (S.get(e) or {}).get("atypical") or {}
+        if a.get("n"):
+            by = ", ".join(f"{n} {c}" for n, c in a["by_parameter"].items()) or "none"
+            atyp.append(f"eyes {e}: {a['n_any']} of {a['n']} person-eye fits have a parameter with |z| ≥ {ATYPICAL_Z:g} "
+                        f"(a normal population would give {a['expected_any_normal']:.1f}); by parameter: {by}")
+    listed = [f"- {r['subject']}, eyes {r['eyes']}: " + "; ".join(r["atypical"]) for r in res["people"] if r.get("atypical")]
+    comp_txt = ("Each person's maximum-likelihood fit against the *other* people's with the same eye condition "
+                "(the first pass of the population prior): per fitted parameter z = (θ̃ − the others' median) / "
+                "sqrt(τ² + SE²), τ the others' spread less their estimation noise, SE the person's own standard "
+                "error (a parameter their data do not determine is never atypical); θ̃ in log units for positive "
+                "parameters. Atypical of *these* people, not a diagnosis: with healthy people as the reference, "
+                f"|z| ≥ {ATYPICAL_Z:g} says where a person differs and by how much.\n\n" + "\n\n".join(atyp)
+                + ("\n\n" + "\n".join(listed[:30]) + (f"\n- … and {len(listed) - 30} more (result.json, `atypical`)"
+                                                        if len(listed) > 30 else "") if listed else "")
+                if atyp else "Not made: it needs the first pass of maximum-likelihood fits (the population prior) "
+                             f"and at least {PRIOR_MIN_PEOPLE + 1} people per eye condition.")
     write_report(d, "Tilt FRFs: fits, baselines and closing the loop", [
         ("Population", f"{S['n_ok']} of {S['n']} person-eye fits succeeded in {S['wall_s']:.0f} s.{ftxt} Fitted per person "
          f"(decided by the identifiability at the group fit): {S['fitted']}.{prior_txt} Medians (IQR):\n\n" + tab,
@@ -403,6 +423,7 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
          "; ".join(f"eyes {e}: " + ", ".join(f"{seg} {v['measured']:.2f} / {v['model']:.2f}"
                                              for seg, v in (S.get(f"gain_ratio_below_0.4Hz_{e}") or {}).items())
                    for e in eyes), [f.name for f in figs[1:]]),
+        ("Each person against the other people", comp_txt, [f.name for f in zfig]),
         ("The loop", ptab, []),
         ("What stays unexplained", "Residual power relative to the measured FRF power, per segment and band:\n\n"
          + unex + ("\n\n" + sytxt if sytxt else ""), [f.name for f in shared_fig]),

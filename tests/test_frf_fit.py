@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from deccasadi.experiments.frf_fit import (FRFModel, fit_frf, loo_group_mean, noise_ceiling, other_amplitude,
-                                           population_prior, systematic_heldout, PRIOR_MIN_PEOPLE)
+from deccasadi.experiments.frf_fit import (ATYPICAL_Z, FRFModel, atypical_words, fit_frf, loo_group_mean,
+                                           noise_ceiling, other_amplitude, population_comparison, population_prior,
+                                           systematic_heldout, theta_se, PRIOR_MIN_PEOPLE)
 from deccasadi.experiments.freiburg import frf_vaf
 from deccasadi.model.parameters import ParameterSet
 
@@ -112,6 +113,74 @@ def test_population_prior_comes_from_the_other_people_only():
     np.testing.assert_allclose(w, 0.2 / sd)
     few = {k: th[k] for k in list(th)[:PRIOR_MIN_PEOPLE - 1]}
     assert population_prior({**few, "ME": th["ME"]}, "ME", 0.2) is None
+
+
+def test_theta_se_is_the_spread_of_least_squares_estimates_and_huge_where_the_data_say_nothing():
+    """Monte Carlo on a linear model y = Jθ + e, e ~ N(0, σ²): the SD of the least-squares
+    estimates over replicates is σ·sqrt(diag((JᵀJ)⁻¹)); a column of zeros (a parameter without
+    effect) must get an error that is huge, not the zero a pseudo-inverse gives."""
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(44, 3)) * [1.0, 0.1, 3.0]
+    sigma = 0.2
+    est = np.array([np.linalg.lstsq(J, sigma * rng.normal(size=44), rcond=None)[0] for _ in range(4000)])
+    np.testing.assert_allclose(theta_se(J.T @ J, sigma), est.std(axis=0), rtol=0.05)
+    J0 = np.c_[J, np.zeros(44)]
+    se = theta_se(J0.T @ J0, sigma)
+    np.testing.assert_allclose(se[:3], theta_se(J.T @ J, sigma), rtol=1e-6)
+    assert se[3] > 1e3 * se[:3].max()
+
+
+def _people(n, rng, tau=0.3):
+    """n people: true θ̃ ~ N(0, τ²) in two parameters, each estimated with its own noise (SE
+    0.05–0.6, known), as maximum-likelihood fits of people are."""
+    out = {}
+    for i in range(n):
+        se = rng.uniform(0.05, 0.6, 2)
+        th = rng.normal(0, tau, 2) + rng.normal(0, se)
+        out[f"P{i}"] = {"theta": th, "se": se, "params": {"a": float(np.exp(th[0])), "b": float(np.exp(th[1]))}}
+    return out
+
+
+def test_population_comparison_is_calibrated_for_precise_and_imprecise_people_alike():
+    """Under the null (everybody drawn from one population) z must be standard normal within the
+    precise people and within the imprecise ones: the others' spread holds their estimation
+    noise, which the true spread τ must not (a z from the others' raw spread alone has SD 0.80
+    for the precise third and 1.24 for the imprecise one here, checked)."""
+    rng = np.random.default_rng(5)
+    fits = _people(300, rng)
+    z, se = [], []
+    for s in list(fits)[:150]:
+        c = population_comparison(fits, s, ("a", "b"))
+        z += [c["a"]["z"], c["b"]["z"]]
+        se += list(fits[s]["se"])
+    z, se = np.array(z), np.array(se)
+    lo, hi = se < np.quantile(se, 1 / 3), se > np.quantile(se, 2 / 3)
+    for part in (lo, hi):
+        assert 0.85 < z[part].std() < 1.15, z[part].std()
+    assert np.mean(np.abs(z) >= ATYPICAL_Z) < 0.02
+
+
+def test_population_comparison_flags_a_person_outside_the_others_and_only_where_the_data_say_so():
+    rng = np.random.default_rng(6)
+    fits = _people(40, rng)
+    # a precise person far outside in a (6 τ), typical in b
+    fits["ME"] = {"theta": np.array([1.8, 0.0]), "se": np.array([0.05, 0.05]), "params": {"a": 6.05, "b": 1.0}}
+    c = population_comparison(fits, "ME", ("a", "b"))
+    assert c["a"]["atypical"] and c["a"]["z"] > 4 and not c["b"]["atypical"]
+    assert c["a"]["percentile"] == 100.0 and c["a"]["n_others"] == 40
+    assert c["a"]["others_median"] == pytest.approx(np.median([f["params"]["a"] for k, f in fits.items() if k != "ME"]))
+    (w,) = atypical_words(c)
+    assert w.startswith("a 6.05 above the others' median") and "higher than 40 of 40" in w
+    # the same value, but the person's data do not determine it: not atypical
+    fits["ME"]["se"] = np.array([2.0, 0.05])
+    assert not population_comparison(fits, "ME", ("a", "b"))["a"]["atypical"]
+    # the person's own fit never enters their reference (an outlier among the others does not move
+    # another person's comparison more than one person of 40 can)
+    c_other = population_comparison(fits, "P0", ("a", "b"))
+    del fits["ME"]
+    assert c_other["a"]["z"] == pytest.approx(population_comparison(fits, "P0", ("a", "b"))["a"]["z"], abs=0.15)
+    few = {k: fits[k] for k in list(fits)[:PRIOR_MIN_PEOPLE]}
+    assert population_comparison(few, "P0", ("a", "b")) is None
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import nbformat
 import pytest
 from nbclient import NotebookClient
@@ -122,12 +123,19 @@ def test_freiburg_script(tmp_path, freiburg_dir):
         assert p["heldout_frf_vaf"] > 0.5
     S = res["summary"]
     assert S["group_frf_vaf_before_closed"] > 0.9
+    # each person against the *other* first-pass people (10 of them at --quick, the person among
+    # them), every fitted parameter, with the person's own standard error from their fit
+    for p in people:
+        c = p["population_comparison"]
+        assert set(c) == set(S["fitted"]["closed"]), p["subject"]
+        assert all(v["n_others"] == 9 and np.isfinite(v["z"]) and v["se_theta"] > 0 for v in c.values())
+        assert p["atypical"] == [w for w in p["atypical"] if w.split()[0] in c]
+    assert S["closed"]["atypical"]["n"] == 3
     assert set(S["all"]) >= {"ceiling", "loo_group_mean", "other_amplitude", "frf_vaf_before", "frf_vaf_after",
                              "heldout_frf_vaf"}
     # the population test of the cubic ankle stiffness: each person's value is the median of the
     # *other* people's first-pass fits (never their own); a person whose value is the null (k3 = 0:
     # the effect's model is then the base) is counted, not tested; every person is one or the other
-    import numpy as np
 
     first = [json.loads(line) for line in (tmp_path / "prior.jsonl").read_text().splitlines()]
     k3 = {r["subject"]: r["population_fits"]["ankle_stiffness_cubic"]["params"]["k3_a"] for r in first}
@@ -172,7 +180,6 @@ def test_freiburg_amplitude_law_script(tmp_path, freiburg_dir):
         assert v["before"] == pytest.approx(people[s]["heldout_frf_vaf"], abs=1e-6)
     factors = [json.loads(line) for line in (out / "law_factors.jsonl").read_text().splitlines()]
     preds = [json.loads(line) for line in (out / "law_predictions.jsonl").read_text().splitlines()]
-    import numpy as np
 
     for p in preds:  # the factor applied to a person is the median of the others' in that direction
         others = [f["factor"] for f in factors if f["subject"] != p["subject"] and (f["a"], f["b"]) == (p["a"], p["b"])]

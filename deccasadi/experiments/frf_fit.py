@@ -36,7 +36,8 @@ from ..model.stimuli import freiburg_tilt
 from .freiburg import SEGMENTS, TRANSLATIONS, FreiburgProblem, frf_vaf
 
 __all__ = ["FRFModel", "FRF_SEARCH_FITTED", "fit_frf", "noise_ceiling", "loo_group_mean", "other_amplitude", "FRF_EFFECTS",
-           "FRF_POPULATION_EFFECTS", "held_out_amplitudes", "population_effect_tests"]
+           "FRF_POPULATION_EFFECTS", "held_out_amplitudes", "population_effect_tests", "population_comparison",
+           "theta_se", "atypical_words", "ATYPICAL_Z"]
 
 #: the second start of the group fits: the foot-space tilt pathway open at both amplitudes
 GROUP_OPEN_START = {"g_fs": 1.5, "t_fs": 0.004}
@@ -894,6 +895,69 @@ def population_prior(theta_ml: dict, subject: str, noise_sd: float, min_people: 
     return med, noise_sd / sd, float(noise_sd)
 
 
+#: a person's parameter is called atypical of the other people when its z (below) is at least this
+#: in size: 0.27 % of a normal population per parameter, about 2.4 % of people over nine parameters
+ATYPICAL_Z = 3.0
+
+
+def theta_se(jtj, noise_sd: float) -> np.ndarray:
+    """The standard errors of θ̃ from a fit's Gauss–Newton matrix JᵀJ and the per-residual noise
+    SD: σ·sqrt(diag((JᵀJ)⁻¹)), its eigenvalues floored at 1e-12 of the largest (a direction the
+    data do not determine gets a huge error, never a small one as a pseudo-inverse would give)."""
+    A = np.asarray(jtj, float)
+    lam, V = np.linalg.eigh(0.5 * (A + A.T))
+    lam = np.maximum(lam, max(float(lam.max()), 1e-300) * 1e-12)
+    return float(noise_sd) * np.sqrt((V ** 2) @ (1.0 / lam))
+
+
+def population_comparison(fits: dict, subject: str, names, min_people: int = PRIOR_MIN_PEOPLE):
+    """Where one person's maximum-likelihood fit falls among the *other* people's (one eye
+    condition), parameter by parameter — what a clinician asks of a fit: which of this person's
+    parameters lie outside what healthy people have?
+
+    ``fits``: {subject: {"theta": θ̃, "se": its standard errors or None, "params": natural
+    values}}. Per parameter: the others' median and robust SD (1.4826 × MAD) of θ̃, the SD of
+    their true values τ = sqrt(max(SD² − median(SE²), 0)) (the spread of ML estimates holds their
+    estimation noise), and z = (θ̃ − median) / sqrt(τ² + SE²) with the person's own SE (a
+    parameter the person's data do not determine is never atypical), floored at
+    :data:`PRIOR_MIN_SD`; the percentile of the person's value among the others'; ``atypical``
+    when |z| ≥ :data:`ATYPICAL_Z`. Returns {name: {...}} or None with fewer than ``min_people``
+    others or without the person's fit."""
+    me = fits.get(subject)
+    others = [f for s, f in fits.items() if s != subject and f is not None and f.get("theta") is not None]
+    if me is None or me.get("theta") is None or len(others) < min_people:
+        return None
+    th = np.array([f["theta"] for f in others], float)
+    med = np.median(th, axis=0)
+    sd = 1.4826 * np.median(np.abs(th - med), axis=0)
+    se_o = np.array([f["se"] if f.get("se") is not None else np.full(th.shape[1], np.nan) for f in others], float)
+    noise2 = np.array([np.median(c[np.isfinite(c)] ** 2) if np.any(np.isfinite(c)) else 0.0 for c in se_o.T])
+    tau2 = np.maximum(sd ** 2 - noise2, 0.0)
+    x = np.asarray(me["theta"], float)
+    se = np.asarray(me["se"], float) if me.get("se") is not None else np.full(len(x), np.nan)
+    den = np.sqrt(tau2 + np.where(np.isfinite(se), se ** 2, sd ** 2 - tau2))
+    z = (x - med) / np.maximum(den, PRIOR_MIN_SD)
+    out = {}
+    for i, n in enumerate(names):
+        pv = [f["params"][n] for f in others if n in (f.get("params") or {})]
+        out[n] = {"value": (me.get("params") or {}).get(n), "others_median": float(np.median(pv)) if pv else None,
+                  "z": float(z[i]), "se_theta": float(se[i]) if np.isfinite(se[i]) else None,
+                  "percentile": float(100 * (np.mean(th[:, i] < x[i]) + 0.5 * np.mean(th[:, i] == x[i]))),
+                  "n_others": len(others), "atypical": bool(abs(z[i]) >= ATYPICAL_Z)}
+    return out
+
+
+def atypical_words(comparison: dict | None) -> list:
+    """The atypical parameters of :func:`population_comparison`, in words, largest |z| first."""
+    if not comparison:
+        return []
+    bad = sorted(((v["z"], n, v) for n, v in comparison.items() if v["atypical"]), key=lambda t: -abs(t[0]))
+    return [f"{n} {v['value']:.4g} {'above' if z > 0 else 'below'} the others' median {v['others_median']:.4g} "
+            f"(z = {z:+.1f}; {'higher' if z > 0 else 'lower'} than "
+            f"{round((v['percentile'] if z > 0 else 100 - v['percentile']) * v['n_others'] / 100)} of {v['n_others']})"
+            for z, n, v in bad]
+
+
 def person_noise_sd(data: dict, subject: str, eyes: str, fallback: float) -> float:
     """This person's per-residual noise SD from their amplitude replicate (:func:`noise_ceiling`),
     or ``fallback`` where it cannot be estimated."""
@@ -922,7 +986,11 @@ def ml_task(shared, index, payload) -> dict:
         if tuple(amps) != m.amplitudes:
             m = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]), amplitudes=amps)
         r = fit_frf(m, measured, starts=[np.zeros(m.par.n)], n_random=0, max_iter=shared.get("max_iter", 40))
-        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"], population_fits={})
+        # the Gauss–Newton matrix of the FRF residual at the fit (search model): the fit's standard
+        # errors with the person's noise SD, for the comparison with the other people
+        _, J = _residual(m, measured, list(measured), stable=False)(r["theta"], jac=True)
+        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"], population_fits={},
+                   jtj=(J.T @ J).tolist(), params={n: float(r["params"][n]) for n in m.fitted})
         for name in shared.get("population_effects", ()):  # their values feed the other people's test
             try:
                 me = FRFModel(eyes, tuple(shared["fitted"][eyes]) + EFFECTS[name].param_names,
@@ -1107,6 +1175,22 @@ def _summary_stats(x) -> dict:
                                                                     float(np.percentile(x, 75))]}
 
 
+def _atypical_summary(records) -> dict:
+    """How many of ``records`` were compared with the other people, how many have an atypical
+    parameter (and how many a normal population would: 1 − (1 − p)^k, p the two-sided normal
+    tail beyond :data:`ATYPICAL_Z`, k the parameters compared), and the count per parameter."""
+    from scipy.stats import norm
+
+    comp = [r["population_comparison"] for r in records if r.get("population_comparison")]
+    if not comp:
+        return {"n": 0}
+    k = len(comp[0])
+    by = {n: int(sum(c[n]["atypical"] for c in comp if n in c)) for n in comp[0]}
+    return {"n": len(comp), "n_any": int(sum(any(v["atypical"] for v in c.values()) for c in comp)),
+            "expected_any_normal": float(len(comp) * (1 - (1 - 2 * norm.sf(ATYPICAL_Z)) ** k)),
+            "by_parameter": {n: c for n, c in by.items() if c}}
+
+
 def _share_above(records, key, baseline):
     """The fraction of ``records`` whose ``key`` exceeds their ``baseline``, over those where
     both are numbers (a single-amplitude person has no held-out figure); None if none has both."""
@@ -1196,7 +1280,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     shared = {"base": base, "group": {e: group[e]["params"] for e in eyes}, "fitted": fitted_by_eyes,
               "effects": tuple(effects), "discover": discover, "max_iter": max_iter,
               "population_effects": population_effects}
-    priors, ml, ml_vaf, n_prior = {}, {}, {}, {}
+    priors, ml, ml_vaf, n_prior, ml_rec, comparisons = {}, {}, {}, {}, {}, {}
     if prior:
         pkeys = []
         for e in eyes:
@@ -1219,6 +1303,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
             if r.get("success"):
                 ml[(r["subject"], r["eyes"])] = np.asarray(r["theta"], float)
                 ml_vaf[(r["subject"], r["eyes"])] = r["frf_vaf"]
+                ml_rec[(r["subject"], r["eyes"])] = r
         for e in eyes if not missing else ():  # a cut first pass makes no prior (nobody is fitted)
             th_e = {s: t for (s, ee), t in ml.items() if ee == e}
             n_prior[e] = len(th_e)
@@ -1228,6 +1313,15 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                     pr = population_prior(th_e, s, person_noise_sd(data, s, e, fb))
                     if pr is not None:
                         priors[(s, e)] = pr
+            # each fitted person against the others' maximum-likelihood fits (journals of an older
+            # run carry no Gauss–Newton matrix: the comparison then goes without standard errors)
+            fits_e = {s: {"theta": ml[(s, e)], "params": r.get("params"),
+                          "se": theta_se(r["jtj"], person_noise_sd(data, s, e, fb)) if r.get("jtj") else None}
+                      for (s, ee), r in ml_rec.items() if ee == e}
+            names = fitted_by_eyes[e]
+            for s, ee in keys:
+                if ee == e:
+                    comparisons[(s, e)] = population_comparison(fits_e, s, names)
         shared.update(priors=priors, ml=ml)
     recs = [] if not_run else run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume,
                                         progress=progress, executor=executor, scheduler=scheduler, label="people",
@@ -1282,6 +1376,8 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
         r["ceiling_equal_noise"] = noise_ceiling(data, s, e, remnant="equal")
         r["loo_group_mean"] = loo_group_mean(data, s, e)
         r["other_amplitude"] = other_amplitude(data, s, e)
+        r["population_comparison"] = comparisons.get((s, e))
+        r["atypical"] = atypical_words(comparisons.get((s, e)))
         if r.get("success"):
             r["fraction_of_ceiling"] = r["frf_vaf"] / r["ceiling"] if r["ceiling"] > 0 else None
             r["overfit"] = bool(r["frf_vaf"] > r["ceiling"] + 0.03)
@@ -1306,6 +1402,7 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                         "beats_loo": _share_above(sub, "frf_vaf", "loo_group_mean"),
                         "heldout_beats_loo": _share_above(sub, "heldout_frf_vaf", "loo_group_mean"),
                         "n_overfit": int(sum(r["overfit"] for r in sub)),
+                        "atypical": _atypical_summary(sub),
                         "selected": {k: sum((r.get("selected") or "none") == k for r in sub)
                                      for k in sorted({r.get("selected") or "none" for r in sub})}}
     # the mean of the people's model FRFs against the group mean, and the amplitude dependence
