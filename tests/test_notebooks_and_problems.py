@@ -185,6 +185,17 @@ def test_freiburg_amplitude_law_script(tmp_path, freiburg_dir):
         others = [f["factor"] for f in factors if f["subject"] != p["subject"] and (f["a"], f["b"]) == (p["a"], p["b"])]
         assert p["factor"] == pytest.approx(float(np.median(others)))
     assert not r["supported"]  # three people: no test (Wilcoxon needs six)
+    # the screen "each person against the other people" on synthetic people made from one typical
+    # first-pass person: g_ls halved, unchanged, doubled — its z must rise with the factor, and
+    # the reference is the other real people (the template left out)
+    pl = _run("freiburg_planted.py", "--data", str(freiburg_dir), "--study", str(study), tmp=tmp_path / "planted")
+    recs = {r["factor"]: r for r in pl["people"]}
+    assert set(recs) == {0.5, 1.0, 2.0} and all(r["success"] for r in recs.values())
+    first = [json.loads(line) for line in (study / "prior.jsonl").read_text().splitlines()]
+    assert all(v["n_others"] == len(first) - 1 for r in recs.values() for v in r["comparison"].values())
+    z = [recs[f]["comparison"]["g_ls"]["z"] for f in (0.5, 1.0, 2.0)]
+    assert z[0] < z[1] < z[2], z
+    assert recs[2.0]["truth"]["g_ls"] == pytest.approx(2 * recs[1.0]["truth"]["g_ls"])
 
 
 @pytest.mark.parametrize("script,bad", [
@@ -207,7 +218,7 @@ def test_every_study_script_ends_bad_input_in_one_line(tmp_path, script):
     exit status 2 in every study script (it was a traceback in all but the Freiburg ones)."""
     blocker = tmp_path / "a_file"
     blocker.write_text("")
-    required = ["--study", str(tmp_path)] if script == "freiburg_amplitude_law.py" else []
+    required = ["--study", str(tmp_path)] if script in ("freiburg_amplitude_law.py", "freiburg_planted.py") else []
     r = subprocess.run([sys.executable, str(ROOT / "problems" / script), "--quick", *required, "--out", str(blocker / "run")],
                        capture_output=True, text=True, timeout=300, env={**os.environ, "MPLBACKEND": "Agg"})
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]

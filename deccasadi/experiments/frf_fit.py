@@ -1006,6 +1006,54 @@ def ml_task(shared, index, payload) -> dict:
     return rec
 
 
+def planted_task(shared, index, payload) -> dict:
+    """One synthetic person for checking :func:`population_comparison` against a known answer
+    (``problems/freiburg_planted.py``): a real person's maximum-likelihood parameters (the
+    template), one of them times ``factor`` (or none: a control), simulated in time with the
+    lab's estimator, complex noise of the template's own level added (per residual SD σ at the
+    larger amplitude scaled as 1/amplitude: the constant remnant of :func:`noise_ceiling`), then
+    fitted and compared exactly as a person of the study is — σ re-estimated from the synthetic
+    amplitude replicate, the reference the *other* real people (the template left out). Never
+    raises."""
+    template, eyes, param, factor, seed = payload
+    rec = {"index": index, "template": template, "eyes": eyes, "param": param, "factor": factor, "seed": seed}
+    try:
+        data, refs = shared["data"], shared["refs"][eyes]
+        cache = shared.setdefault("cache", {})
+        if eyes not in cache:
+            cache[eyes] = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]))
+        m = cache[eyes]
+        truth = dict(refs[template]["params"])
+        if param is not None:
+            truth[param] = truth[param] * factor
+        rec["truth"] = truth
+        H = m.time_domain.model_frf({**m.params(np.zeros(m.par.n)), **truth})
+        me = data[(template, eyes)]
+        fb = float(np.sqrt(noise_variance(data, eyes)))
+        sigma = person_noise_sd(data, template, eyes, fb)
+        amps = sorted({a for _, a in me})
+        scale = sigma / np.sqrt(np.mean([(amps[-1] / a) ** 2 for a in amps]))
+        rng = np.random.default_rng(seed)
+        syn = {k: H[k] + scale * amps[-1] / k[1] * (rng.normal(size=len(H[k])) + 1j * rng.normal(size=len(H[k])))
+               for k in me if k in H}
+        key = "__planted__"
+        data2 = {kk: v for kk, v in data.items() if kk[0] != template}
+        data2[(key, eyes)] = syn
+        r = fit_frf(m, syn, starts=[np.zeros(m.par.n)], n_random=0, max_iter=shared.get("max_iter", 40))
+        _, J = _residual(m, syn, list(syn), stable=False)(r["theta"], jac=True)
+        se = theta_se(J.T @ J, person_noise_sd(data2, key, eyes, fb))
+        fits = {s: f for s, f in refs.items() if s != template}
+        fits[key] = {"theta": np.asarray(r["theta"], float), "se": se, "params": {n: float(r["params"][n]) for n in m.fitted}}
+        c = population_comparison(fits, key, m.fitted)
+        rec.update(success=True, comparison=c, frf_vaf=r["frf_vaf"],
+                   flagged=[n for n, v in (c or {}).items() if v["atypical"]])
+    except FallError as e:
+        rec.update(success=False, fall=True, reason=str(e)[:200])
+    except Exception as e:  # noqa: BLE001 - recorded; the study goes on
+        rec.update(success=False, reason=f"{type(e).__name__}: {e}"[:300])
+    return rec
+
+
 # --- the population ---------------------------------------------------------------------------
 def person_task(shared, index, payload) -> dict:
     """One person and eye condition (runs in a worker; ``shared["cache"]`` keeps the worker's
