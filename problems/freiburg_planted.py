@@ -170,8 +170,24 @@ def summarise(recs: list, threshold: float) -> dict:
     out = {"controls": {"n": len(ctrl), "n_any": int(sum(bool(r["flagged"]) for r in ctrl)),
                         "expected_any_normal": float(1 - (1 - 2 * norm.sf(threshold)) ** k) if k else None,
                         "z_sd": float(np.std([v["z"] for r in ctrl for v in r["comparison"].values()])) if ctrl else None},
-           "falls": int(sum(bool(r.get("fall")) for r in recs)), "failed": int(sum(not r.get("success") for r in recs)),
-           "planted": []}
+           "infeasible": int(sum(bool(r.get("infeasible")) for r in recs)),
+           "falls": int(sum(bool(r.get("fall")) for r in recs)),
+           "failed": int(sum(not r.get("success") and not r.get("infeasible") for r in recs)),
+           "planted": [], "null": []}
+    # every parameter not planted, in every synthetic person, is a null case (its truth is the
+    # typical template's): how often it is called atypical, per parameter, against the nominal
+    # rate; and the SE checked against the known truth, (θ̃_fit − θ̃_true)/SE (N(0, 1) if it holds)
+    nominal = float(2 * norm.sf(threshold))
+    for e in sorted({r["eyes"] for r in ok}):
+        names = list(next(r for r in ok if r["eyes"] == e)["comparison"])
+        for n in names:
+            nul = [r for r in ok if r["eyes"] == e and r["param"] != n]
+            err = np.array([r["error_in_se"][n] for r in nul if "error_in_se" in r])
+            out["null"].append({
+                "eyes": e, "param": n, "n": len(nul), "n_flagged": int(sum(r["comparison"][n]["atypical"] for r in nul)),
+                "nominal_rate": nominal,
+                "error_mad": float(1.4826 * np.median(np.abs(err - np.median(err)))) if len(err) else None,
+                "error_tail": float(np.mean(np.abs(err) >= threshold)) if len(err) else None})
     groups = {}
     for r in ok:
         if r["param"] is not None:
@@ -194,7 +210,7 @@ def _verdict(S) -> str:
     exp = f"{100 * c['expected_any_normal']:.1f} %" if c.get("expected_any_normal") is not None else "–"
     return (f"controls: {c['n_any']} of {c['n']} with a parameter called atypical (a normal population: {exp}); "
             f"planted: {f['n_found']} of {f['n']} found, {f['n_other_flagged']} with another parameter flagged; "
-            f"{S['falls']} fell")
+            f"{S.get('infeasible', 0)} truths infeasible (outside the bounds or falling), {S['falls']} fits fell")
 
 
 def _section(S) -> str:
@@ -202,11 +218,29 @@ def _section(S) -> str:
 
     rows = [[x["eyes"], x["param"], f"×{x['factor']:g}", x["n"], f"{x['n_found']}/{x['n']}", f"{x['median_z']:+.1f}",
              x["n_other_flagged"]] for x in S["planted"]]
-    return (f"**{_verdict(S)}.**\n\n" + table(rows, ["eyes", "planted parameter", "factor", "people",
-                                                     "called atypical (right direction)", "median z",
-                                                     "another parameter flagged"])
-            + f"\n\nControls' z: SD {S['controls']['z_sd']:.2f} over every parameter (1 for a calibrated screen)."
-            if S["controls"].get("z_sd") is not None else f"**{_verdict(S)}.**")
+    text = f"**{_verdict(S)}.**"
+    if S["controls"].get("z_sd") is not None:
+        text += (f"\n\nControls' z: SD {S['controls']['z_sd']:.2f} over every parameter (1 for a calibrated screen).")
+    if S.get("null"):
+        nr = [[x["eyes"], x["param"], x["n"], f"{x['n_flagged']} ({100 * x['n_flagged'] / max(x['n'], 1):.1f} %)",
+               f"{100 * x['nominal_rate']:.2f} %", _f(x["error_mad"], "{:.2f}"), _f(x["error_tail"], "{:.1%}")]
+              for x in S["null"]]
+        text += ("\n\n**False alarms and the SE, per parameter** (every synthetic person's parameters that were not "
+                 "planted: their truth is a typical person's). *Called atypical* against the nominal rate of a "
+                 "calibrated z; the fit's error against the truth in units of its SE, (θ̃ − θ̃_true)/SE: its robust SD "
+                 "(1.4826 × MAD; 1 if the SE holds in the bulk) and how often it reaches the threshold (the nominal "
+                 "rate if it holds in the tails).\n\n"
+                 + table(nr, ["eyes", "parameter", "null cases", "called atypical", "nominal",
+                              "error/SE robust SD", "|error/SE| ≥ threshold"]))
+    if rows:
+        text += "\n\n**Planted deviations.**\n\n" + table(rows, ["eyes", "planted parameter", "factor", "people",
+                                                              "called atypical (right direction)", "median z",
+                                                              "another parameter flagged"])
+    return text
+
+
+def _f(v, fmt):
+    return "–" if v is None else fmt.format(v)
 
 
 def _figure(recs, threshold):

@@ -1013,8 +1013,10 @@ def planted_task(shared, index, payload) -> dict:
     lab's estimator, complex noise of the template's own level added (per residual SD σ at the
     larger amplitude scaled as 1/amplitude: the constant remnant of :func:`noise_ceiling`), then
     fitted and compared exactly as a person of the study is — σ re-estimated from the synthetic
-    amplitude replicate, the reference the *other* real people (the template left out). Never
-    raises."""
+    amplitude replicate, the reference the *other* real people (the template left out). Also
+    records each parameter's error against the truth in units of its SE (``error_in_se``). A
+    truth outside the bounds or one whose simulation falls is ``infeasible`` (no such person
+    stands). Never raises."""
     template, eyes, param, factor, seed = payload
     rec = {"index": index, "template": template, "eyes": eyes, "param": param, "factor": factor, "seed": seed}
     try:
@@ -1027,7 +1029,11 @@ def planted_task(shared, index, payload) -> dict:
         if param is not None:
             truth[param] = truth[param] * factor
         rec["truth"] = truth
-        H = m.time_domain.model_frf({**m.params(np.zeros(m.par.n)), **truth})
+        try:  # a truth outside the bounds or one that falls is no person: infeasible, not a failure
+            H = m.time_domain.model_frf({**m.params(np.zeros(m.par.n)), **truth})
+        except (FallError, InputError) as e:
+            rec.update(success=False, infeasible=True, reason=str(e)[:200])
+            return rec
         me = data[(template, eyes)]
         fb = float(np.sqrt(noise_variance(data, eyes)))
         sigma = person_noise_sd(data, template, eyes, fb)
@@ -1045,7 +1051,11 @@ def planted_task(shared, index, payload) -> dict:
         fits = {s: f for s, f in refs.items() if s != template}
         fits[key] = {"theta": np.asarray(r["theta"], float), "se": se, "params": {n: float(r["params"][n]) for n in m.fitted}}
         c = population_comparison(fits, key, m.fitted)
+        # the fit's error in θ̃ against the known truth, in units of its standard error (a check
+        # of the SE itself: N(0, 1) if the linearisation holds)
+        err = (np.asarray(r["theta"], float) - m.par.theta(truth)) / se
         rec.update(success=True, comparison=c, frf_vaf=r["frf_vaf"],
+                   error_in_se={n: float(v) for n, v in zip(m.fitted, err)},
                    flagged=[n for n, v in (c or {}).items() if v["atypical"]])
     except FallError as e:
         rec.update(success=False, fall=True, reason=str(e)[:200])
