@@ -4,7 +4,7 @@ import pytest
 
 from deccasadi.experiments.frf_fit import (ATYPICAL_Z, FRFModel, atypical_words, fit_frf, loo_group_mean,
                                            noise_ceiling, other_amplitude, population_comparison, population_prior,
-                                           systematic_heldout, theta_se, PRIOR_MIN_PEOPLE)
+                                           profile_check, systematic_heldout, theta_se, PRIOR_MIN_PEOPLE, _residual)
 from deccasadi.experiments.freiburg import frf_vaf
 from deccasadi.model.parameters import ParameterSet
 
@@ -234,6 +234,32 @@ def test_a_map_fit_started_at_the_maximum_likelihood_fit_moves_towards_the_prior
     # without a prior, the exact fit stays where it is
     ml = fit_frf(m, H, starts=[th_ml], n_random=0, max_iter=60)
     np.testing.assert_allclose(ml["theta"], th_ml, atol=1e-3)
+
+
+def test_the_profile_check_agrees_with_the_curvature_where_the_objective_is_quadratic(frf_truth):
+    """Two computations of one standard error: the curvature at the fit, σ·sqrt(diag((JᵀJ)⁻¹))
+    of the search model, and the profile of the time-domain objective — the fit again with the
+    parameter held 4 SE away, its deviance d, SE = distance/sqrt(d). With little noise the
+    objective is quadratic there and the two must agree (d ≈ 16); the held fit holds the
+    parameter (to 1e-9)."""
+    m, truth, H = frf_truth
+    rng = np.random.default_rng(5)
+    sigma = 2e-3 * float(np.sqrt(np.mean([np.mean(np.abs(v) ** 2) for v in H.values()])))
+    noisy = {k: v + sigma * (rng.normal(size=v.shape) + 1j * rng.normal(size=v.shape)) for k, v in H.items()}
+    fit = fit_frf(m, noisy, starts=[np.zeros(m.par.n)], n_random=0, max_iter=60)
+    _, J = _residual(m, noisy, list(noisy), stable=False)(fit["theta"], jac=True)
+    se = theta_se(J.T @ J, sigma)
+    i = m.fitted.index("kp_a")
+    comp = {"kp_a": {"atypical": True, "z": 4.0, "theta": float(fit["theta"][i]), "se_theta": float(se[i]),
+                     "others_median_theta": float(fit["theta"][i] - 4 * se[i]), "tau_theta": 0.0}}
+    profile_check(m, noisy, fit["theta"], comp, sigma)
+    v = comp["kp_a"]
+    assert v["profile"] == "checked" and v["z_local"] == 4.0
+    assert v["se_profile"] == pytest.approx(se[i], rel=0.2), (v["se_profile"], se[i])
+    assert v["deviance_at_median"] == pytest.approx(16, rel=0.4)
+    assert 0 < v["z"] <= v["z_local"]  # the check only ever widens the SE
+    held = fit_frf(m, noisy, starts=[fit["theta"]], n_random=0, max_iter=20, fixed={i: comp["kp_a"]["others_median_theta"]})
+    assert held["theta"][i] == pytest.approx(comp["kp_a"]["others_median_theta"], abs=2e-9)
 
 
 def test_cubic_describing_gain_of_a_sinusoid_is_three_quarters_of_its_amplitude_squared():

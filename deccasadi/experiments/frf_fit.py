@@ -333,7 +333,7 @@ def _cost(fun, theta):
 
 def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_random: int = 1,
             spread: float = 0.5, max_iter: int = 40, rounds: int | None = None, tol: float = 1e-6, prior=None,
-            correct_start: bool = False, trust: float | None = None) -> dict:
+            correct_start: bool = False, trust: float | None = None, fixed: dict | None = None) -> dict:
     """Fit ``model`` to the measured FRFs of ``keys`` (default all of ``measured``); every
     candidate is judged by its time-domain simulation.
 
@@ -359,14 +359,18 @@ def fit_frf(model: FRFModel, measured: dict, keys=None, starts=(), rng=None, n_r
     an uncorrected first fit heads for the search model's optimum, which can be worse in time
     than the start, and the rounds then stop at once. ``trust``: every θ̃ kept within ± trust
     of the first start (a trust region for the search model, whose defect correction is exact
-    only at the point it was taken)."""
+    only at the point it was taken). ``fixed``: {index: θ̃} held at that value (a profile of the
+    objective, :func:`profile_check`)."""
     from ..fit.least_squares import ipopt_least_squares
 
     rounds = model.rounds if rounds is None else rounds
     keys = [k for k in (keys or measured) if k in measured]
     rng = rng or np.random.default_rng(0)
-    lo, hi = model.par.theta_lower, model.par.theta_upper
-    starts = [model.par.clip(np.asarray(s, float)) for s in starts] or [np.zeros(model.par.n)]
+    lo, hi = model.par.theta_lower.copy(), model.par.theta_upper.copy()
+    for i, v in (fixed or {}).items():  # a band of ±1e-9 (IPOPT's iteration check wants lower < upper)
+        c = float(np.clip(v, lo[i] + 1e-9, hi[i] - 1e-9))
+        lo[i], hi[i] = c - 1e-9, c + 1e-9
+    starts = [np.clip(model.par.clip(np.asarray(s, float)), lo, hi) for s in starts] or [np.clip(np.zeros(model.par.n), lo, hi)]
     if trust is not None:
         lo, hi = np.maximum(lo, starts[0] - trust), np.minimum(hi, starts[0] + trust)
     pts = list(starts) + [np.clip(starts[0] + rng.normal(0, spread, model.par.n), lo, hi) for _ in range(n_random)]
@@ -942,6 +946,7 @@ def population_comparison(fits: dict, subject: str, names, min_people: int = PRI
         pv = [f["params"][n] for f in others if n in (f.get("params") or {})]
         out[n] = {"value": (me.get("params") or {}).get(n), "others_median": float(np.median(pv)) if pv else None,
                   "z": float(z[i]), "se_theta": float(se[i]) if np.isfinite(se[i]) else None,
+                  "theta": float(x[i]), "others_median_theta": float(med[i]), "tau_theta": float(np.sqrt(tau2[i])),
                   "percentile": float(100 * (np.mean(th[:, i] < x[i]) + 0.5 * np.mean(th[:, i] == x[i]))),
                   "n_others": len(others), "atypical": bool(abs(z[i]) >= ATYPICAL_Z)}
     return out
@@ -956,6 +961,56 @@ def atypical_words(comparison: dict | None) -> list:
             f"(z = {z:+.1f}; {'higher' if z > 0 else 'lower'} than "
             f"{round((v['percentile'] if z > 0 else 100 - v['percentile']) * v['n_others'] / 100)} of {v['n_others']})"
             for z, n, v in bad]
+
+
+def _td_cost(H: dict, measured: dict) -> float:
+    """Σ|H − measured|² over the measured (finite) bins of ``measured``'s keys."""
+    return sum(float(np.sum(np.abs((H[k] - v)[np.isfinite(v)]) ** 2)) for k, v in measured.items() if k in H)
+
+
+def profile_check(model: FRFModel, measured: dict, theta, comparison: dict | None, noise_sd: float,
+                  max_iter: int = 40) -> dict | None:
+    """Confirm each atypical parameter of :func:`population_comparison` by the profile of the
+    fit's objective instead of its curvature at the fit (updates ``comparison`` in place).
+
+    The standard error σ·sqrt(diag((JᵀJ)⁻¹)) is the curvature at the optimum; where the
+    objective has a second valley (a delay trades against a gain, a resonance's phase wraps),
+    an optimum can be sharp and far from where the parameter could also lie, and z is then
+    far too large (``problems/freiburg_planted.py`` measured it: eyes-open hip delays of typical
+    synthetic people called atypical in a quarter of them). For an atypical parameter: the fit
+    again with it held at the others' median (the rest free, from the fit), the deviance
+    d = (C_held − C_fit)/σ² of the time-domain objectives, and the SE a quadratic objective
+    would need for that deviance, |θ̃ − median|/sqrt(d) (equal to the curvature's SE where the
+    objective is quadratic; infinite where holding it costs nothing). z is recomputed with the
+    larger of the two SEs; ``z_local`` keeps the first, ``deviance_at_median`` and
+    ``se_profile`` the check. A held fit that falls leaves the parameter as it was
+    (``profile``: "fell")."""
+    if not comparison:
+        return comparison
+    theta = np.asarray(theta, float)
+    c_fit = None
+    for i, n in enumerate(model.fitted):
+        v = comparison.get(n)
+        if not v or not v["atypical"] or v.get("others_median_theta") is None:
+            continue
+        try:
+            if c_fit is None:
+                c_fit = _td_cost(model.update_signals(theta), measured)
+            med = v["others_median_theta"]
+            st = theta.copy()
+            st[i] = med
+            r = fit_frf(model, measured, starts=[st], n_random=0, max_iter=max_iter, fixed={i: med})
+        except FallError:
+            v["profile"] = "fell"
+            continue
+        d = (_td_cost(r["H"], measured) - c_fit) / float(noise_sd) ** 2
+        dist = abs(v["theta"] - med)
+        se_p = dist / np.sqrt(d) if d > 0 else np.inf
+        se = max(v["se_theta"] if v.get("se_theta") is not None else 0.0, se_p)
+        z = (v["theta"] - med) / max(np.sqrt(v["tau_theta"] ** 2 + se ** 2), PRIOR_MIN_SD)
+        v.update(z_local=v["z"], deviance_at_median=float(d), se_profile=float(se_p) if np.isfinite(se_p) else None,
+                 z=float(z), atypical=bool(abs(z) >= ATYPICAL_Z), profile="checked")
+    return comparison
 
 
 def person_noise_sd(data: dict, subject: str, eyes: str, fallback: float) -> float:
@@ -1050,7 +1105,8 @@ def planted_task(shared, index, payload) -> dict:
         se = theta_se(J.T @ J, person_noise_sd(data2, key, eyes, fb))
         fits = {s: f for s, f in refs.items() if s != template}
         fits[key] = {"theta": np.asarray(r["theta"], float), "se": se, "params": {n: float(r["params"][n]) for n in m.fitted}}
-        c = population_comparison(fits, key, m.fitted)
+        c = profile_check(m, syn, r["theta"], population_comparison(fits, key, m.fitted),
+                          person_noise_sd(data2, key, eyes, fb), max_iter=shared.get("max_iter", 40))
         # the fit's error in θ̃ against the known truth, in units of its standard error (a check
         # of the SE itself: N(0, 1) if the linearisation holds)
         err = (np.asarray(r["theta"], float) - m.par.theta(truth)) / se
@@ -1377,9 +1433,18 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                           "se": theta_se(r["jtj"], person_noise_sd(data, s, e, fb)) if r.get("jtj") else None}
                       for (s, ee), r in ml_rec.items() if ee == e}
             names = fitted_by_eyes[e]
+            models = {}
             for s, ee in keys:
                 if ee == e:
-                    comparisons[(s, e)] = population_comparison(fits_e, s, names)
+                    c = population_comparison(fits_e, s, names)
+                    if c and any(v["atypical"] for v in c.values()) and (s, e) in ml:
+                        # an atypical parameter is confirmed on the profile of the person's objective
+                        amps = tuple(sorted({a for _, a in data[(s, e)]}))
+                        if amps not in models:
+                            models[amps] = FRFModel(e, names, base.replace(**group[e]["params"]), amplitudes=amps)
+                        c = profile_check(models[amps], data[(s, e)], ml[(s, e)], c,
+                                          person_noise_sd(data, s, e, fb), max_iter=max_iter)
+                    comparisons[(s, e)] = c
         shared.update(priors=priors, ml=ml)
     recs = [] if not_run else run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume,
                                         progress=progress, executor=executor, scheduler=scheduler, label="people",
