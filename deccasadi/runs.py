@@ -400,13 +400,18 @@ def run_fit_frf(path, out, eyes=("closed", "open"), discover=True, subjects=None
         if a.get("n"):
             by = ", ".join(f"{n} {c}" for n, c in a["by_parameter"].items()) or "none"
             atyp.append(f"eyes {e}: {a['n_any']} of {a['n']} person-eye fits have a parameter with |z| ≥ {ATYPICAL_Z:g} "
-                        f"(a normal population would give {a['expected_any_normal']:.1f}); by parameter: {by}")
+                        f"(a normal population would give {a['expected_any_normal']:.1f}); by parameter: {by}"
+                        + (f"; {a['withdrawn_by_profile']} more had |z| ≥ {ATYPICAL_Z:g} at the fit's curvature and "
+                           "not on the profile of their objective" if a.get("withdrawn_by_profile") else ""))
     listed = [f"- {r['subject']}, eyes {r['eyes']}: " + "; ".join(r["atypical"]) for r in res["people"] if r.get("atypical")]
     comp_txt = ("Each person's maximum-likelihood fit against the *other* people's with the same eye condition "
                 "(the first pass of the population prior): per fitted parameter z = (θ̃ − the others' median) / "
                 "sqrt(τ² + SE²), τ the others' spread less their estimation noise, SE the person's own standard "
                 "error (a parameter their data do not determine is never atypical); θ̃ in log units for positive "
-                "parameters. Atypical of *these* people, not a diagnosis: with healthy people as the reference, "
+                "parameters. A parameter with |z| ≥ the threshold is confirmed on the profile of the person's "
+                "objective (held at the others' median, the rest refitted: the SE a quadratic objective would need "
+                "for that deviance, if larger) — the curvature alone misses a second valley. "
+                "Atypical of *these* people, not a diagnosis: with healthy people as the reference, "
                 f"|z| ≥ {ATYPICAL_Z:g} says where a person differs and by how much.\n\n" + "\n\n".join(atyp)
                 + ("\n\n" + "\n".join(listed[:30]) + (f"\n- … and {len(listed) - 30} more (result.json, `atypical`)"
                                                         if len(listed) > 30 else "") if listed else "")

@@ -1292,7 +1292,8 @@ def _summary_stats(x) -> dict:
 def _atypical_summary(records) -> dict:
     """How many of ``records`` were compared with the other people, how many have an atypical
     parameter (and how many a normal population would: 1 − (1 − p)^k, p the two-sided normal
-    tail beyond :data:`ATYPICAL_Z`, k the parameters compared), and the count per parameter."""
+    tail beyond :data:`ATYPICAL_Z`, k the parameters compared), the count per parameter, and how
+    many parameters the profile check (:func:`profile_check`) found typical after all."""
     from scipy.stats import norm
 
     comp = [r["population_comparison"] for r in records if r.get("population_comparison")]
@@ -1302,7 +1303,9 @@ def _atypical_summary(records) -> dict:
     by = {n: int(sum(c[n]["atypical"] for c in comp if n in c)) for n in comp[0]}
     return {"n": len(comp), "n_any": int(sum(any(v["atypical"] for v in c.values()) for c in comp)),
             "expected_any_normal": float(len(comp) * (1 - (1 - 2 * norm.sf(ATYPICAL_Z)) ** k)),
-            "by_parameter": {n: c for n, c in by.items() if c}}
+            "by_parameter": {n: c for n, c in by.items() if c},
+            "withdrawn_by_profile": int(sum(v.get("profile") == "checked" and not v["atypical"]
+                                            for c in comp for v in c.values()))}
 
 
 def _share_above(records, key, baseline):
