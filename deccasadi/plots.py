@@ -186,6 +186,7 @@ def population_z(people: list, threshold: float, title="Each person against the 
     fig, ax = plt.subplots(figsize=(max(6.0, 0.75 * len(names) + 2), 4.4))
     rng = np.random.default_rng(0)
     for dx, (eyes, mk, col) in zip((-0.17, 0.17), (("closed", "o", "tab:blue"), ("open", "s", "tab:orange"))):
+        labelled = False  # the legend entry on the first parameter this eye condition has
         for i, n in enumerate(names):
             z = [(p["population_comparison"][n]["z"], p["subject"]) for p in recs
                  if p["eyes"] == eyes and n in p["population_comparison"]]
@@ -193,7 +194,8 @@ def population_z(people: list, threshold: float, title="Each person against the 
                 continue
             x = i + dx + rng.uniform(-0.07, 0.07, len(z))
             ax.scatter(x, [np.clip(v, -8, 8) for v, _ in z], marker=mk, s=10, color=col, alpha=0.7,
-                       label=f"eyes {eyes}" if i == 0 else None)
+                       label=None if labelled else f"eyes {eyes}")
+            labelled = True
             for xi, (v, s) in zip(x, z):
                 if abs(v) >= threshold:
                     ax.annotate(s, (xi, np.clip(v, -8, 8)), fontsize=6, xytext=(3, 0), textcoords="offset points")

@@ -269,6 +269,9 @@ def _figure(recs, threshold):
         for y in (-threshold, threshold):
             ax.axhline(y, color="k", ls=":", lw=0.8)
         ax.set_xscale("log")
+        ticks = sorted({r["factor"] for r in sub} | {1.0})
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
         ax.set_xlabel("factor planted on the parameter")
         ax.set_ylabel("z of the planted parameter (clipped at ±10)")
         ax.set_title(f"eyes {e}: synthetic people against the real ones", fontsize=9)

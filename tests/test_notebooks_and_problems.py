@@ -196,6 +196,11 @@ def test_freiburg_amplitude_law_script(tmp_path, freiburg_dir):
     z = [recs[f]["comparison"]["g_ls"]["z"] for f in (0.5, 1.0, 2.0)]
     assert z[0] < z[1] < z[2], z
     assert recs[2.0]["truth"]["g_ls"] == pytest.approx(2 * recs[1.0]["truth"]["g_ls"])
+    # the null cases: every parameter not planted in each synthetic person (g_ls only in the control)
+    null = {x["param"]: x for x in pl["summary"]["null"]}
+    assert set(null) == set(recs[1.0]["comparison"]) and null["g_ls"]["n"] == 1
+    assert all(x["n"] == 3 for p, x in null.items() if p != "g_ls")
+    assert all(np.isfinite(x["error_mad"]) and 0 <= x["error_tail"] <= 1 for x in null.values())
 
 
 @pytest.mark.parametrize("script,bad", [
