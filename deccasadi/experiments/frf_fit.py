@@ -976,8 +976,8 @@ def profile_check(model: FRFModel, measured: dict, theta, comparison: dict | Non
     The standard error σ·sqrt(diag((JᵀJ)⁻¹)) is the curvature at the optimum; where the
     objective has a second valley (a delay trades against a gain, a resonance's phase wraps),
     an optimum can be sharp and far from where the parameter could also lie, and z is then
-    far too large (``problems/freiburg_planted.py`` measured it: eyes-open hip delays of typical
-    synthetic people called atypical in a quarter of them). For an atypical parameter: the fit
+    far too large (``problems/freiburg_planted.py`` measured it: typical synthetic people's
+    eyes-open hip delays called atypical in 18 % of them, 0.27 % nominal; 3 % with the check). For an atypical parameter: the fit
     again with it held at the others' median (the rest free, from the fit), the deviance
     d = (C_held − C_fit)/σ² of the time-domain objectives, and the SE a quadratic objective
     would need for that deviance, |θ̃ − median|/sqrt(d) (equal to the curvature's SE where the
