@@ -23,14 +23,14 @@ report.md; ``--resume`` continues the journal. Data: ../shared/data/freiburg (se
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from deccasadi.errors import InputError  # noqa: E402
+from deccasadi.errors import InputError, read_json  # noqa: E402
+from deccasadi.fit.runner import read_journal  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
 from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 
@@ -67,23 +67,14 @@ def _study(path: Path):
     f = path / "result.json"
     if not f.exists():
         raise InputError(f"{f}: no such file (--study must be a freiburg_frf.py run directory)")
-    try:
-        res = json.loads(f.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{f}: not valid JSON ({e.msg}, line {e.lineno})") from None
+    res = read_json(f)
     for field in ("group", "summary"):
         if field not in res:
             raise InputError(f"{f}: field {field!r} missing (not a freiburg_frf run)")
     pj = path / "prior.jsonl"
     if not pj.exists():
         raise InputError(f"{pj}: no such file (the study ran without its first pass: --no-prior)")
-    recs = []
-    for i, line in enumerate(pj.read_text().splitlines(), 1):
-        try:
-            recs.append(json.loads(line))
-        except json.JSONDecodeError:
-            raise InputError(f"{pj}: line {i} is not valid JSON") from None
-    return res, recs
+    return res, read_journal(pj)  # a last line cut off by a kill is ignored, as a resumed study does
 
 
 def run(args):
@@ -92,8 +83,7 @@ def run(args):
     import numpy as np
 
     from deccasadi.data.io import ensure_writable_dir
-    from deccasadi.experiments.frf_fit import (ATYPICAL_Z, noise_variance, person_noise_sd, planted_task,
-                                               population_comparison, theta_se)
+    from deccasadi.experiments.frf_fit import ATYPICAL_Z, comparison_fits, planted_task, population_comparison
     from deccasadi.fit.runner import run_tasks
     from deccasadi.model.parameters import ParameterSet
     from deccasadi.plots import save
@@ -111,10 +101,7 @@ def run(args):
     refs, tasks = {}, []
     rng = np.random.default_rng(args.seed)
     for e in eyes:
-        fb = float(np.sqrt(noise_variance(data, e)))
-        refs[e] = {r["subject"]: {"theta": np.asarray(r["theta"], float), "params": r["params"],
-                                  "se": theta_se(r["jtj"], person_noise_sd(data, r["subject"], e, fb))}
-                   for r in first if r.get("success") and r["eyes"] == e and r.get("jtj") and (r["subject"], e) in data}
+        refs[e] = {s: f for s, f in comparison_fits(first, data, e).items() if f["se"] is not None}
         if len(refs[e]) < 8:
             raise InputError(f"{Path(args.study) / 'prior.jsonl'}: {len(refs[e])} first-pass fits with a Gauss–Newton "
                              f"matrix for eyes {e}; need 8 (rerun the study with this version)")
@@ -162,13 +149,14 @@ def summarise(recs: list, threshold: float) -> dict:
     factor): how many have the planted one called atypical (in the right direction), the
     median z of it, how many have another one called atypical; falls counted apart."""
     import numpy as np
-    from scipy.stats import norm
+
+    from deccasadi.experiments.frf_fit import chance_any_atypical
 
     ok = [r for r in recs if r.get("success") and r.get("comparison")]
     ctrl = [r for r in ok if r["param"] is None]
     k = len(ctrl[0]["comparison"]) if ctrl else (len(ok[0]["comparison"]) if ok else 0)
     out = {"controls": {"n": len(ctrl), "n_any": int(sum(bool(r["flagged"]) for r in ctrl)),
-                        "expected_any_normal": float(1 - (1 - 2 * norm.sf(threshold)) ** k) if k else None,
+                        "expected_any_normal": chance_any_atypical(k, threshold) if k else None,
                         "z_sd": float(np.std([v["z"] for r in ctrl for v in r["comparison"].values()])) if ctrl else None},
            "infeasible": int(sum(bool(r.get("infeasible")) for r in recs)),
            "falls": int(sum(bool(r.get("fall")) for r in recs)),
@@ -177,7 +165,7 @@ def summarise(recs: list, threshold: float) -> dict:
     # every parameter not planted, in every synthetic person, is a null case (its truth is the
     # typical template's): how often it is called atypical, per parameter, against the nominal
     # rate; and the SE checked against the known truth, (θ̃_fit − θ̃_true)/SE (N(0, 1) if it holds)
-    nominal = float(2 * norm.sf(threshold))
+    nominal = chance_any_atypical(1, threshold)
     for e in sorted({r["eyes"] for r in ok}):
         names = list(next(r for r in ok if r["eyes"] == e)["comparison"])
         for n in names:

@@ -952,6 +952,15 @@ def population_comparison(fits: dict, subject: str, names, min_people: int = PRI
     return out
 
 
+def chance_any_atypical(k: int, threshold: float = ATYPICAL_Z) -> float:
+    """The chance that a person of a normal population (every z standard normal) has any of
+    ``k`` parameters with |z| ≥ ``threshold``: 1 − (1 − p)^k, p the two-sided tail (k = 1: the
+    nominal rate per parameter)."""
+    from scipy.stats import norm
+
+    return float(1 - (1 - 2 * norm.sf(threshold)) ** k)
+
+
 def atypical_words(comparison: dict | None) -> list:
     """The atypical parameters of :func:`population_comparison`, in words, largest |z| first."""
     if not comparison:
@@ -963,13 +972,8 @@ def atypical_words(comparison: dict | None) -> list:
             for z, n, v in bad]
 
 
-def _td_cost(H: dict, measured: dict) -> float:
-    """Σ|H − measured|² over the measured (finite) bins of ``measured``'s keys."""
-    return sum(float(np.sum(np.abs((H[k] - v)[np.isfinite(v)]) ** 2)) for k, v in measured.items() if k in H)
-
-
 def profile_check(model: FRFModel, measured: dict, theta, comparison: dict | None, noise_sd: float,
-                  max_iter: int = 40) -> dict | None:
+                  max_iter: int = 40, objective: float | None = None) -> dict | None:
     """Confirm each atypical parameter of :func:`population_comparison` by the profile of the
     fit's objective instead of its curvature at the fit (updates ``comparison`` in place).
 
@@ -984,18 +988,19 @@ def profile_check(model: FRFModel, measured: dict, theta, comparison: dict | Non
     objective is quadratic; infinite where holding it costs nothing). z is recomputed with the
     larger of the two SEs; ``z_local`` keeps the first, ``deviance_at_median`` and
     ``se_profile`` the check. A held fit that falls leaves the parameter as it was
-    (``profile``: "fell")."""
+    (``profile``: "fell"). ``objective``: the fit's time-domain objective (:func:`fit_frf`'s),
+    if known; else it is simulated at ``theta``."""
     if not comparison:
         return comparison
     theta = np.asarray(theta, float)
-    c_fit = None
+    c_fit = objective
     for i, n in enumerate(model.fitted):
         v = comparison.get(n)
         if not v or not v["atypical"] or v.get("others_median_theta") is None:
             continue
         try:
             if c_fit is None:
-                c_fit = _td_cost(model.update_signals(theta), measured)
+                c_fit = _sse(model.update_signals(theta), measured, list(measured))
             med = v["others_median_theta"]
             st = theta.copy()
             st[i] = med
@@ -1003,7 +1008,7 @@ def profile_check(model: FRFModel, measured: dict, theta, comparison: dict | Non
         except FallError:
             v["profile"] = "fell"
             continue
-        d = (_td_cost(r["H"], measured) - c_fit) / float(noise_sd) ** 2
+        d = (r["objective"] - c_fit) / float(noise_sd) ** 2
         dist = abs(v["theta"] - med)
         se_p = dist / np.sqrt(d) if d > 0 else np.inf
         se = max(v["se_theta"] if v.get("se_theta") is not None else 0.0, se_p)
@@ -1025,6 +1030,34 @@ def person_noise_sd(data: dict, subject: str, eyes: str, fallback: float) -> flo
     return float(np.sqrt(max(1.0 - c, 0.02) * tot / n))
 
 
+def person_model(shared, eyes, amplitudes, cache: dict) -> FRFModel:
+    """The per-person search model of ``eyes`` (the fitted set and the group fit of ``shared``)
+    for the amplitudes ``amplitudes``, kept in ``cache`` (a worker's ``shared["cache"]``)."""
+    key = ("person", eyes, tuple(sorted(float(a) for a in amplitudes)))
+    if key not in cache:
+        cache[key] = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]),
+                              amplitudes=key[2])
+    return cache[key]
+
+
+def gauss_newton(model: FRFModel, measured: dict, theta) -> np.ndarray:
+    """JᵀJ of the FRF residual (search model, every key of ``measured``, no stability row) at
+    ``theta``: with the person's noise SD, the fit's standard errors (:func:`theta_se`)."""
+    _, J = _residual(model, measured, list(measured), stable=False)(theta, jac=True)
+    return J.T @ J
+
+
+def comparison_fits(records, data: dict, eyes: str) -> dict:
+    """The successful first-pass (maximum-likelihood, :func:`ml_task`) records of ``eyes`` whose
+    person is in ``data``, as :func:`population_comparison` takes them: {subject: {"theta",
+    "params", "se"}}, se from the record's Gauss–Newton matrix and the person's noise SD (None
+    for a journal of an older run, which has no matrix)."""
+    fb = float(np.sqrt(noise_variance(data, eyes)))
+    return {r["subject"]: {"theta": np.asarray(r["theta"], float), "params": r.get("params"),
+                           "se": theta_se(r["jtj"], person_noise_sd(data, r["subject"], eyes, fb)) if r.get("jtj") else None}
+            for r in records if r.get("success") and r["eyes"] == eyes and (r["subject"], eyes) in data}
+
+
 def ml_task(shared, index, payload) -> dict:
     """First pass of the population: one person's maximum-likelihood fit on both amplitudes
     (the data of the empirical-Bayes prior), and one with each population effect (the data of
@@ -1032,20 +1065,14 @@ def ml_task(shared, index, payload) -> dict:
     subject, eyes, measured = payload
     rec = {"index": index, "subject": subject, "eyes": eyes}
     try:
-        cache = shared.setdefault("cache", {})
-        key = ("ml", eyes)
-        if key not in cache:
-            cache[key] = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]))
-        m = cache[key]
         amps = sorted({a for _, a in measured})
-        if tuple(amps) != m.amplitudes:
-            m = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]), amplitudes=amps)
+        m = person_model(shared, eyes, amps, shared.setdefault("cache", {}))
         r = fit_frf(m, measured, starts=[np.zeros(m.par.n)], n_random=0, max_iter=shared.get("max_iter", 40))
-        # the Gauss–Newton matrix of the FRF residual at the fit (search model): the fit's standard
-        # errors with the person's noise SD, for the comparison with the other people
-        _, J = _residual(m, measured, list(measured), stable=False)(r["theta"], jac=True)
-        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"], population_fits={},
-                   jtj=(J.T @ J).tolist(), params={n: float(r["params"][n]) for n in m.fitted})
+        # the Gauss–Newton matrix at the fit: the fit's standard errors with the person's noise SD,
+        # for the comparison with the other people
+        rec.update(success=True, theta=r["theta"].tolist(), frf_vaf=r["frf_vaf"], objective=r["objective"],
+                   population_fits={}, jtj=gauss_newton(m, measured, r["theta"]).tolist(),
+                   params={n: float(r["params"][n]) for n in m.fitted})
         for name in shared.get("population_effects", ()):  # their values feed the other people's test
             try:
                 me = FRFModel(eyes, tuple(shared["fitted"][eyes]) + EFFECTS[name].param_names,
@@ -1076,10 +1103,9 @@ def planted_task(shared, index, payload) -> dict:
     rec = {"index": index, "template": template, "eyes": eyes, "param": param, "factor": factor, "seed": seed}
     try:
         data, refs = shared["data"], shared["refs"][eyes]
-        cache = shared.setdefault("cache", {})
-        if eyes not in cache:
-            cache[eyes] = FRFModel(eyes, shared["fitted"][eyes], shared["base"].replace(**shared["group"][eyes]))
-        m = cache[eyes]
+        me = data[(template, eyes)]
+        amps = sorted({a for _, a in me})
+        m = person_model(shared, eyes, amps, shared.setdefault("cache", {}))
         truth = dict(refs[template]["params"])
         if param is not None:
             truth[param] = truth[param] * factor
@@ -1089,10 +1115,8 @@ def planted_task(shared, index, payload) -> dict:
         except (FallError, InputError) as e:
             rec.update(success=False, infeasible=True, reason=str(e)[:200])
             return rec
-        me = data[(template, eyes)]
         fb = float(np.sqrt(noise_variance(data, eyes)))
         sigma = person_noise_sd(data, template, eyes, fb)
-        amps = sorted({a for _, a in me})
         scale = sigma / np.sqrt(np.mean([(amps[-1] / a) ** 2 for a in amps]))
         rng = np.random.default_rng(seed)
         syn = {k: H[k] + scale * amps[-1] / k[1] * (rng.normal(size=len(H[k])) + 1j * rng.normal(size=len(H[k])))
@@ -1101,12 +1125,12 @@ def planted_task(shared, index, payload) -> dict:
         data2 = {kk: v for kk, v in data.items() if kk[0] != template}
         data2[(key, eyes)] = syn
         r = fit_frf(m, syn, starts=[np.zeros(m.par.n)], n_random=0, max_iter=shared.get("max_iter", 40))
-        _, J = _residual(m, syn, list(syn), stable=False)(r["theta"], jac=True)
-        se = theta_se(J.T @ J, person_noise_sd(data2, key, eyes, fb))
+        sd = person_noise_sd(data2, key, eyes, fb)
+        se = theta_se(gauss_newton(m, syn, r["theta"]), sd)
         fits = {s: f for s, f in refs.items() if s != template}
         fits[key] = {"theta": np.asarray(r["theta"], float), "se": se, "params": {n: float(r["params"][n]) for n in m.fitted}}
-        c = profile_check(m, syn, r["theta"], population_comparison(fits, key, m.fitted),
-                          person_noise_sd(data2, key, eyes, fb), max_iter=shared.get("max_iter", 40))
+        c = profile_check(m, syn, r["theta"], population_comparison(fits, key, m.fitted), sd,
+                          max_iter=shared.get("max_iter", 40), objective=r["objective"])
         # the fit's error in θ̃ against the known truth, in units of its standard error (a check
         # of the SE itself: N(0, 1) if the linearisation holds)
         err = (np.asarray(r["theta"], float) - m.par.theta(truth)) / se
@@ -1294,15 +1318,13 @@ def _atypical_summary(records) -> dict:
     parameter (and how many a normal population would: 1 − (1 − p)^k, p the two-sided normal
     tail beyond :data:`ATYPICAL_Z`, k the parameters compared), the count per parameter, and how
     many parameters the profile check (:func:`profile_check`) found typical after all."""
-    from scipy.stats import norm
-
     comp = [r["population_comparison"] for r in records if r.get("population_comparison")]
     if not comp:
         return {"n": 0}
     k = len(comp[0])
     by = {n: int(sum(c[n]["atypical"] for c in comp if n in c)) for n in comp[0]}
     return {"n": len(comp), "n_any": int(sum(any(v["atypical"] for v in c.values()) for c in comp)),
-            "expected_any_normal": float(len(comp) * (1 - (1 - 2 * norm.sf(ATYPICAL_Z)) ** k)),
+            "expected_any_normal": len(comp) * chance_any_atypical(k),
             "by_parameter": {n: c for n, c in by.items() if c},
             "withdrawn_by_profile": int(sum(v.get("profile") == "checked" and not v["atypical"]
                                             for c in comp for v in c.values()))}
@@ -1432,21 +1454,17 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
                         priors[(s, e)] = pr
             # each fitted person against the others' maximum-likelihood fits (journals of an older
             # run carry no Gauss–Newton matrix: the comparison then goes without standard errors)
-            fits_e = {s: {"theta": ml[(s, e)], "params": r.get("params"),
-                          "se": theta_se(r["jtj"], person_noise_sd(data, s, e, fb)) if r.get("jtj") else None}
-                      for (s, ee), r in ml_rec.items() if ee == e}
-            names = fitted_by_eyes[e]
-            models = {}
+            fits_e = comparison_fits(ml_rec.values(), data, e)
+            names, models = fitted_by_eyes[e], {}
             for s, ee in keys:
                 if ee == e:
                     c = population_comparison(fits_e, s, names)
                     if c and any(v["atypical"] for v in c.values()) and (s, e) in ml:
                         # an atypical parameter is confirmed on the profile of the person's objective
-                        amps = tuple(sorted({a for _, a in data[(s, e)]}))
-                        if amps not in models:
-                            models[amps] = FRFModel(e, names, base.replace(**group[e]["params"]), amplitudes=amps)
-                        c = profile_check(models[amps], data[(s, e)], ml[(s, e)], c,
-                                          person_noise_sd(data, s, e, fb), max_iter=max_iter)
+                        m = person_model(shared, e, {a for _, a in data[(s, e)]}, models)
+                        c = profile_check(m, data[(s, e)], ml[(s, e)], c,
+                                          person_noise_sd(data, s, e, fb), max_iter=max_iter,
+                                          objective=ml_rec[(s, e)].get("objective"))
                     comparisons[(s, e)] = c
         shared.update(priors=priors, ml=ml)
     recs = [] if not_run else run_tasks(person_task, shared, tasks, workers=workers, run_dir=run_dir, resume=resume,
