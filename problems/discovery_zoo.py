@@ -11,7 +11,9 @@ SD in 1e-4–5e-4 rad, three BalRoom-like conditions, 8 cycles:
   magnitude; a nuisance parameter such as τ_tf also random), 18 cases;
 * effects outside the library, 2 each: torque saturation, an ankle–hip passive coupling, a
   dead zone on the vestibular signal, an extra transport delay of the proprioceptive ankle
-  angle (four cascaded lags: no augmentation has that form; added last, cases 27–28);
+  angle (four cascaded lags: no augmentation has that form; added later, cases 27–28), a tanh
+  saturation of the support-surface tilt velocity estimate (a disturbance estimate, not a
+  sensor or a torque; tanh is not the static family's shape; added last, cases 29–30);
 * 3 clean cases.
 
 A case whose truth falls is redrawn; one whose truth oscillates by itself is kept (a user's
@@ -46,16 +48,19 @@ from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # n
 
 #: visible library effects (a lean set point is invisible in zero-mean sway: docs/model.md)
 VISIBLE = tuple(e for e in LIBRARY if e != "vestibular_bias")
-OUTSIDE = ("torque_saturation", "hip_ankle_coupling", "vestibular_dead_zone", "proprioceptive_delay")
+OUTSIDE = ("torque_saturation", "hip_ankle_coupling", "vestibular_dead_zone", "proprioceptive_delay",
+           "tilt_estimate_saturation")
 #: the outside effects of the first zoo (each at 2 cases, interleaved); the ones added later come
-#: last, so that the earlier cases keep their seeds (and a journal of them stays valid)
+#: last, each in its own pair of cases, so that the earlier cases keep their seeds (and a journal
+#: of them stays valid)
 OUTSIDE_FIRST = 3
 #: the entry points at which an augmentation counts as right for each effect outside the library
 #: (the ankle command reaches the actuator through a pure delay: the two are the same place here)
 RIGHT_ENTRY = {"torque_saturation": {"ankle_actuator", "ankle_command"},
                "hip_ankle_coupling": {"ankle_passive", "hip_passive", "ankle_hip_passive"},
                "vestibular_dead_zone": {"vestibular_sensor"},
-               "proprioceptive_delay": {"ankle_proprioception"}}
+               "proprioceptive_delay": {"ankle_proprioception"},
+               "tilt_estimate_saturation": {"tilt_velocity_estimate"}}
 QUICK_FIT = ("g_fs", "g_ls", "g_ga", "td_a")
 
 
@@ -261,7 +266,7 @@ def main(argv=None):
         # the cases finished first are a fair sample if a run is stopped and read with --resume
         first, later = list(OUTSIDE[:OUTSIDE_FIRST]), list(OUTSIDE[OUTSIDE_FIRST:])
         rounds = [list(VISIBLE) + first + [None], list(VISIBLE) + first + [None], list(VISIBLE) + [None],
-                  later + later]
+                  *[[e, e] for e in later]]
         cases = [c for r in rounds for c in r]
         shared = {"fitted": FITTED, "period": a.period, "n_refit": 3}
     tasks = [(i, (c, a.seed * 1000 + i)) for i, c in enumerate(cases)]

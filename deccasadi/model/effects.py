@@ -12,6 +12,8 @@ exactly (``tests/test_effects.py`` checks it). An effect declares its parameters
 ``passive``   add to the passive joint torques
 ``sensors``   bias a sensory signal (before the sensors are read)
 ``sensed``    transform a sensed signal (after the sensors are read)
+``estimated`` transform a disturbance estimate (after Appendix A.B's estimates, before the
+              conversion boxes apply their gains, thresholds and filters)
 ``command``   add to the PD commands
 ``update``    next values of the effect's own states
 
@@ -204,6 +206,18 @@ def _pdelay_update(ctx, e):
         ctx.nxt[f"{e.name}.z{i}"] = ctx.sig[f"_pd_z{i}"]
 
 
+# --- tilt_estimate_saturation (not in the library: a test of discovery) -----------------------
+def tanh_saturation(x, c):
+    """tanh(c·x)/c: the identity at c = 0 (a series there: no 0/0), saturating at ±1/c."""
+    z = c * x
+    series = x * (1 - z ** 2 / 3 + 2 * z ** 4 / 15)
+    return ca.if_else(ca.fabs(z) < 1e-3, series, ca.tanh(z) / ca.if_else(c == 0, 1, c))
+
+
+def _tsat_estimated(ctx, e):
+    ctx.sig["fs_dot_est"] = tanh_saturation(ctx.sig["fs_dot_est"], ctx.p["c_tsat"])
+
+
 _E = [
     Effect(
         "activation_lag",
@@ -301,6 +315,17 @@ _E = [
         library=False,
     ),
     Effect(
+        "tilt_estimate_saturation",
+        "the support-surface tilt velocity estimate saturates (tanh) before its conversion box: tilts faster "
+        "than ≈ 1/c are compensated as if slower; not in the discovery library",
+        (_par("tilt_estimate_saturation", "c_tsat", "c_{tsat}", "s/rad", 0.0, 0.0, 50.0,
+              "inverse of the saturation level of the tilt velocity estimate"),),
+        moderate={"c_tsat": 1.5},
+        score=("c_tsat",),
+        hooks={"estimated": _tsat_estimated},
+        library=False,
+    ),
+    Effect(
         "vestibular_dead_zone",
         "a dead zone on the vestibular trunk-in-space signal (a sensory threshold the model does not have); "
         "not in the discovery library",
@@ -332,6 +357,16 @@ ENTRY_POINTS = {
     "hip_passive": ("passive", "tl", 0.05, "passive hip torque (of the hip angle)"),
     "vestibular_sensor": ("sensed", "ts_ves", 0.05, "vestibular trunk-in-space signal (sensor)"),
     "ankle_proprioception": ("sensed", "lf", 0.05, "ankle angle sensed by proprioception (sensor)"),
+    # the seven disturbance estimates (Appendix A.B), before their conversion boxes; X about twice
+    # their RMS in the BalRoom-like low condition (every Table IIa preset: docs/model.md)
+    "hip_inertial_estimate": ("estimated", "T_ih", 20.0, "inertial hip torque estimate (disturbance estimate)"),
+    "hip_gravity_estimate": ("estimated", "T_gh", 3.0, "gravitational hip torque estimate (disturbance estimate)"),
+    "hip_external_estimate": ("estimated", "T_eh", 3.0, "external hip torque estimate (disturbance estimate)"),
+    "leg_velocity_estimate": ("estimated", "ls_dot_est", 0.1, "leg-in-space velocity estimate (disturbance estimate)"),
+    "ankle_gravity_estimate": ("estimated", "T_ga", 10.0, "gravitational ankle torque estimate (disturbance estimate)"),
+    "ankle_external_estimate": ("estimated", "T_ea", 20.0, "external ankle torque estimate (disturbance estimate)"),
+    "tilt_velocity_estimate": ("estimated", "fs_dot_est", 0.3,
+                               "support-surface tilt velocity estimate (disturbance estimate)"),
 }
 
 
@@ -496,9 +531,11 @@ def _augmentations():
     for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
         unit = "N*m" if stage in ("actuator", "command") else "rad"
         pt, pc, pg, pk = f"t_{entry}", f"c3_{entry}", f"g_{entry}", f"tau_{entry}"
-        out.append(_augmentation(
-            "threshold", entry, f"dead zone (threshold) on the {words}", pt, f"T_{{{entry}}}", unit, 0.0, X,
-            f"threshold of a dead zone on the {words}", {pt: 0.1 * X}, {stage: _aug_shaped(entry, pt, threshold_shape)}, "threshold"))
+        if stage != "estimated":  # every estimate has its own fitted threshold in the base model already
+            out.append(_augmentation(
+                "threshold", entry, f"dead zone (threshold) on the {words}", pt, f"T_{{{entry}}}", unit, 0.0, X,
+                f"threshold of a dead zone on the {words}", {pt: 0.1 * X}, {stage: _aug_shaped(entry, pt, threshold_shape)},
+                "threshold"))
         out.append(_augmentation(
             "static", entry, f"static odd nonlinearity on the {words}", pc, f"c_{{3,{entry}}}", "1", -5.0, 5.0,
             f"shape coefficient on the {words} (> 0 saturating, < 0 growing; at |x| = {X:g})", {pc: 0.5},

@@ -233,6 +233,7 @@ def build_model(spec: ModelSpec | None = None, gains=None):
     hook("sensed")
     fuse(ctx)
     estimate(ctx)
+    hook("estimated")
     convert_and_control(ctx)
     hook("command")
     # 6. state update (the delay lines are shifted outside the core)
