@@ -101,3 +101,33 @@ def test_a_cache_that_cannot_be_written_falls_back_to_the_interpreted_function(t
     f = _fn(6.0)
     g = compiled(f, key="probe-full")
     assert g is f and not list(tmp_path.rglob("*.so"))
+
+
+def test_a_keyed_library_depends_on_every_source_file_of_the_package(tmp_path, monkeypatch):
+    """A library built from a key description is rebuilt when the model's code changes, not only
+    the simulator's: an edit of the DEC controller (in a copy of the package) changes the digest
+    the key is hashed with, and the digest covers every source file of the package."""
+    import deccasadi
+    from pathlib import Path
+
+    from deccasadi.sim import compile as C
+
+    root = Path(deccasadi.__file__).resolve().parent
+    copy = tmp_path / "pkg" / "deccasadi"
+    for f in root.rglob("*.py"):
+        dst = copy / f.relative_to(root)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(f.read_bytes())
+
+    def digest():
+        monkeypatch.setattr(C, "_SOURCE_DIGEST", None)
+        monkeypatch.setattr(C, "__file__", str(copy / "sim" / "compile.py"))
+        return C.source_digest()
+
+    before = digest()
+    with open(copy / "model" / "dec" / "closedloop.py", "a") as fh:
+        fh.write("\n# an edit\n")
+    assert digest() != before
+    monkeypatch.undo()
+    files = {f.relative_to(root).as_posix() for f in C.source_files()}
+    assert files == {f.relative_to(root).as_posix() for f in root.rglob("*.py")}

@@ -134,3 +134,41 @@ def test_static_shape_curve_is_the_models_map(c):
     np.testing.assert_allclose(odd_shape(-x, c, 0.05), -odd_shape(x, c, 0.05), atol=1e-15)
     if c == 0.0:
         np.testing.assert_allclose(odd_shape(x, c, 0.05), x)
+
+
+def test_estimate_entry_points_act_on_the_estimate_before_its_conversion(reference, get_sim):
+    """At a disturbance-estimate entry point the map acts on the accurate estimate of Appendix
+    A.B (Eq. 20 for the tilt velocity: ts_dot − tl_dot − lf_dot, recomputed here from the
+    recorded sensor signals) and its result is what the conversion box reads: the recorded
+    estimate is the map of that sum, for the static family and for the out-of-library tanh
+    saturation, and the sway moves."""
+    from deccasadi.model.effects import ENTRY_POINTS, odd_shape
+
+    P, st, base = reference
+    sig = ["fs_dot_est", "ts_dot", "tl_dot", "lf_dot"]
+    X = ENTRY_POINTS["tilt_velocity_estimate"][2]
+    for name, pv, f in (("aug_static_tilt_velocity_estimate", {"c3_tilt_velocity_estimate": 0.7},
+                         lambda x: odd_shape(x, 0.7, X)),
+                        ("tilt_estimate_saturation", {"c_tsat": 3.0}, lambda x: np.tanh(3.0 * x) / 3.0)):
+        r = get_sim(dt=0.01, effects=(name,)).run(P.replace(**pv), st, 3, signals=sig)
+        s = r.signals
+        accurate = s["ts_dot"] - s["tl_dot"] - s["lf_dot"]
+        assert np.max(np.abs(accurate)) > 0.1  # the map's nonlinear part is exercised
+        np.testing.assert_allclose(s["fs_dot_est"], f(accurate), rtol=0, atol=1e-12)
+        assert np.max(np.abs(r.TS - base.TS)) > 1e-4
+
+
+def test_static_family_matches_the_tanh_saturation_to_its_curvature(reference, get_sim):
+    """Two transcriptions of a weak saturation of the tilt velocity estimate: tanh(cx)/c ≈
+    x − c²x³/3 and the static family's x(1 + c₃(x/X)²)^(−1/2) ≈ x − c₃x³/(2X²) agree to third
+    order at c₃ = 2c²X²/3, so their sways nearly coincide while both move away from the base."""
+    from deccasadi.model.effects import ENTRY_POINTS
+
+    P, st, base = reference
+    c, X = 0.3, ENTRY_POINTS["tilt_velocity_estimate"][2]
+    a = get_sim(dt=0.01, effects=("tilt_estimate_saturation",)).run(P.replace(c_tsat=c), st, 3)
+    b = get_sim(dt=0.01, effects=("aug_static_tilt_velocity_estimate",)).run(
+        P.replace(c3_tilt_velocity_estimate=2 * c ** 2 * X ** 2 / 3), st, 3)
+    moved = np.max(np.abs(a.TS - base.TS))
+    assert moved > 1e-5
+    assert np.max(np.abs(a.TS - b.TS)) < 0.05 * moved
