@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["vaf", "error_vector", "e_tot"]
+__all__ = ["vaf", "error_vector", "e_tot", "robust_sd"]
 
 
 def vaf(sim, meas) -> float:
@@ -44,3 +44,15 @@ def error_vector(sim: dict, meas: dict, weights=None, relative: bool = True) -> 
 def e_tot(sims, meas, weights=None, relative=True) -> float:
     """Eqs. 2 and 7: sum of squares of the concatenated error vectors of all conditions."""
     return float(sum(np.sum(error_vector(s, m, weights, relative) ** 2) for s, m in zip(sims, meas)))
+
+
+#: the median absolute deviation's factor to a normal distribution's SD (1/Φ⁻¹(3/4), to the
+#: four digits the Freiburg priors were built with)
+MAD_TO_SD = 1.4826
+
+
+def robust_sd(x, axis=None):
+    """A normal-consistent robust SD: 1.4826 × the median absolute deviation from the median."""
+    x = np.asarray(x, float)
+    med = np.median(x, axis=axis, keepdims=axis is not None)
+    return MAD_TO_SD * np.median(np.abs(x - med), axis=axis)

@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deccasadi.errors import InputError, read_json  # noqa: E402
 from deccasadi.fit.runner import read_journal  # noqa: E402
+from deccasadi.metrics import robust_sd  # noqa: E402
 from deccasadi.experiments.freiburg import default_data_dir, load_freiburg  # noqa: E402
 from deccasadi.args import ArgumentParser, at_least, guarded, study_options  # noqa: E402
 
@@ -174,7 +175,7 @@ def summarise(recs: list, threshold: float) -> dict:
             out["null"].append({
                 "eyes": e, "param": n, "n": len(nul), "n_flagged": int(sum(r["comparison"][n]["atypical"] for r in nul)),
                 "nominal_rate": nominal,
-                "error_mad": float(1.4826 * np.median(np.abs(err - np.median(err)))) if len(err) else None,
+                "error_mad": float(robust_sd(err)) if len(err) else None,
                 "error_tail": float(np.mean(np.abs(err) >= threshold)) if len(err) else None})
     groups = {}
     for r in ok:

@@ -427,3 +427,18 @@ def test_search_model_derivatives_match_finite_differences(eyes):
     # model that ignores them, so each column must move some FRF
     for i in range(m.par.n):
         assert max(np.abs(dH[k][:, i]).max() for k in H) > 1e-6 * max(np.abs(H[k]).max() for k in H), m.fitted[i]
+
+
+def test_robust_sd_is_scipys_normal_scaled_mad():
+    """The one robust SD of the population comparison, the priors and the planted study against
+    scipy's normal-consistent MAD (its factor to 4 digits), per column and over a vector, and it
+    ignores one wild value that would double a plain SD."""
+    from scipy.stats import median_abs_deviation
+
+    from deccasadi.metrics import robust_sd
+
+    x = np.random.default_rng(3).normal(size=(400, 3)) * [1.0, 0.1, 7.0]
+    np.testing.assert_allclose(robust_sd(x, axis=0), median_abs_deviation(x, axis=0, scale="normal"), rtol=2e-5)
+    np.testing.assert_allclose(robust_sd(x[:, 2]), median_abs_deviation(x[:, 2], scale="normal"), rtol=2e-5)
+    y = np.append(x[:, 0], 1e3)
+    assert np.std(y) > 2 * np.std(x[:, 0]) and abs(robust_sd(y) - robust_sd(x[:, 0])) < 0.02

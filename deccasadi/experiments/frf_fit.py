@@ -28,6 +28,7 @@ import numpy as np
 
 from ..data.frf import BINS, F_BINS, HIP_MARKER, SHOULDER_MARKER, dft_lines
 from ..errors import FallError, InputError
+from ..metrics import robust_sd
 from ..fit.parametrization import Parametrization
 from ..model.dec import INPUTS, ModelSpec
 from ..model.effects import EFFECTS
@@ -895,7 +896,7 @@ def population_prior(theta_ml: dict, subject: str, noise_sd: float, min_people: 
     if len(others) < min_people or not np.isfinite(noise_sd) or noise_sd <= 0:
         return None
     med = np.median(others, axis=0)
-    sd = np.maximum(1.4826 * np.median(np.abs(others - med), axis=0), PRIOR_MIN_SD)
+    sd = np.maximum(robust_sd(others, axis=0), PRIOR_MIN_SD)
     return med, noise_sd / sd, float(noise_sd)
 
 
@@ -933,7 +934,7 @@ def population_comparison(fits: dict, subject: str, names, min_people: int = PRI
         return None
     th = np.array([f["theta"] for f in others], float)
     med = np.median(th, axis=0)
-    sd = 1.4826 * np.median(np.abs(th - med), axis=0)
+    sd = robust_sd(th, axis=0)
     se_o = np.array([f["se"] if f.get("se") is not None else np.full(th.shape[1], np.nan) for f in others], float)
     noise2 = np.array([np.median(c[np.isfinite(c)] ** 2) if np.any(np.isfinite(c)) else 0.0 for c in se_o.T])
     tau2 = np.maximum(sd ** 2 - noise2, 0.0)
