@@ -211,6 +211,7 @@ def tanh_saturation(x, c):
     """tanh(c·x)/c: the identity at c = 0 (a series there: no 0/0), saturating at ±1/c."""
     z = c * x
     series = x * (1 - z ** 2 / 3 + 2 * z ** 4 / 15)
+    # if_else evaluates both branches: the guarded divisor keeps the unused one finite at c = 0
     return ca.if_else(ca.fabs(z) < 1e-3, series, ca.tanh(z) / ca.if_else(c == 0, 1, c))
 
 
@@ -529,9 +530,9 @@ DYNAMIC_TAU_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
 def _augmentations():
     out = []
     for entry, (stage, sig, X, words) in ENTRY_POINTS.items():
-        unit = "N*m" if stage in ("actuator", "command") else "rad"
         pt, pc, pg, pk = f"t_{entry}", f"c3_{entry}", f"g_{entry}", f"tau_{entry}"
         if stage != "estimated":  # every estimate has its own fitted threshold in the base model already
+            unit = "N*m" if stage in ("actuator", "command") else "rad"
             out.append(_augmentation(
                 "threshold", entry, f"dead zone (threshold) on the {words}", pt, f"T_{{{entry}}}", unit, 0.0, X,
                 f"threshold of a dead zone on the {words}", {pt: 0.1 * X}, {stage: _aug_shaped(entry, pt, threshold_shape)},

@@ -43,9 +43,13 @@ def have_compiler() -> str | None:
 _SOURCE_DIGEST = None
 
 
+def _package_root() -> Path:
+    return Path(__file__).resolve().parents[1]
+
+
 def source_files() -> list:
     """Every source file of the package (``deccasadi/**/*.py``), in a fixed order."""
-    return sorted(Path(__file__).resolve().parents[1].rglob("*.py"))
+    return sorted(_package_root().rglob("*.py"))
 
 
 def source_digest() -> str:
@@ -56,7 +60,7 @@ def source_digest() -> str:
     global _SOURCE_DIGEST
     if _SOURCE_DIGEST is None:
         h = hashlib.sha256()
-        root = Path(__file__).resolve().parents[1]
+        root = _package_root()
         for f in source_files():
             h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
         _SOURCE_DIGEST = h.hexdigest()
