@@ -149,3 +149,17 @@ def test_smooth_model_approaches_sharp_model_as_width_shrinks(start, get_sim):
         sm = get_sim(dt=0.01, kappa=kappa).run(start, condition("high", dt=0.01)).average()
         diffs.append(np.max(np.abs(sm["LS"] - sharp["LS"])))
     assert diffs[1] < diffs[0]
+
+
+def test_a_plain_mapping_of_values_simulates_as_its_parameter_set(get_sim):
+    """``PRESETS["subject2"]`` (a dict without the body's values) once gave NaN sway and a
+    'fall' at t = 0.01 s; it is now read as ``ParameterSet.from_mapping`` reads it."""
+    from deccasadi.errors import InputError
+
+    sim = get_sim(dt=0.01)
+    c = condition("low", dt=0.01)
+    a = sim.run(PRESETS["subject2"], c, 2)
+    b = sim.run(ParameterSet.from_preset("subject2"), c, 2)
+    assert np.array_equal(a.LS, b.LS) and np.array_equal(a.TS, b.TS)
+    with pytest.raises(InputError, match="expected a ParameterSet"):
+        sim.run([1.0, 2.0], c, 2)

@@ -85,3 +85,23 @@ def test_freiburg_prts_reproduces_the_lab_stimulus(freiburg_dir):
     np.testing.assert_allclose(pos, tilt, atol=1e-9)
     np.testing.assert_array_equal(st_, state)
     np.testing.assert_allclose(np.tile(freiburg_translation(1.0), 2), trans, atol=1e-9)
+
+
+def test_a_position_without_its_rates_is_refused_and_from_samples_derives_them():
+    """A tilt given without FS_dot would be simulated with zero tilt velocity (a silently wrong
+    answer): refused. ``from_samples`` derives the rates spectrally; on the BalRoom multisine
+    they match the analytic derivatives ``condition`` uses."""
+    from deccasadi.errors import InputError
+    from deccasadi.model.stimuli import Stimulus
+
+    ref = condition("med", dt=0.01)
+    with pytest.raises(InputError, match="FS given without FS_dot"):
+        Stimulus("x", ref.period, ref.dt, {"FS": ref.channels["FS"]})
+    with pytest.raises(InputError, match="VS given without VS_dot, VS_ddot"):
+        Stimulus("x", ref.period, ref.dt, {"VS": ref.channels["VS"]})
+    t = ref.time()
+    st = Stimulus.from_samples("x", t, {"FS": ref.channels["FS"], "VS": ref.channels["VS"]}, ref.dt, ref.period,
+                               f_max=20.0)
+    for k in ("FS_dot", "VS_dot", "VS_ddot"):
+        scale = np.max(np.abs(ref.channels[k]))
+        assert np.max(np.abs(st.channels[k] - ref.channels[k])) < 1e-6 * scale, k

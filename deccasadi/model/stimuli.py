@@ -137,7 +137,8 @@ class Stimulus:
     """One cycle of every input channel on the model grid, repeated for a trial.
 
     ``channels`` maps each name of ``dec.INPUTS`` to an array of one cycle
-    (``n = period / dt`` samples at t = 0, dt, …). Missing channels are zero.
+    (``n = period / dt`` samples at t = 0, dt, …). Missing channels are zero, but a position
+    (FS, VS) needs its rates (FS_dot; VS_dot, VS_ddot) beside it: :meth:`from_samples` derives them.
     """
 
     name: str
@@ -159,6 +160,13 @@ class Stimulus:
             if not np.all(np.isfinite(v)):
                 raise InputError(f"stimulus {self.name}: channel {k} has non-finite values")
             self.channels[k] = v
+        # a position without its rates would be simulated with zero rates (the tilt's FS_dot
+        # enters the vestibular and proprioceptive sensors): refuse it rather than guess
+        for pos, rates in (("FS", ("FS_dot",)), ("VS", ("VS_dot", "VS_ddot"))):
+            missing = [r for r in rates if r not in self.channels]
+            if pos in self.channels and missing:
+                raise InputError(f"stimulus {self.name}: channel {pos} given without {', '.join(missing)}; "
+                                 f"Stimulus.from_samples derives the rates (or give them explicitly)")
 
     @property
     def n(self) -> int:

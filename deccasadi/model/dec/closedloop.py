@@ -139,11 +139,27 @@ class Model:
         return self._slices[name]
 
     def param_vector(self, params) -> np.ndarray:
-        """Numeric parameter vector in ``param_names`` order from a ParameterSet."""
+        """Numeric parameter vector in ``param_names`` order from a ParameterSet (or a plain
+        ``{name: value}`` mapping such as ``PRESETS["subject2"]``: taken as
+        ``ParameterSet.from_mapping`` takes it — the start preset with these values on top, the
+        default body)."""
+        from collections.abc import Mapping
+
+        from ..parameters import ParameterSet
+
+        if isinstance(params, Mapping):
+            params = ParameterSet.from_mapping(params)
+        elif not hasattr(params, "get"):
+            raise InputError(f"parameters: expected a ParameterSet or a {{name: value}} mapping, "
+                             f"got {type(params).__name__}")
         out = np.empty(len(self.param_names))
         for i, n in enumerate(self.param_names):
             v = params.get(n)
-            out[i] = REGISTRY[n].default if v is None else v
+            v = REGISTRY[n].default if v is None else v
+            if v is None:
+                raise InputError(f"parameters: no value for {n!r} (a ParameterSet gives every "
+                                 f"body-derived one)")
+            out[i] = v
         td_min = self.spec.td_min
         for n in ("td_h", "td_a"):
             v = out[self.param_names.index(n)]
