@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["vaf", "error_vector", "e_tot", "robust_sd"]
+__all__ = ["vaf", "error_vector", "e_tot", "robust_sd", "nanmean_stack"]
 
 
 def vaf(sim, meas) -> float:
@@ -56,3 +56,14 @@ def robust_sd(x, axis=None):
     x = np.asarray(x, float)
     med = np.median(x, axis=axis, keepdims=axis is not None)
     return MAD_TO_SD * np.median(np.abs(x - med), axis=axis)
+
+
+def nanmean_stack(arrays, axis=0):
+    """The mean over ``arrays`` (stacked on ``axis``) ignoring NaN — a bin nobody has is NaN,
+    as ``np.nanmean`` gives it, without its "Mean of empty slice" warning (an FRF file with
+    a subset of the bins has such bins by design)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+        return np.nanmean(np.asarray(arrays), axis=axis)

@@ -118,6 +118,29 @@ def test_one_person_has_no_leave_one_out_baseline_and_the_report_says_so(tmp_pat
     assert "| all | 1 |" in rep and rep.split("| all | 1 |")[1].split("\n")[0].count("| - |") >= 2
 
 
+def test_a_file_with_a_subset_of_the_bins_runs_without_floating_point_warnings(tmp_path, freiburg_dir):
+    """Two people, bins up to 1.2 Hz only: every bin above is NaN for everybody. The group
+    mean's "Mean of empty slice" and the complex NaN divisions' "invalid value" reached the
+    user as warnings with a source path; a subset of the bins is valid input, so none now."""
+    import warnings
+
+    from deccasadi.experiments.freiburg import load_freiburg
+    from deccasadi.runs import run_fit_frf
+
+    everyone = load_freiburg(path=freiburg_dir / "freiburg_np_frf.csv")
+    keys = sorted(k for k in everyone if k[1] == "closed")[:2]
+    from deccasadi.data.frf import F_BINS
+
+    low = np.asarray(F_BINS) <= 1.2
+    sub = {k: {sa: np.where(low, H, np.nan) for sa, H in everyone[k].items()} for k in keys}
+    p = write_frf_file(tmp_path / "low.csv", sub)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        res = run_fit_frf(p, tmp_path / "run", discover=False, max_iter=3, progress=False, workers=1)
+    assert all(r["success"] and np.isfinite(r["ceiling"]) for r in res["people"])
+    assert "nan" not in (tmp_path / "run" / "report.md").read_text()
+
+
 def test_a_resumed_study_reads_its_own_journals_back(tmp_path, freiburg_dir):
     """The person fits' shared inputs hold the population prior computed from the first pass
     and the group fit: resumed, both are read back from JSON, and they must fingerprint as the

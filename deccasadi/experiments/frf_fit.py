@@ -28,7 +28,7 @@ import numpy as np
 
 from ..data.frf import BINS, F_BINS, HIP_MARKER, SHOULDER_MARKER, dft_lines
 from ..errors import FallError, InputError
-from ..metrics import robust_sd
+from ..metrics import nanmean_stack, robust_sd
 from ..fit.parametrization import Parametrization
 from ..model.dec import INPUTS, ModelSpec
 from ..model.effects import EFFECTS
@@ -498,7 +498,7 @@ def _others_mean(data: dict, subject: str, eyes: str):
     others = [v for (s, e), v in data.items() if e == eyes and s != subject]
     if not others:
         return None
-    return {k: np.nanmean([o[k] for o in others if k in o], axis=0) for k in data[(subject, eyes)]}
+    return {k: nanmean_stack([o[k] for o in others if k in o]) for k in data[(subject, eyes)]}
 
 
 def loo_group_mean(data: dict, subject: str, eyes: str) -> float:
@@ -1253,7 +1253,7 @@ def group_mean(data: dict, eyes: str) -> dict:
     people are averaged over those who have them)."""
     sub = [v for (s, e), v in data.items() if e == eyes]
     keys = sorted({k for v in sub for k in v})
-    return {k: np.nanmean([v[k] for v in sub if k in v], axis=0) for k in keys}
+    return {k: nanmean_stack([v[k] for v in sub if k in v]) for k in keys}
 
 
 def fit_group(data: dict, eyes: str, base, fitted=FRF_SEARCH_FITTED, max_iter: int = 160, n_random: int = 0,
@@ -1364,6 +1364,18 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     pass runs no person fit (the prior needs every first-pass fit), a cut person pass reports
     the people fitted, and the population tests are then not made; ``resume`` goes on from the
     journals."""
+    # A bin a person (or everybody) lacks is NaN and is masked by ``isfinite`` wherever it is
+    # used; numpy's complex division of NaNs warns "invalid value" on the way. Quiet here only
+    # (a file with a subset of the bins is valid input), not for other floating-point errors.
+    with np.errstate(invalid="ignore"):
+        return _frf_study(data, eyes, base, fitted, effects, discover, workers, run_dir, resume, progress, executor,
+                          scheduler, max_iter, group_starts, seed, subjects, prior, prior_people, population_effects,
+                          where, max_time)
+
+
+def _frf_study(data, eyes, base, fitted, effects, discover, workers, run_dir, resume, progress, executor, scheduler,
+               max_iter, group_starts, seed, subjects, prior, prior_people, population_effects, where, max_time):
+    """:func:`frf_study` inside its floating-point state."""
     import os
     import time
 
