@@ -11,6 +11,9 @@ from deccasadi.loop.residuals import attribute, cross_correlation, stimulus_line
 from deccasadi.model.stimuli import condition
 
 FIT = ("g_fs", "g_ls", "g_ga", "td_a")
+#: the library without force lag's known equivalent, activation lag (refitted beside force lag when
+#: the score tests leave it out: the tests of other mechanisms on force-lag data would run it too)
+NO_TWIN = tuple(n for n in EFFECTS if EFFECTS[n].library and n != "activation_lag")
 
 
 def test_attribution_of_a_known_residual():
@@ -541,8 +544,9 @@ def test_a_refit_stuck_above_the_floor_is_run_again_from_the_start_set(tmp_path,
     monkeypatch.setattr(I, "fit", poor)
     tau = 2.1 * EFFECTS["force_lag"].moderate["tau_f"]
     trials, base = _trials("force_lag", {"tau_f": tau}, seed=11)
+    # without force lag's known equivalent (activation lag), which would be refitted beside it
     res = D.discover(trials, fitted=FIT, base=base, n_refit=1, augment=False, run_dir=tmp_path, workers=1,
-                     final_refit=False)
+                     final_refit=False, effects=NO_TWIN)
     c = next(c for c in res["candidates"] if c["effect"] == "force_lag")
     r = c["restart"]
     assert r["first_objective"] > D.RETRY_FLOOR * res["noise_floor"]  # why it ran
@@ -580,7 +584,7 @@ def test_a_time_budget_stops_discovery_between_fits_and_resuming_goes_on(tmp_pat
 
     tau = 1.9 * EFFECTS["force_lag"].moderate["tau_f"]
     trials, base = _trials("force_lag", {"tau_f": tau}, seed=31)
-    kw = dict(fitted=FIT, base=base, n_refit=1, run_dir=tmp_path, workers=1)
+    kw = dict(fitted=FIT, base=base, n_refit=1, run_dir=tmp_path, workers=1, effects=NO_TWIN)
     with pytest.raises(D.InputError, match="max_time"):
         D.discover(trials, max_time=-1, **kw)
     res = D.discover(trials, max_time=1e-3, **kw)
@@ -624,3 +628,29 @@ def test_trials_with_more_than_eight_cycles_are_split_whole_and_the_floor_counts
     assert res["noise_floor"] == pytest.approx(expected, rel=0.2)
     assert res["selected"] == "force_lag", res["verdict"]
     assert abs(res["params"]["tau_f"] / tau - 1) < 0.1
+
+
+def test_a_known_equivalent_of_the_best_candidate_is_refitted_even_when_it_scored_low(tmp_path):
+    """Integral control at 1.6× its documented magnitude, one refit from the score ranking
+    (``n_refit=1``): whichever of the pair ranks first, its known equivalent is refitted too
+    (on a sine-sum tilt integral control scored 18th and torque feedback was claimed at G_tf
+    0.98 with no word of it), both are judged on the same held-out tests, and the truth is
+    named."""
+    from deccasadi.loop.discover import discover
+
+    ki = 1.6 * EFFECTS["integral_control"].moderate["ki_a"]
+    trials, base = _trials("integral_control", {"ki_a": ki}, seed=5)
+    res = discover(trials, fitted=FIT, base=base, n_refit=1, augment=False, run_dir=tmp_path, workers=1,
+                   final_refit=False, effects=("torque_feedback", "integral_control", "force_lag"))
+    refit = {c["effect"]: c for c in res["candidates"] if "delta_bic" in c}
+    assert {"torque_feedback", "integral_control"} <= set(refit), res["candidates"]
+    first = [d["effect"] for d in res["ranking"] if d["library"]][0]
+    other = ({"torque_feedback", "integral_control"} - {first}).pop()
+    assert first in refit and refit[other]["refit_because"] == f"a known equivalent of {first}"
+    assert "refit_because" not in refit[first]
+    assert res["selected"] == "integral_control", res["verdict"]
+    assert abs(res["params"]["ki_a"] / ki - 1) < 0.1
+    if res["demoted"]:  # torque feedback chosen first at G_tf = 1, the limit where it is integral action
+        assert res["demoted"]["effect"] == "torque_feedback" and res["demoted"]["on_bound"] == ["g_tf"]
+        assert any(set(q["effects"]) == {"torque_feedback", "integral_control"} for q in res["equivalences"])
+        assert "known equivalent integral_control" in res["verdict"]

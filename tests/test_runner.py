@@ -328,3 +328,25 @@ def test_no_task_starts_after_the_deadline_and_a_resumed_run_does_the_rest(tmp_p
     rest = run_tasks(_nap, "x", tasks, resume=True, **kw)
     assert sorted(r["index"] for r in rest) == list(range(6))
     assert len(read_journal(tmp_path / "starts.jsonl")) == 6  # the finished ones were not redone
+
+
+@pytest.mark.parametrize("persistent", [False, True])
+def test_an_unguarded_script_gets_one_line_on_the_main_guard_instead_of_hanging(tmp_path, persistent):
+    """Worker processes are spawned, so they import the user's script: one that runs its fit at
+    import (no ``if __name__ == "__main__":``) had each worker run the script again, and with a
+    task larger than a pipe's buffer the parent blocked for good writing it to a worker that had
+    died. Now the worker leaves at once and the parent says why; guarded, the same script runs."""
+    (tmp_path / "mytasks.py").write_text("def work(shared, i, p):\n    return {'index': i, 'success': True, 'n': len(shared)}\n")
+    body = ("from deccasadi.fit.runner import run_tasks\nfrom mytasks import work\n"
+            f"recs = run_tasks(work, 'x' * 1_000_000, [(0, 1), (1, 2)], workers=2, persistent={persistent})\n"
+            "print('ran', sorted(r['n'] for r in recs))\n")
+    (tmp_path / "unguarded.py").write_text(body)
+    guarded = "def main():\n" + "".join("    " + ln + "\n" for ln in body.splitlines()) + "if __name__ == '__main__':\n    main()\n"
+    (tmp_path / "guarded.py").write_text(guarded)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    bad = subprocess.run([sys.executable, "unguarded.py"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode != 0 and 'if __name__ == "__main__":' in bad.stderr.splitlines()[-1], bad.stderr[-2000:]
+    good = subprocess.run([sys.executable, "guarded.py"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert good.returncode == 0 and "ran [1000000, 1000000]" in good.stdout, good.stderr[-2000:]

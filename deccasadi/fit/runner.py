@@ -171,9 +171,31 @@ def _call(fn, shared, index, payload, args, catch=BaseException):
         return _crashed(index, f"{type(e).__name__}: {e}"[:300])
 
 
-def _child(conn, fn, shared, index, payload, args):
+#: a worker's exit code when it finds itself importing the user's unguarded script (below)
+BOOTSTRAP_EXIT = 86
+STARTUP_HINT = ("a worker process died while starting (exit code {code}); if this runs from a script, guard the "
+                "script's work with `if __name__ == \"__main__\":` — the worker processes import the script "
+                "(Python's spawn start method)")
+
+
+def _child(conn, fn, args):
+    # the task comes through the pipe, not in the process' arguments: a spawn payload larger than
+    # the pipe's buffer blocks the parent for good if the child dies before reading it
+    shared, index, payload = conn.recv()
     conn.send(_call(fn, shared, index, payload, args))
     conn.close()
+
+
+def _send_task(conn, proc, obj):
+    """Hand a started worker its task; a worker dead before it read it (an unguarded script it
+    imported, a broken environment) stops the run with one line, rather than every task failing."""
+    try:
+        conn.send(obj)
+    except (BrokenPipeError, EOFError, OSError):
+        proc.join(timeout=5)
+        from ..errors import InputError
+
+        raise InputError(STARTUP_HINT.format(code=proc.exitcode)) from None
 
 
 def labelled(records, tasks, names):
@@ -295,6 +317,10 @@ def run_tasks(fn, shared, tasks, *args, workers=1, run_dir=None, resume=False, p
         elif executor == "local":
             import multiprocessing as mp
 
+            if getattr(mp.current_process(), "_inheriting", False):
+                # a spawned worker importing a script that runs its work unguarded: leave quietly
+                # (the parent names the cause) instead of starting workers of its own
+                raise SystemExit(BOOTSTRAP_EXIT)
             # a worker's own tasks run in it: a daemonic process cannot start children
             if mp.current_process().daemon or (workers <= 1 and os.environ.get("DECCASADI_INPROCESS") == "1"):
                 for i, p in todo:  # an interrupt (Ctrl-C) still ends the run: the journal keeps what is done
@@ -371,10 +397,11 @@ def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
             queue = []  # no further task starts; the active ones run to their end
         while queue and len(active) < workers:
             i, p = queue.pop(0)
-            r, w = ctx.Pipe(duplex=False)
-            proc = ctx.Process(target=_child, args=(w, fn, shared, i, p, args), daemon=True)
+            r, w = ctx.Pipe(duplex=True)
+            proc = ctx.Process(target=_child, args=(w, fn, args), daemon=True)
             proc.start()
             w.close()
+            _send_task(r, proc, (shared, i, p))
             active[r] = (proc, i, time.perf_counter())
         ready = wait(list(active) + [a[0].sentinel for a in active.values()], timeout=1.0)
         for conn in list(active):
@@ -397,8 +424,12 @@ def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
                 finish(rec)
 
 
-def _pool_worker(conn, fn, shared, args):
-    """A persistent worker: (index, payload) in, record out, until None."""
+def _pool_worker(conn, fn, args):
+    """A persistent worker: the shared data first, then (index, payload) in, record out, until None."""
+    try:
+        shared = conn.recv()
+    except EOFError:
+        return
     while True:
         try:
             job = conn.recv()
@@ -422,9 +453,10 @@ def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
 
     def spawn():
         a, b = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_pool_worker, args=(b, fn, shared, args), daemon=True)
+        proc = ctx.Process(target=_pool_worker, args=(b, fn, args), daemon=True)
         proc.start()
         b.close()
+        _send_task(a, proc, shared)
         return a, proc
 
     try:

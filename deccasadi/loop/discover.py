@@ -27,7 +27,8 @@ Procedure (``discover``; docs/model.md, "Discovery")
    effect at its values (the base parameters then start free of their compensation for the
    missing effect); the lower error wins, unless the restart's base part alone beats the base
    fit (then the base fit was not at its optimum and the gain is not the effect's: the first
-   refit stands).
+   refit stands). A known equivalent (``EQUIVALENCES``) of the best passing candidate that
+   the score tests left out of the refits is refitted too (``refit_because``).
 6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
    its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
    base refitted on the same conditions). Candidates whose held-out errors differ by less
@@ -43,7 +44,9 @@ Procedure (``discover``; docs/model.md, "Discovery")
    the data; a final fit that does not converge gives no intervals: then A's, said so). If
    that estimate (A's without a final fit) puts a parameter on a bound of its range other
    than its null, the effect is not claimed (``demoted``): it stands in for something the
-   library lacks.
+   library lacks — unless that bound is the limit in which it is a known equivalent that
+   passed too off its bounds (G_tf = 1: integral action); then that equivalent is chosen,
+   with its own final estimate and check.
 8. **Beyond the library**: when no library candidate is selected, the best augmentations
    are refitted and judged by the same three tests; one that passes is reported as
    ``augmentation`` — its entry point, shape (in words and as a curve), the band it acts in,
@@ -101,7 +104,9 @@ EQUIVALENCES = [
     {"effects": ("torque_feedback", "integral_control"),
      "words": "positive low-pass torque feedback with G_tf → 1 acts as integral action with K_I ≈ 1/τ_tf",
      "separate_by": "a longer perturbation period or content below 1/(2π τ_tf): the two differ at the lowest "
-                    "frequencies, where the feedback's gain stays finite"},
+                    "frequencies, where the feedback's gain stays finite",
+     # the parameters whose bound is the limit in which the first effect is the second
+     "limit": {"torque_feedback": ("g_tf",)}},
     {"effects": ("activation_lag", "force_lag"),
      "words": "a lag of the active torques and a lag of the rod forces both delay the response to the pushes",
      "separate_by": "the support-surface tilt: only an activation lag changes the response to it"},
@@ -507,8 +512,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     timing = {}  # wall time of each stage, s
     not_run = []  # what the time budget left unevaluated (words)
 
-    def lap(stage, t0):
-        timing[stage] = round(time.perf_counter() - t0, 2)
+    def lap(stage, t0):  # a stage run twice (the final estimate of a fallback) counts both
+        timing[stage] = round(timing.get(stage, 0.0) + time.perf_counter() - t0, 2)
         return time.perf_counter()
     for tr in trials:
         if tr.cycles < 8:
@@ -753,80 +758,122 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         library_cut = True
         not_run.append("the refits of the library candidates (" + ", ".join(top) + ")")
     passing = [c for c in candidates if c.get("passes")]
+    # 5b. a known equivalent of the best candidate that the score tests did not rank among the
+    # refits (integral control at K_I 0.4 scored 18th beside torque feedback's first on a sine-sum
+    # tilt, and torque feedback at G_tf 0.98 was claimed): refit it too, so that the two are
+    # compared on the held-out tests and the equivalence can be said, not hidden
+    if passing and not library_cut:
+        best0 = min(passing, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
+        scored = {d["effect"] for d in ranking if d["library"]}
+        extra = [o for q in EQUIVALENCES if best0["effect"] in q["effects"] for o in q["effects"]
+                 if o != best0["effect"] and o in scored and o not in top]
+        if extra and _past(deadline):
+            not_run.append("the refit of " + ", ".join(extra) + f" (a known equivalent of {best0['effect']})")
+        elif extra:
+            try:
+                more, ssrC0 = refit_round(extra)
+            except _OutOfTime:
+                more = []
+                not_run.append("the refit of " + ", ".join(extra) + f" (a known equivalent of {best0['effect']})")
+            for c in more:
+                c["refit_because"] = f"a known equivalent of {best0['effect']}"
+            candidates += more
+            passing = [c for c in candidates if c.get("passes")]
     t = lap("library_refits", t)
-    selected, confidence, verdict, ambiguous = None, None, "", []
-    after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
-    if passing:
-        best = min(passing, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
-        # indistinguishable: held-out errors within twice their sampling spread of the best
-        ambiguous = [{"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd}
-                     for c, sd in indistinguishable(best, passing)]
-        if ambiguous:  # prefer the fewest parameters among the indistinguishable
-            group = [best] + [c for c in passing if c["effect"] in {a["effect"] for a in ambiguous}]
-            best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
-        confidence = best["explained_fraction"]
-        probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
-                         FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc)
-        e1, v1, fit_after = _ssr_against(probE, best["all_params"], condsAll, True)
-        after, after_params, after_effect = {"objective": e1, "vaf": v1}, best["all_params"], best["effect"]
-        if confidence >= CONFIDENT:
-            selected = best["effect"]
-            verdict = (f"{selected} explains {100 * confidence:.0f} % of the reducible error, lowers BIC by "
-                       f"{-best['delta_bic']:.0f}, the held-out cycles' error by {100 * best['heldout_gain']:.0f} %"
-                       + (f" and the held-out condition's by {100 * best['heldout_condition_gain']:.0f} %"
-                          if best.get("heldout_condition_gain") is not None else ""))
-        else:
-            verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
-                       f"{100 * confidence:.0f} % of the reducible error: not claimed")
-    equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
-                    and any(a["effect"] in q["effects"] for a in ambiguous)]
-    # 7. the selected library effect's final estimate, on every cycle (2 on) of every condition: the
-    # splits were for choosing; the reported values use all the data (tighter by about √(7/4) on 8 cycles)
-    final = None
-    if final_refit and selected is not None and _past(deadline):
-        not_run.append(f"the final estimate of {selected} on every cycle (its values are the fit on the fitting "
-                       f"cycles')")
-    elif final_refit and selected is not None:
-        final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                           progress, floor * len(cA) / (len(cA) + len(cB)), deadline)
-        not_run += final.pop("not_run", [])
-        fitted_all = final.pop("all_params", None)
-        if fitted_all:
-            after_params = fitted_all
-            probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
-                             FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
-            e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
-            after = {"objective": e1, "vaf": v1}
-        # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
-        # cycles, so wider; at its own values), said so — but only if they contain the reported
-        # estimate: an interval that excludes its own value says nothing about it (seen where the fit
-        # on A was bent, −16 % and −20 % off, and the unconverged final fit moved on to within 2 %)
-        chosen = next((c for c in candidates if c["effect"] == after_effect), {})
-        names = EFFECTS[after_effect].param_names
-        if not intervals_given(final.get("intervals"), names) and intervals_given(chosen.get("intervals"), names):
-            est = final.get("params") or {}
-            if all(pn in est and chosen["intervals"][pn][0] <= est[pn] <= chosen["intervals"][pn][1] for pn in names):
-                final["intervals"] = chosen["intervals"]
-                final["intervals_from"] = (f"the fit on the fitting cycles ({', '.join(str(c + 1) for c in cA)}), at its "
-                                           "values: the final fit did not converge, so it gives none")
+    # 6–7. choose, estimate on all the data, and check the bounds; a choice whose estimate sits on a
+    # bound that is the limit where it becomes a known equivalent (G_tf → 1: integral action) is
+    # that equivalent, if it passed too: it is chosen instead, with its own final estimate and check
+    pool, first_demoted = passing, None
+    for _attempt in range(2):
+        selected, confidence, verdict, ambiguous = None, None, "", []
+        after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
+        if pool:
+            best = min(pool, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
+            # indistinguishable: held-out errors within twice their sampling spread of the best
+            ambiguous = [{"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd}
+                         for c, sd in indistinguishable(best, pool)]
+            if ambiguous:  # prefer the fewest parameters among the indistinguishable
+                group = [best] + [c for c in pool if c["effect"] in {a["effect"] for a in ambiguous}]
+                best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
+            confidence = best["explained_fraction"]
+            probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
+                             FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc)
+            e1, v1, fit_after = _ssr_against(probE, best["all_params"], condsAll, True)
+            after, after_params, after_effect = {"objective": e1, "vaf": v1}, best["all_params"], best["effect"]
+            if confidence >= CONFIDENT:
+                selected = best["effect"]
+                verdict = (f"{selected} explains {100 * confidence:.0f} % of the reducible error, lowers BIC by "
+                           f"{-best['delta_bic']:.0f}, the held-out cycles' error by {100 * best['heldout_gain']:.0f} %"
+                           + (f" and the held-out condition's by {100 * best['heldout_condition_gain']:.0f} %"
+                              if best.get("heldout_condition_gain") is not None else ""))
             else:
-                final["no_intervals"] = ("the final fit did not converge, so it gives none, and the intervals of the "
-                                         "fit on the fitting cycles (at its values) do not contain its estimate")
-        t = lap("final_estimate", t)
-    # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
-    # parameter on a bound of its range other than its null is standing in for something else
-    src = final if (final or {}).get("params") else best  # both carry on_bound of their params
-    reported = (src or {}).get("params") or {}
-    bound = ((src or {}).get("on_bound") or []) if selected is not None else []
-    demoted = None
-    if bound:
-        demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
-        verdict = (f"{selected} would explain {100 * confidence:.0f} % of the reducible error, but its estimate"
-                   + (" on all the data" if (final or {}).get("params") else "") + " puts "
-                   + ", ".join(f"{pn} = {reported[pn]:.4g}" for pn in bound)
-                   + " on the bound of its range: it stands in for something else; not claimed")
-        selected = None
-        after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
+                verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
+                           f"{100 * confidence:.0f} % of the reducible error: not claimed")
+        equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
+                        and any(a["effect"] in q["effects"] for a in ambiguous)]
+        # 7. the selected library effect's final estimate, on every cycle (2 on) of every condition: the
+        # splits were for choosing; the reported values use all the data (tighter by about √(7/4) on 8 cycles)
+        final = None
+        if final_refit and selected is not None and _past(deadline):
+            not_run.append(f"the final estimate of {selected} on every cycle (its values are the fit on the fitting "
+                           f"cycles')")
+        elif final_refit and selected is not None:
+            final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
+                               progress, floor * len(cA) / (len(cA) + len(cB)), deadline)
+            not_run += final.pop("not_run", [])
+            fitted_all = final.pop("all_params", None)
+            if fitted_all:
+                after_params = fitted_all
+                probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
+                                 FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
+                e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
+                after = {"objective": e1, "vaf": v1}
+            # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
+            # cycles, so wider; at its own values), said so — but only if they contain the reported
+            # estimate: an interval that excludes its own value says nothing about it (seen where the fit
+            # on A was bent, −16 % and −20 % off, and the unconverged final fit moved on to within 2 %)
+            chosen = next((c for c in candidates if c["effect"] == after_effect), {})
+            names = EFFECTS[after_effect].param_names
+            if not intervals_given(final.get("intervals"), names) and intervals_given(chosen.get("intervals"), names):
+                est = final.get("params") or {}
+                if all(pn in est and chosen["intervals"][pn][0] <= est[pn] <= chosen["intervals"][pn][1] for pn in names):
+                    final["intervals"] = chosen["intervals"]
+                    final["intervals_from"] = (f"the fit on the fitting cycles ({', '.join(str(c + 1) for c in cA)}), at its "
+                                               "values: the final fit did not converge, so it gives none")
+                else:
+                    final["no_intervals"] = ("the final fit did not converge, so it gives none, and the intervals of the "
+                                             "fit on the fitting cycles (at its values) do not contain its estimate")
+            t = lap("final_estimate", t)
+        # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
+        # parameter on a bound of its range other than its null is standing in for something else
+        src = final if (final or {}).get("params") else best  # both carry on_bound of their params
+        reported = (src or {}).get("params") or {}
+        bound = ((src or {}).get("on_bound") or []) if selected is not None else []
+        demoted = None
+        if bound:
+            demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
+            verdict = (f"{selected} would explain {100 * confidence:.0f} % of the reducible error, but its estimate"
+                       + (" on all the data" if (final or {}).get("params") else "") + " puts "
+                       + ", ".join(f"{pn} = {reported[pn]:.4g}" for pn in bound)
+                       + " on the bound of its range: it stands in for something else; not claimed")
+            selected = None
+            after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
+        if demoted is None or first_demoted is not None:
+            break
+        limits = [q for q in EQUIVALENCES if demoted["effect"] in q.get("limit", {})
+                  and set(demoted["on_bound"]) <= set(q["limit"][demoted["effect"]])]
+        twins = {o for q in limits for o in q["effects"]} - {demoted["effect"]}
+        fallback = [c for c in passing if c["effect"] in twins and not c.get("on_bound")]
+        if not fallback:
+            break
+        first_demoted, pool = demoted, fallback[:1]
+    if first_demoted is not None:
+        demoted = first_demoted
+        equivalences = [q for q in EQUIVALENCES if {demoted["effect"], pool[0]["effect"]} <= set(q["effects"])]
+        verdict = (f"{demoted['effect']} would explain it at " + ", ".join(f"{pn} = {demoted['params'][pn]:.4g}"
+                                                                          for pn in demoted["on_bound"])
+                   + f", on the bound of its range — the limit where it is its known equivalent {pool[0]['effect']}, "
+                   + "which passed too: " + (verdict if selected is not None else verdict[0].lower() + verdict[1:]))
     # 8. beyond the library
     augmentation = None
     if selected is None and augment:
