@@ -91,13 +91,33 @@ def draw_case(rng, effect, fitted, td_min):
 CONDITIONS = ("low", "med", "high")
 
 
+def sine_sum_stimulus(cond: str, period: float, seed: int, dt: float = 0.01):
+    """Another input than the BalRoom's multisines (``problems/discovery_inputs.py``): a
+    support-surface tilt of six sines (near 0.05, 0.15, 0.3, 0.55, 0.9, 1.5 Hz, on the period's
+    lines; amplitudes falling 1 → 0.15, random phases) scaled to the condition's peak tilt, a
+    10-N hip push at the period line nearest 0.25 Hz in the "med" condition only, no visual scene."""
+    from deccasadi.model.stimuli import FS_PEAK, Stimulus
+
+    n = int(round(period / dt))
+    t = np.arange(n) * dt
+    rng = np.random.default_rng(seed)
+    lines = np.maximum(1, np.round(np.array([0.05, 0.15, 0.3, 0.55, 0.9, 1.5]) * period)) / period
+    fs = sum(a * np.sin(2 * np.pi * f * t + ph)
+             for a, f, ph in zip([1, 0.8, 0.5, 0.35, 0.25, 0.15], lines, rng.uniform(0, 2 * np.pi, 6)))
+    sig = {"FS": FS_PEAK[cond] * fs / np.max(np.abs(fs))}
+    if cond == "med":
+        sig["F_h"] = 10.0 * np.sin(2 * np.pi * max(1, round(0.25 * period)) / period * t)
+    return Stimulus.from_samples(cond, t, sig, dt, period, f_max=5.0)
+
+
 def make_case(shared, payload):
     """The generated trials of a case and its truth: (trials, subject, nominal, truth, effect
     values, noise SD). A truth that falls is redrawn. ``payload``: (effect, seed) or (effect,
     seed, inputs) with inputs a dict of any of ``conditions``, ``period`` (s), ``peaks`` (of the
     visual scene and the pushes: ``model.stimuli.condition``) and ``noise_corr_time`` (s:
     exponentially correlated measurement noise) — other inputs than the zoo's own
-    (``problems/discovery_inputs.py``)."""
+    (``problems/discovery_inputs.py``), or ``tilt_sines`` (a period, s: :func:`sine_sum_stimulus`
+    instead of the BalRoom-like conditions)."""
     from deccasadi.data.io import Trial
     from deccasadi.model.body import Body
     from deccasadi.sim.synthetic import simulate_trial
@@ -112,9 +132,10 @@ def make_case(shared, payload):
         try:
             trials = []
             for i, c in enumerate(inputs.get("conditions", CONDITIONS)):
+                stim = sine_sum_stimulus(c, inputs["tilt_sines"], seed) if "tilt_sines" in inputs else None
                 t, d, m = simulate_trial(truth, body, c, 8, noise, seed * 10 + i, (effect,) if effect else (), eff,
                                          period=inputs.get("period", shared["period"]), peaks=inputs.get("peaks"),
-                                         noise_corr_time=inputs.get("noise_corr_time", 0.0))
+                                         noise_corr_time=inputs.get("noise_corr_time", 0.0), stimulus=stim)
                 trials.append(Trial(f"<{effect}:{c}>", t, d, m))
             return trials, subj, nominal, truth, eff, noise
         except FallError:

@@ -33,14 +33,16 @@ def measurement_noise(rng, shape, sd: float, corr_time: float = 0.0, dt: float =
 
 
 def simulate_trial(params, body, condition_name, cycles=8, noise=0.0, seed=0, effects=(), effect_values=None, dt=0.01,
-                   peaks=None, period=16.0, noise_corr_time=0.0, sim=None):
+                   peaks=None, period=16.0, noise_corr_time=0.0, sim=None, stimulus=None):
     """Simulate a BalRoom-like trial; returns (t, data columns, metadata) as :func:`deccasadi.data.io.write_trial`
     takes them. ``noise``: measurement noise SD (rad) on LS and TS, white or, with
-    ``noise_corr_time`` (s) > 0, exponentially correlated (:func:`measurement_noise`)."""
+    ``noise_corr_time`` (s) > 0, exponentially correlated (:func:`measurement_noise`).
+    ``stimulus``: any :class:`~deccasadi.model.stimuli.Stimulus` on the step ``dt`` instead of the
+    BalRoom-like condition (``condition_name`` then only names the trial)."""
     spec = ModelSpec(dt=dt, effects=tuple(effects))
     sim = sim if sim is not None and sim.spec == spec else Simulator(spec)
     ps = params.replace(**(effect_values or {}))
-    st = condition(condition_name, dt=dt, peaks=peaks, period=period)
+    st = stimulus if stimulus is not None else condition(condition_name, dt=dt, peaks=peaks, period=period)
     r = sim.run(ps, st, cycles)
     rng = np.random.default_rng(seed)
     LS = r.LS + measurement_noise(rng, r.LS.shape, noise, noise_corr_time, dt)
