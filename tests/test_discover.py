@@ -654,3 +654,21 @@ def test_a_known_equivalent_of_the_best_candidate_is_refitted_even_when_it_score
         assert res["demoted"]["effect"] == "torque_feedback" and res["demoted"]["on_bound"] == ["g_tf"]
         assert any(set(q["effects"]) == {"torque_feedback", "integral_control"} for q in res["equivalences"])
         assert "known equivalent integral_control" in res["verdict"]
+
+
+def test_the_sine_sum_design_has_its_lines_peak_and_rates():
+    """``discovery_inputs``' non-BalRoom design: six tilt lines on the period's grid, the
+    condition's peak tilt, the push in "med" only, and tilt rates that are the tilt's derivative
+    (checked against a finite difference: a stimulus simulated without them was once possible)."""
+    from deccasadi.model.stimuli import FS_PEAK
+
+    zoo = _zoo()
+    for cond in ("low", "med", "high"):
+        st = zoo.sine_sum_stimulus(cond, 20.0, 107)
+        fs = st.channels["FS"]
+        assert np.max(np.abs(fs)) == pytest.approx(FS_PEAK[cond], rel=1e-3)
+        X = np.abs(np.fft.rfft(fs)) / len(fs)
+        assert set(np.nonzero(X > 1e-6 * X.max())[0]) == {1, 3, 6, 11, 18, 30}
+        d = (np.roll(fs, -1) - np.roll(fs, 1)) / (2 * st.dt)
+        assert np.max(np.abs(st.channels["FS_dot"] - d)) < 2e-3 * np.max(np.abs(d))
+        assert ("F_h" in st.channels) is (cond == "med")
