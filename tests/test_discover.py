@@ -641,7 +641,7 @@ def test_a_known_equivalent_of_the_best_candidate_is_refitted_even_when_it_score
     ki = 1.6 * EFFECTS["integral_control"].moderate["ki_a"]
     trials, base = _trials("integral_control", {"ki_a": ki}, seed=5)
     res = discover(trials, fitted=FIT, base=base, n_refit=1, augment=False, run_dir=tmp_path, workers=1,
-                   final_refit=False, effects=("torque_feedback", "integral_control", "force_lag"))
+                   effects=("torque_feedback", "integral_control", "force_lag"))
     refit = {c["effect"]: c for c in res["candidates"] if "delta_bic" in c}
     assert {"torque_feedback", "integral_control"} <= set(refit), res["candidates"]
     first = [d["effect"] for d in res["ranking"] if d["library"]][0]
@@ -654,6 +654,11 @@ def test_a_known_equivalent_of_the_best_candidate_is_refitted_even_when_it_score
         assert res["demoted"]["effect"] == "torque_feedback" and res["demoted"]["on_bound"] == ["g_tf"]
         assert any(set(q["effects"]) == {"torque_feedback", "integral_control"} for q in res["equivalences"])
         assert "known equivalent integral_control" in res["verdict"]
+        # both final estimates ran, each in its own journals; the reported one is integral control's
+        assert (tmp_path / "final_0.jsonl").exists() and (tmp_path / "final_integral_control_0.jsonl").exists()
+    assert res["final"]["effect"] == "integral_control" and res["final"]["converged"]
+    lo, hi = res["final"]["intervals"]["ki_a"]
+    assert lo < ki < hi
 
 
 def test_the_sine_sum_design_has_its_lines_peak_and_rates():

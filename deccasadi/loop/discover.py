@@ -819,7 +819,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                            f"cycles')")
         elif final_refit and selected is not None:
             final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                               progress, floor * len(cA) / (len(cA) + len(cB)), deadline)
+                               progress, floor * len(cA) / (len(cA) + len(cB)), deadline,
+                               journal_tag="" if first_demoted is None else f"{after_effect}_")
             not_run += final.pop("not_run", [])
             fitted_all = final.pop("all_params", None)
             if fitted_all:
@@ -993,7 +994,7 @@ def intervals_given(iv, names) -> bool:
 
 
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
-               floor_all=None, deadline=None) -> dict:
+               floor_all=None, deadline=None, journal_tag: str = "") -> dict:
     """The chosen model refitted on every cycle (2 on) of every condition from its fit on the
     fitting cycles; if that leaves more than ``RETRY_FLOOR`` × the noise floor of the
     all-cycle averages (``floor_all``), also from the start set the base fit began from with
@@ -1002,7 +1003,8 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     reached the truth's error where the first stayed 13× above it). The lower error wins; if
     it did not converge, IPOPT continues from it (``continued``). Its values and 95 %
     intervals are reported. A start the ``deadline`` (``time.time()``) stops is named in
-    ``not_run``."""
+    ``not_run``. ``journal_tag`` prefixes its journals' names (a fallback's final fit must not
+    overwrite the first choice's)."""
     from ..fit.identifiability import analyze
     from ..fit.runner import run_tasks
 
@@ -1022,7 +1024,7 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     def run(i):
         recs = run_tasks(_refit_task, {"labels": labels, "threads": 2, "max_nfev": FINAL_MAX_NFEV}, tasks[i:i + 1],
                          workers=1, run_dir=run_dir, resume=resume, progress=progress, label="final fit",
-                         journal=f"final_{i}.jsonl", identity=(labels, FINAL_MAX_NFEV), deadline=deadline)
+                         journal=f"final_{journal_tag}{i}.jsonl", identity=(labels, FINAL_MAX_NFEV), deadline=deadline)
         if not recs:
             not_run.append(f"the final fit's start from the {labels[i][1]}")
         return recs
