@@ -350,3 +350,28 @@ def test_an_unguarded_script_gets_one_line_on_the_main_guard_instead_of_hanging(
     good = subprocess.run([sys.executable, "guarded.py"], cwd=tmp_path, env=env, capture_output=True, text=True,
                           timeout=120)
     assert good.returncode == 0 and "ran [1000000, 1000000]" in good.stdout, good.stderr[-2000:]
+
+
+@pytest.mark.parametrize("persistent", [False, True])
+def test_a_worker_killed_while_starting_fails_its_task_and_the_run_goes_on(tmp_path, persistent):
+    """A worker that dies before it has read its task (here: the first one to import the task's
+    module exits with code 3) — not the unguarded-script case — is a crashed task like a worker
+    killed during its task: recorded with the reason, the other tasks run."""
+    (tmp_path / "dying.py").write_text(
+        "import os, pathlib\n"
+        f"_m = pathlib.Path({str(tmp_path / 'died')!r})\n"
+        "if os.environ.get('RUN_PARENT', str(os.getpid())) != str(os.getpid()) and not _m.exists():\n"
+        "    _m.write_text('x')\n    os._exit(3)\n"
+        "def work(shared, i, p):\n    return {'index': i, 'success': True}\n")
+    script = ("import sys\nfrom deccasadi.fit.runner import run_tasks\nfrom dying import work\n"
+              "def main():\n"
+              "    import os\n    os.environ['RUN_PARENT'] = str(os.getpid())\n"
+              f"    recs = run_tasks(work, 'x' * 1_000_000, [(0, 1), (1, 2)], workers=1, persistent={persistent})\n"
+              "    for r in sorted(recs, key=lambda r: r['index']):\n        print(r['index'], r['success'], r.get('reason'))\n"
+              "if __name__ == '__main__':\n    main()\n")
+    (tmp_path / "run.py").write_text(script)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    r = subprocess.run([sys.executable, "run.py"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines[0] == "0 False worker process died while starting (exit code 3)" and lines[1] == "1 True None", r.stdout

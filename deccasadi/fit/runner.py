@@ -186,16 +186,21 @@ def _child(conn, fn, args):
     conn.close()
 
 
-def _send_task(conn, proc, obj):
-    """Hand a started worker its task; a worker dead before it read it (an unguarded script it
-    imported, a broken environment) stops the run with one line, rather than every task failing."""
+def _send_task(conn, proc, obj) -> bool:
+    """Hand a started worker its task: True if it took it. A worker that left because it was
+    importing an unguarded script stops the run with one line (every worker would); one dead
+    for another reason (killed) before it read its task: False, and that task is recorded as
+    crashed, as for a worker killed during its task."""
     try:
         conn.send(obj)
+        return True
     except (BrokenPipeError, EOFError, OSError):
         proc.join(timeout=5)
-        from ..errors import InputError
+        if proc.exitcode == BOOTSTRAP_EXIT:
+            from ..errors import InputError
 
-        raise InputError(STARTUP_HINT.format(code=proc.exitcode)) from None
+            raise InputError(STARTUP_HINT.format(code=proc.exitcode)) from None
+        return False
 
 
 def labelled(records, tasks, names):
@@ -401,7 +406,10 @@ def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
             proc = ctx.Process(target=_child, args=(w, fn, args), daemon=True)
             proc.start()
             w.close()
-            _send_task(r, proc, (shared, i, p))
+            if not _send_task(r, proc, (shared, i, p)):
+                r.close()
+                finish(_crashed(i, f"worker process died while starting (exit code {proc.exitcode})"))
+                continue
             active[r] = (proc, i, time.perf_counter())
         ready = wait(list(active) + [a[0].sentinel for a in active.values()], timeout=1.0)
         for conn in list(active):
@@ -456,8 +464,10 @@ def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
         proc = ctx.Process(target=_pool_worker, args=(b, fn, args), daemon=True)
         proc.start()
         b.close()
-        _send_task(a, proc, shared)
-        return a, proc
+        if _send_task(a, proc, shared):
+            return a, proc
+        a.close()
+        return None, proc
 
     try:
         while queue or busy:
@@ -466,6 +476,9 @@ def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
             while queue and len(busy) < workers:
                 conn, proc = idle.pop() if idle else spawn()
                 i, p = queue.pop(0)
+                if conn is None:  # the new worker died before it took the shared data
+                    finish(_crashed(i, f"worker process died while starting (exit code {proc.exitcode})"))
+                    continue
                 conn.send((i, p))
                 busy[conn] = (proc, i, time.perf_counter())
             ready = wait(list(busy) + [b[0].sentinel for b in busy.values()], timeout=1.0)
