@@ -1346,6 +1346,10 @@ def _identity(shared: dict) -> dict:
     return {k: v for k, v in shared.items() if k != "cache"}
 
 
+# A bin a person (or everybody) lacks is NaN and is masked by ``isfinite`` wherever it is used;
+# numpy's complex division of NaNs warns "invalid value" on the way. Quiet for the study only (a
+# file with a subset of the bins is valid input), not for other floating-point errors.
+@np.errstate(invalid="ignore")
 def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effects=FRF_EFFECTS, discover=True,
               workers=None, run_dir=None, resume=False, progress=False, executor="local", scheduler=None,
               max_iter: int = 40, group_starts: int = 2, seed: int = 0, subjects=None, prior: bool = True,
@@ -1364,18 +1368,6 @@ def frf_study(data: dict, eyes=("closed", "open"), base=None, fitted=None, effec
     pass runs no person fit (the prior needs every first-pass fit), a cut person pass reports
     the people fitted, and the population tests are then not made; ``resume`` goes on from the
     journals."""
-    # A bin a person (or everybody) lacks is NaN and is masked by ``isfinite`` wherever it is
-    # used; numpy's complex division of NaNs warns "invalid value" on the way. Quiet here only
-    # (a file with a subset of the bins is valid input), not for other floating-point errors.
-    with np.errstate(invalid="ignore"):
-        return _frf_study(data, eyes, base, fitted, effects, discover, workers, run_dir, resume, progress, executor,
-                          scheduler, max_iter, group_starts, seed, subjects, prior, prior_people, population_effects,
-                          where, max_time)
-
-
-def _frf_study(data, eyes, base, fitted, effects, discover, workers, run_dir, resume, progress, executor, scheduler,
-               max_iter, group_starts, seed, subjects, prior, prior_people, population_effects, where, max_time):
-    """:func:`frf_study` inside its floating-point state."""
     import os
     import time
 

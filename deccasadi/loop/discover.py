@@ -767,16 +767,17 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         scored = {d["effect"] for d in ranking if d["library"]}
         extra = [o for q in EQUIVALENCES if best0["effect"] in q["effects"] for o in q["effects"]
                  if o != best0["effect"] and o in scored and o not in top]
+        why = f"a known equivalent of {best0['effect']}"
         if extra and _past(deadline):
-            not_run.append("the refit of " + ", ".join(extra) + f" (a known equivalent of {best0['effect']})")
+            not_run.append("the refit of " + ", ".join(extra) + f" ({why})")
         elif extra:
             try:
                 more, ssrC0 = refit_round(extra)
             except _OutOfTime:
                 more = []
-                not_run.append("the refit of " + ", ".join(extra) + f" (a known equivalent of {best0['effect']})")
+                not_run.append("the refit of " + ", ".join(extra) + f" ({why})")
             for c in more:
-                c["refit_because"] = f"a known equivalent of {best0['effect']}"
+                c["refit_because"] = why
             candidates += more
             passing = [c for c in candidates if c.get("passes")]
     t = lap("library_refits", t)
