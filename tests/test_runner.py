@@ -375,3 +375,51 @@ def test_a_worker_killed_while_starting_fails_its_task_and_the_run_goes_on(tmp_p
     assert r.returncode == 0, r.stderr[-2000:]
     lines = r.stdout.strip().splitlines()
     assert lines[0] == "0 False worker process died while starting (exit code 3)" and lines[1] == "1 True None", r.stdout
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (dead, not yet reaped by its new parent) counts as gone
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.parametrize("persistent", [False, True])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_workers_end_when_the_run_is_killed_from_outside(tmp_path, persistent, sig):
+    """A study stopped with ``kill`` (SIGTERM skips Python's exit handlers, SIGKILL everything)
+    left its daemonic workers solving at full CPU for the rest of their tasks. Now they end with
+    the process that started them; the journal keeps what had finished."""
+    (tmp_path / "slowtasks.py").write_text(
+        "import os, pathlib, time\n"
+        "def work(shared, i, p):\n"
+        "    pathlib.Path(shared, f'pid{i}').write_text(str(os.getpid()))\n"
+        "    time.sleep(60)\n    return {'index': i, 'success': True}\n")
+    (tmp_path / "run.py").write_text(
+        "from deccasadi.fit.runner import run_tasks\nfrom slowtasks import work\n"
+        "if __name__ == '__main__':\n"
+        f"    run_tasks(work, {str(tmp_path)!r}, [(0, 1), (1, 2), (2, 3)], workers=2, persistent={persistent},\n"
+        f"              run_dir={str(tmp_path / 'run')!r})\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.Popen([sys.executable, "run.py"], cwd=tmp_path, env=env, stderr=subprocess.PIPE)
+    pidfiles = [tmp_path / "pid0", tmp_path / "pid1"]
+    t_end = time.time() + 120
+    while time.time() < t_end and not all(f.exists() and f.read_text() for f in pidfiles) and p.poll() is None:
+        time.sleep(0.1)
+    assert p.poll() is None, p.stderr.read().decode()[-2000:]
+    workers = [int(f.read_text()) for f in pidfiles]
+    assert all(_alive(w) for w in workers)
+    p.send_signal(sig)
+    p.wait(timeout=30)
+    t_end = time.time() + 15
+    while time.time() < t_end and any(_alive(w) for w in workers):
+        time.sleep(0.1)
+    left = [w for w in workers if _alive(w)]
+    for w in left:  # don't leave them to the rest of the suite
+        os.kill(w, signal.SIGKILL)
+    assert not left, f"workers {left} still running after the run's process got signal {sig.name}"
+    assert not (tmp_path / "pid2").exists()  # no task started after the run ended

@@ -25,6 +25,9 @@ import json
 import math
 import multiprocessing as mp
 import os
+import signal
+import sys
+import threading
 import time
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -178,7 +181,34 @@ STARTUP_HINT = ("a worker process died while starting (exit code {code}); if thi
                 "(Python's spawn start method)")
 
 
-def _child(conn, fn, args):
+def _die_with_parent(parent: int):
+    """A worker ends when the process that started it does, however that one ends. A daemonic
+    worker is otherwise ended only by the parent's exit handlers, which SIGTERM and SIGKILL skip:
+    a study stopped with ``kill`` left its workers solving at full CPU for the rest of their task.
+    On Linux the kernel sends the worker SIGTERM when its parent dies (``PR_SET_PDEATHSIG``; a
+    solver that holds the GIL cannot stop a thread from noticing); elsewhere a thread looks
+    once a second. A parent already gone before this ran is caught by the pid check."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    else:
+        def watch():
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _child(conn, fn, args, parent=None):
+    if parent is not None:
+        _die_with_parent(parent)
     # the task comes through the pipe, not in the process' arguments: a spawn payload larger than
     # the pipe's buffer blocks the parent for good if the child dies before reading it
     shared, index, payload = conn.recv()
@@ -403,7 +433,7 @@ def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
         while queue and len(active) < workers:
             i, p = queue.pop(0)
             r, w = ctx.Pipe(duplex=True)
-            proc = ctx.Process(target=_child, args=(w, fn, args), daemon=True)
+            proc = ctx.Process(target=_child, args=(w, fn, args, os.getpid()), daemon=True)
             proc.start()
             w.close()
             if not _send_task(r, proc, (shared, i, p)):
@@ -432,8 +462,10 @@ def _run_local_(fn, shared, todo, args, workers, finish, deadline=None):
                 finish(rec)
 
 
-def _pool_worker(conn, fn, args):
+def _pool_worker(conn, fn, args, parent=None):
     """A persistent worker: the shared data first, then (index, payload) in, record out, until None."""
+    if parent is not None:
+        _die_with_parent(parent)
     try:
         shared = conn.recv()
     except EOFError:
@@ -461,7 +493,7 @@ def _run_pool_(fn, shared, todo, args, workers, finish, deadline=None):
 
     def spawn():
         a, b = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_pool_worker, args=(b, fn, args), daemon=True)
+        proc = ctx.Process(target=_pool_worker, args=(b, fn, args, os.getpid()), daemon=True)
         proc.start()
         b.close()
         if _send_task(a, proc, shared):
