@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from deccasadi.model.stimuli import (BALROOM_HARMONICS, Multisine, condition, freiburg_tilt, freiburg_translation,
+from deccasadi.model.stimuli import (BALROOM_HARMONICS, Multisine, Stimulus, condition, freiburg_tilt, freiburg_translation,
                                prts_signal, prts_states)
 
 
@@ -105,3 +105,16 @@ def test_a_position_without_its_rates_is_refused_and_from_samples_derives_them()
     for k in ("FS_dot", "VS_dot", "VS_ddot"):
         scale = np.max(np.abs(ref.channels[k]))
         assert np.max(np.abs(st.channels[k] - ref.channels[k])) < 1e-6 * scale, k
+
+
+def test_from_samples_refuses_a_rate_an_unknown_signal_or_a_length_mismatch_in_one_line():
+    """Its rates are derived, so a rate given as a signal was a KeyError traceback before, and
+    a signal of another length than its times a numpy broadcasting error."""
+    from deccasadi.errors import InputError
+
+    t = np.arange(1600) * 0.01
+    for sig, words in [({"FS_dot": np.zeros(1600)}, "unknown signal 'FS_dot'"),
+                       ({"tilt": np.zeros(1600)}, "unknown signal 'tilt'"),
+                       ({"FS": np.zeros(800)}, r"signal FS has \(800,\) samples")]:
+        with pytest.raises(InputError, match=words):
+            Stimulus.from_samples("x", t, sig, 0.01, 16.0)

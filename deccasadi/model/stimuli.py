@@ -132,6 +132,12 @@ def balroom_design(peaks: dict | None = None, period: float = BALROOM_PERIOD) ->
     return {n: Multisine.design(harm[n], SHAPES[n], pk[n], period) for n in harm}
 
 
+#: each signal a user gives and the input channels it makes: the signal, then its rates in
+#: derivative order (a tilt's FS_dot enters the sensors; the scene's VS_dot, VS_ddot too)
+SIGNAL_CHANNELS = {"FS": ("FS", "FS_dot"), "VS": ("VS", "VS_dot", "VS_ddot"), "F_h": ("F_h",), "F_s": ("F_s",),
+                   "a_b": ("a_b",)}
+
+
 @dataclass
 class Stimulus:
     """One cycle of every input channel on the model grid, repeated for a trial.
@@ -162,7 +168,7 @@ class Stimulus:
             self.channels[k] = v
         # a position without its rates would be simulated with zero rates (the tilt's FS_dot
         # enters the vestibular and proprioceptive sensors): refuse it rather than guess
-        for pos, rates in (("FS", ("FS_dot",)), ("VS", ("VS_dot", "VS_ddot"))):
+        for pos, (_, *rates) in SIGNAL_CHANNELS.items():
             missing = [r for r in rates if r not in self.channels]
             if pos in self.channels and missing:
                 raise InputError(f"stimulus {self.name}: channel {pos} given without {', '.join(missing)}; "
@@ -190,12 +196,10 @@ class Stimulus:
     def scaled(self, **factors) -> "Stimulus":
         """A copy with channels multiplied (``FS=0`` switches tilt off; derivatives follow)."""
         ch = dict(self.channels)
-        groups = {"FS": ("FS", "FS_dot"), "VS": ("VS", "VS_dot", "VS_ddot"), "F_h": ("F_h",), "F_s": ("F_s",),
-                  "a_b": ("a_b",)}
         for g, f in factors.items():
-            if g not in groups:
-                raise InputError(f"stimulus: unknown signal {g!r}")
-            for k in groups[g]:
+            if g not in SIGNAL_CHANNELS:
+                raise InputError(f"stimulus: unknown signal {g!r}; known: {', '.join(SIGNAL_CHANNELS)}")
+            for k in SIGNAL_CHANNELS[g]:
                 if k in ch:
                     ch[k] = ch[k] * f
         return Stimulus(self.name, self.period, self.dt, ch, dict(self.meta))
@@ -227,11 +231,15 @@ class Stimulus:
         keep = freqs <= f_max + 1e-12
         ch = {}
         for key, x in signals.items():
-            X = np.fft.rfft(np.asarray(x, float)) / m
+            if key not in SIGNAL_CHANNELS:
+                raise InputError(f"stimulus {name}: unknown signal {key!r} (its rates are derived); known: "
+                                 f"{', '.join(SIGNAL_CHANNELS)}")
+            x = np.asarray(x, float)
+            if x.shape != t.shape:
+                raise InputError(f"stimulus {name}: signal {key} has {x.shape} samples, the times {t.shape}")
+            X = np.fft.rfft(x) / m
             X[~keep] = 0
-            derivs = {"FS": ("FS", "FS_dot"), "VS": ("VS", "VS_dot", "VS_ddot"), "F_h": ("F_h",), "F_s": ("F_s",),
-                      "a_b": ("a_b",)}[key]
-            for order, out in enumerate(derivs):
+            for order, out in enumerate(SIGNAL_CHANNELS[key]):
                 Y = X * (2j * np.pi * freqs) ** order
                 ch[out] = _irfft_resample(Y, n)
         return cls(name, period, dt, ch, meta or {})
