@@ -67,6 +67,12 @@ def cmd_simulate(args):
     return 0
 
 
+def _start_option(parser, what):
+    parser.add_argument("--start", default="start", metavar="PRESET|FILE",
+                        help=f"a preset (start, subject1 … subject6) or a parameter JSON file (`deccasadi params` "
+                             f"prints one; a fit's result.json is read as its params): {what} (default: start)")
+
+
 def _fit_options(args):
     opts = {"verbose": bool(getattr(args, "verbose", False))}
     if args.method == "thesis":
@@ -105,7 +111,7 @@ def cmd_fit(args):
     body = Body.from_file(args.body) if args.body else None
     res, result = run_fit(args.trials, args.out, args.starts, args.seed, args.method, args.workers, args.resume,
                           not args.quiet, args.executor, args.scheduler, body, _fit_options(args),
-                          profile=_profile_arg(args.profile))
+                          profile=_profile_arg(args.profile), start=args.start)
     print(f"{res['message']}")
     if res.get("vaf"):
         for c, v in res["vaf"].items():
@@ -183,13 +189,12 @@ def cmd_discover(args):
     kw = {}
     if args.body:
         from .model.body import Body
-        from .model.parameters import ParameterSet
 
-        kw["base"] = ParameterSet.from_preset("start", Body.from_file(args.body))
+        kw["body"] = Body.from_file(args.body)
     if args.max_time is not None:
         kw["max_time"] = args.max_time
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
-                       resume=args.resume, executor=args.executor, scheduler=args.scheduler, **kw)
+                       resume=args.resume, executor=args.executor, scheduler=args.scheduler, start=args.start, **kw)
     print(f"selected: {res['selected']}")
     print(f"  {res['verdict']}")  # why (and every caveat), as in report.md
     print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
@@ -283,8 +288,8 @@ def build_parser():
     f = sub.add_parser("fit", help="fit trial files")
     f.add_argument("trials", nargs="+", help="trial CSVs (deccasadi simulate writes them), one per condition")
     f.add_argument("--starts", type=at_least(1), default=1,
-                   help="random starts, each parameter within ±30 %% of the start preset (multistart; the best is "
-                        "reported)")
+                   help="random starts, each parameter within ±30 %% of --start (multistart; the best is reported)")
+    _start_option(f, "the values not fitted and the centre of the random starts")
     f.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     f.add_argument("--method", choices=("ipopt", "lsq_exact", "lsq_fd", "thesis"), default="ipopt",
                    help="multiple-shooting NLP (default), single-shooting least squares, or the thesis' procedure")
@@ -305,6 +310,7 @@ def build_parser():
     di = sub.add_parser("discover", help="fit, trace the residual to a missing effect, add it")
     di.add_argument("trials", nargs="+", help="trial CSVs of at least two conditions, 8 cycles or more each")
     di.add_argument("--starts", type=at_least(1), default=1, help="starts of the base fit (multistart)")
+    _start_option(di, "the centre of the base fit's random starts and every value not fitted")
     di.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
     _max_time_option(di, "refit", "the verdict names what was not evaluated")

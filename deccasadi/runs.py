@@ -14,8 +14,12 @@ __all__ = ["run_fit", "run_discover", "write_discovery_figures"]
 
 
 def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=False, progress=True,
-            executor="local", scheduler=None, body=None, options=None, identifiability=True, profile=None):
+            executor="local", scheduler=None, body=None, options=None, identifiability=True, profile=None,
+            start="start"):
     """Fit trial files and write the run directory; returns the result.
+
+    ``start``: a preset name or parameter JSON file (a fit's result.json too): the values not
+    fitted and the centre of the random starts.
 
     ``profile``: profile-likelihood intervals (``fit/profile.py``) at a converged fit, for the
     parameters the linearisation calls unreliable (``True``) or for the given names."""
@@ -25,8 +29,8 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     from .plots import save, sway_fit
     from .report import table, write_report, write_result
 
-    ensure_writable_dir(out)
-    prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec())
+    prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec(), base=start)
+    ensure_writable_dir(out)  # after the inputs are read: bad input leaves no run directory
     if profile not in (None, False, True):
         from .errors import InputError
 
@@ -80,7 +84,8 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                                          result["periodicity"], prob.spec.dt)
         osc = sentence(result["oscillation"])
     result["trials"] = [str(t) for t in trials]
-    write_result(d, result, options={"method": method, "starts": starts, "workers": workers, **(options or {})},
+    write_result(d, result, options={"method": method, "starts": starts, "start": str(start), "workers": workers,
+                                     **(options or {})},
                  seed=seed)
     rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
@@ -119,20 +124,28 @@ def failed_fits(res: dict) -> list:
 
 
 def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, workers=None, executor="local",
-                 scheduler=None, **kw) -> dict:
+                 scheduler=None, start="start", body=None, **kw) -> dict:
     """CLI entry: read trials, discover, write ``out/result.json``, figures and ``report.md``
-    (``kw`` go to :func:`discover`: fitted, base, n_refit, effects)."""
-    from .data.io import ensure_writable_dir, read_trials
+    (``kw`` go to :func:`discover`: fitted, n_refit, effects, …). ``start``: a preset name or
+    parameter JSON file, read with ``body`` (default the trials' headers') — the base fit's
+    start and every value not fitted, as ``discover``'s ``base``."""
+    from .data.io import ensure_writable_dir, read_trials, trials_body
     from .loop.discover import check_conditions
+    from .model.parameters import ParameterSet
     from .report import write_report, write_result
 
     trials = read_trials(paths)
     check_conditions(trials)  # before the run directory is made
+    named = None
+    if kw.get("base") is None:
+        named = str(start)
+        kw["base"] = ParameterSet.resolve(named, body if body is not None else trials_body(trials))
     d = ensure_writable_dir(out)
     res = discover(trials, starts=starts, seed=seed, run_dir=d, resume=resume, progress=progress, workers=workers,
                    executor=executor, scheduler=scheduler, **kw)
     figs = write_discovery_figures(res, d)
-    write_result(d, res, options={"starts": starts, **{k: v for k, v in kw.items() if k != "base"}}, seed=seed)
+    write_result(d, res, options={"starts": starts, **({"start": named} if named else {}),
+                                  **{k: v for k, v in kw.items() if k != "base"}}, seed=seed)
     write_report(d, "Discovery", discovery_report_sections(res, figs))
     return res
 

@@ -210,3 +210,55 @@ def test_guarded_ends_every_command_in_one_line(capsys):
         assert capsys.readouterr().err.splitlines() == [line]
     with pytest.raises(RuntimeError):
         guarded(raises(RuntimeError("boom")), "prog", debug=True)
+
+
+def test_start_sets_the_fits_start_from_a_preset_or_a_parameter_file(tmp_path, monkeypatch):
+    """``--start``: the random starts are drawn around the given preset or file (a fit's own
+    result.json too), read with the trials' body; recorded in the run's provenance; a start that
+    is neither a preset nor a readable file is one line, exit 2, before any fit."""
+    from deccasadi.fit.identify import IdentificationProblem
+    from deccasadi.model.parameters import FITTED
+
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    (tmp_path / "small.json").write_text(json.dumps({"height": 1.6, "mass": 55}))
+    trial = tmp_path / "low.csv"
+    assert main(["simulate", "--condition", "low", "--cycles", "3", "--body", str(tmp_path / "small.json"),
+                 "--out", str(trial)]) == 0
+    thesis = ["--method", "thesis", "--thesis-i", "2", "--thesis-j", "1", "--thesis-k", "1", "--thesis-l", "0",
+              "--quiet", "--workers", "1"]
+    (tmp_path / "s4.json").write_text(json.dumps({n: PRESETS["subject4"][n] for n in FITTED}))
+    for start, centre in (("subject3", PRESETS["subject3"]), (str(tmp_path / "s4.json"), PRESETS["subject4"])):
+        out = tmp_path / f"run_{len(start)}"
+        assert main(["fit", str(trial), *thesis, "--start", start, "--out", str(out)]) == 0
+        res = json.loads((out / "result.json").read_text())
+        assert res["provenance"]["options"]["start"] == start
+        drawn = json.loads((out / "starts.jsonl").read_text().splitlines()[0])["start"]
+        ratio = {n: drawn[n] / centre[n] for n in FITTED}
+        assert all(0.7 - 1e-9 <= r <= 1.3 + 1e-9 for r in ratio.values()), ratio
+    # a fit's result.json is a start; with the trials' body (mgh-scaled bounds resolved against it)
+    prob = IdentificationProblem.from_trials([trial], base=str(out / "result.json"))
+    assert prob.base.body.height == 1.6
+    assert all(prob.base[n] == pytest.approx(res["params"][n]) for n in FITTED)
+    # discover hands the start to discovery read with the trials' body
+    import deccasadi.runs as runs
+
+    seen = {}
+
+    def stop(trials, **kw):
+        seen.update(kw)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runs, "discover", stop)
+    paths = []
+    for c in ("low", "med"):
+        paths.append(tmp_path / f"{c}8.csv")
+        assert main(["simulate", "--condition", c, "--cycles", "8", "--body", str(tmp_path / "small.json"),
+                     "--out", str(paths[-1])]) == 0
+    with pytest.raises(KeyboardInterrupt):
+        runs.run_discover(paths, tmp_path / "disc", start="subject5", progress=False)
+    assert seen["base"].body.height == 1.6 and all(seen["base"][n] == PRESETS["subject5"][n] for n in FITTED)
+    for cmd in (["fit", str(trial)], ["discover", *map(str, paths)]):
+        r = run(*cmd, "--start", "subject9", "--quiet", "--out", str(tmp_path / "bad"))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+        assert "subject9: neither a preset" in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "bad").exists()

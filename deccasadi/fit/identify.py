@@ -150,7 +150,9 @@ class IdentificationProblem:
     @classmethod
     def from_trials(cls, paths, body=None, spec=None, **kw) -> "IdentificationProblem":
         """From trial files (``io.py``); the body comes from the files' headers if not given
-        (they must agree)."""
+        (they must agree). ``base``: the start (every value not fitted, and the centre of the
+        random starts) as a ParameterSet, or a preset name or parameter JSON file read with that
+        body (default the ``start`` preset)."""
         from ..data.io import read_trials, trials_body
 
         trials = read_trials(paths, unweighted=[k for k, w in (kw.get("weights") or {}).items() if w == 0])
@@ -158,8 +160,8 @@ class IdentificationProblem:
         if body is None:
             body = trials_body(trials)
         base = kw.pop("base", None)
-        if base is None:
-            base = ParameterSet.from_preset("start", body)
+        if base is None or isinstance(base, (str, os.PathLike)):
+            base = ParameterSet.resolve(str(base or "start"), body)
         elif body is not None:
             base = base.with_body(body)
         conds = [tr.fit_condition(spec.dt, kw.get("skip", 1)) for tr in trials]
