@@ -35,6 +35,21 @@ def cmd_params(args):
     return 0
 
 
+def _explicit_effects(items) -> dict:
+    """--effect items → {effect: {parameter: value given}} (a bare name gives none: the caller
+    decides where its values start)."""
+    from .model.effects import parse_effect_arg
+
+    out = {}
+    for it in items or []:
+        n, vals = parse_effect_arg(it)
+        if n in out:
+            raise InputError(f"--effect {n} given twice")
+        given = {kv.partition("=")[0].strip() for kv in it.partition(":")[2].split(",") if kv.strip()}
+        out[n] = {k: v for k, v in vals.items() if k in given}
+    return out
+
+
 def _effects_from_args(items):
     from .model.effects import parse_effect_arg
 
@@ -111,7 +126,9 @@ def cmd_fit(args):
     body = Body.from_file(args.body) if args.body else None
     res, result = run_fit(args.trials, args.out, args.starts, args.seed, args.method, args.workers, args.resume,
                           not args.quiet, args.executor, args.scheduler, body, _fit_options(args),
-                          profile=_profile_arg(args.profile), start=args.start)
+                          profile=_profile_arg(args.profile), start=args.start,
+                          fitted=None if args.fitted is None else [x.strip() for x in args.fitted.split(",") if x.strip()],
+                          effects=_explicit_effects(args.effect))
     print(f"{res['message']}")
     if res.get("vaf"):
         for c, v in res["vaf"].items():
@@ -290,6 +307,13 @@ def build_parser():
     f.add_argument("--starts", type=at_least(1), default=1,
                    help="random starts, each parameter within ±30 %% of --start (multistart; the best is reported)")
     _start_option(f, "the values not fitted and the centre of the random starts")
+    f.add_argument("--effect", action="append", metavar="NAME[:PARAM=VALUE,...]",
+                   help="switch a library effect on in the fitted model (repeatable; e.g. the one discover named); "
+                        "its parameters are fitted from the values given, else the --start file's, else its moderate "
+                        "magnitude")
+    f.add_argument("--fitted", metavar="NAMES",
+                   help="comma-separated parameters to fit (default: the 22 of Table AI and the --effect parameters); "
+                        "the others keep their --start values")
     f.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     f.add_argument("--method", choices=("ipopt", "lsq_exact", "lsq_fd", "thesis"), default="ipopt",
                    help="multiple-shooting NLP (default), single-shooting least squares, or the thesis' procedure")

@@ -15,11 +15,14 @@ __all__ = ["run_fit", "run_discover", "write_discovery_figures"]
 
 def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=False, progress=True,
             executor="local", scheduler=None, body=None, options=None, identifiability=True, profile=None,
-            start="start"):
+            start="start", fitted=None, effects=None):
     """Fit trial files and write the run directory; returns the result.
 
     ``start``: a preset name or parameter JSON file (a fit's result.json too): the values not
-    fitted and the centre of the random starts.
+    fitted and the centre of the random starts. ``effects``: {library effect: {parameter:
+    value}} switched on in the fitted model; a parameter not given starts at the start file's
+    value if it has one, else at the effect's moderate magnitude. ``fitted``: the parameters
+    fitted (default the 22 of Table AI and the effects' parameters).
 
     ``profile``: profile-likelihood intervals (``fit/profile.py``) at a converged fit, for the
     parameters the linearisation calls unreliable (``True``) or for the given names."""
@@ -29,7 +32,23 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     from .plots import save, sway_fit
     from .report import table, write_report, write_result
 
-    prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec(), base=start)
+    from .model.effects import EFFECTS
+    from .model.parameters import FITTED, check_fitted
+
+    effects = dict(effects or {})
+    fitted = check_fitted(fitted, "--fitted", default=FITTED + tuple(p for e in effects for p in EFFECTS[e].param_names))
+    for n in fitted:
+        owner = next((e for e, eff in EFFECTS.items() if n in eff.param_names), None)
+        if owner is not None and owner not in effects:
+            from .errors import InputError
+
+            raise InputError(f"--fitted: {n!r} is a parameter of the effect {owner}, which is off; switch it on with "
+                             f"--effect {owner}")
+    prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec(effects=tuple(effects)), base=start,
+                                             fitted=fitted)
+    given = {p: v for e, vals in effects.items() for p, v in {**EFFECTS[e].moderate, **vals}.items()
+             if p in vals or p not in prob.base.overrides}
+    prob.base = prob.base.replace(**given)
     ensure_writable_dir(out)  # after the inputs are read: bad input leaves no run directory
     if profile not in (None, False, True):
         from .errors import InputError
@@ -81,11 +100,13 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
         from .model.effects import LIBRARY
 
         result["oscillation"] = diagnose(prob.trials, prob.conditions, prob.params(res["params"]), list(LIBRARY),
-                                         result["periodicity"], prob.spec.dt)
+                                         result["periodicity"], prob.spec.dt, base_effects=prob.spec.effects)
         osc = sentence(result["oscillation"])
     result["trials"] = [str(t) for t in trials]
     write_result(d, result, options={"method": method, "starts": starts, "start": str(start), "workers": workers,
-                                     **(options or {})},
+                                     "fitted": list(prob.fitted), "effects": {e: {p: prob.base[p] for p in
+                                                                                 EFFECTS[e].param_names}
+                                                                             for e in effects}, **(options or {})},
                  seed=seed)
     rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [

@@ -262,3 +262,27 @@ def test_start_sets_the_fits_start_from_a_preset_or_a_parameter_file(tmp_path, m
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
         assert "subject9: neither a preset" in r.stderr and "Traceback" not in r.stderr
         assert not (tmp_path / "bad").exists()
+
+
+def test_fit_with_an_effect_switched_on_recovers_its_parameter(tmp_path, monkeypatch):
+    """``deccasadi fit --effect force_lag --fitted ...``: the model fitted has the effect (its
+    parameter fitted from the moderate 60 ms), so data made with a 120-ms force lag give it back;
+    the effect and fitted names are in the provenance. A fitted effect parameter whose effect
+    is off, or an unknown effect: one line, exit 2, no run directory."""
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    trial = tmp_path / "fl.csv"
+    assert main(["simulate", "--params", "subject2", "--condition", "low", "--cycles", "3", "--noise", "1e-4",
+                 "--effect", "force_lag:tau_f=0.12", "--out", str(trial)]) == 0
+    out = tmp_path / "run"
+    assert main(["fit", str(trial), "--start", "subject2", "--effect", "force_lag", "--fitted", "g_ls,g_fs,tau_f,td_a",
+                 "--quiet", "--workers", "1", "--out", str(out)]) == 0
+    res = json.loads((out / "result.json").read_text())
+    assert res["success"] and abs(res["params"]["tau_f"] / 0.12 - 1) < 0.01, res["params"]
+    opts = res["provenance"]["options"]
+    assert opts["effects"] == {"force_lag": {"tau_f": 0.06}} and opts["fitted"] == ["g_ls", "g_fs", "tau_f", "td_a"]
+    for extra, words in ((["--fitted", "g_ls,tau_f"], "--fitted: 'tau_f' is a parameter of the effect force_lag"),
+                         (["--effect", "force_lagg"], "force_lagg")):
+        r = run("fit", str(trial), *extra, "--quiet", "--out", str(tmp_path / "bad"))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+        assert words in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "bad").exists()

@@ -78,6 +78,21 @@ def test_the_diagnosis_names_the_effect_that_makes_the_oscillation(oscillating):
     assert "activation_lag" in text and "lower bound" in text
 
 
+def test_an_effect_the_fitted_model_has_is_part_of_its_base_loop_not_grown(oscillating):
+    """A fit with ``--effect activation_lag`` diagnosed at the truth: the lag is in the base's
+    loop (its least-stable mode on the unit circle at the line: the base makes the oscillation)
+    and not among the candidates grown; without ``base_effects`` the same values are ignored by
+    a loop without the lag (stable)."""
+    truth, tr = oscillating
+    per = cycle_variation([tr])
+    conds = [tr.fit_condition(0.01, 1)]
+    with_lag = osc.diagnose([tr], conds, truth.replace(**LAG), list(LIBRARY), per, base_effects=("activation_lag",))
+    assert with_lag["base_mode"]["resonant"] and abs(with_lag["base_mode"]["rho"] - 1) < 0.01, with_lag["base_mode"]
+    assert all(o["effect"] != "activation_lag" for o in with_lag["onsets"])
+    without = osc.diagnose([tr], conds, truth.replace(**LAG), list(LIBRARY), per)
+    assert without["base_mode"]["rho"] < 0.995 and "activation_lag" in without["consistent"]
+
+
 def test_no_diagnosis_for_periodic_cycles_or_broadband_change():
     """Periodic cycles: no diagnosis. Cycles that change without a line (a measurement noise
     correlated over 50 ms, flagged as not periodic by the cycle variation): none either."""

@@ -176,12 +176,13 @@ def onset(lin, effect, direction, base_params, gains, grid: int = 30, iters: int
 
 
 def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: float = 0.01,
-             tol: float = FREQ_TOL) -> dict | None:
+             tol: float = FREQ_TOL, base_effects=()) -> dict | None:
     """The Hopf-onset diagnosis of the module docstring, or None when the cycles are periodic
     (or cannot be told) or their change is not a line (``PEAK_SHARE``) that lasts (``SUSTAINED``:
     a transient from the start, e.g. integral control's slow mode settling, is none). ``conds``:
     the trials' fit conditions (for the stimulus of the oscillating one); ``effects``: the library
-    candidates to grow."""
+    candidates to grow; ``base_effects``: the effects the fitted model already has on (a fit
+    with ``--effect``), part of its loop, not grown."""
     from ..model.dec import ModelSpec
     from ..model.linear import LinearizedLoop, statistical_gains
     from ..sim.simulator import Simulator
@@ -191,7 +192,8 @@ def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: 
     peak = oscillation_peak(trials)
     if peak is None or peak["share"] < PEAK_SHARE or (peak["sustained"] is not None and peak["sustained"] < SUSTAINED):
         return None
-    spec = ModelSpec(dt=dt)
+    base_effects = tuple(base_effects)
+    spec = ModelSpec(dt=dt, effects=base_effects)
     try:
         sim = Simulator(spec).run(base_params, conds[peak["trial"]].stimulus, 2, signals=True)
     except FallError:
@@ -207,9 +209,9 @@ def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: 
     onsets = []
     for e in effects:
         dirs = _directions(e)
-        if not any(st for _, st, _ in dirs):
+        if e in base_effects or not any(st for _, st, _ in dirs):
             continue
-        lin = LinearizedLoop(ModelSpec(dt=dt, effects=(e,)))
+        lin = LinearizedLoop(ModelSpec(dt=dt, effects=base_effects + (e,)))
         for d in dirs:
             o = onset(lin, e, d, base_params, gains)
             o["consistent"] = bool(o["scale"] is not None and o["scale"] >= MIN_SCALE and o["mode_hz"] > 0
