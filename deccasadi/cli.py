@@ -210,6 +210,9 @@ def cmd_discover(args):
         kw["body"] = Body.from_file(args.body)
     if args.max_time is not None:
         kw["max_time"] = args.max_time
+    for opt, key in (("fitted", "fitted"), ("candidates", "effects")):
+        if getattr(args, opt) is not None:
+            kw[key] = [x.strip() for x in getattr(args, opt).split(",") if x.strip()]
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
                        resume=args.resume, executor=args.executor, scheduler=args.scheduler, start=args.start, **kw)
     print(f"selected: {res['selected']}")
@@ -335,6 +338,11 @@ def build_parser():
     di.add_argument("trials", nargs="+", help="trial CSVs of at least two conditions, 8 cycles or more each")
     di.add_argument("--starts", type=at_least(1), default=1, help="starts of the base fit (multistart)")
     _start_option(di, "the centre of the base fit's random starts and every value not fitted")
+    di.add_argument("--fitted", metavar="NAMES",
+                    help="comma-separated base parameters to fit (default: the 22 of Table AI)")
+    di.add_argument("--candidates", metavar="EFFECTS",
+                    help="comma-separated library effects to try (default: the library); the augmentations are tried "
+                         "when none explains the residual")
     di.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     di.add_argument("--body", help="body JSON for all trials (default: the trials' headers, or Winter's 1.70 m, 68 kg)")
     _max_time_option(di, "refit", "the verdict names what was not evaluated")

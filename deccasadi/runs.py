@@ -151,12 +151,13 @@ def run_discover(paths, out, starts=1, seed=0, progress=True, resume=False, work
     parameter JSON file, read with ``body`` (default the trials' headers') — the base fit's
     start and every value not fitted, as ``discover``'s ``base``."""
     from .data.io import ensure_writable_dir, read_trials, trials_body
-    from .loop.discover import check_conditions
+    from .loop.discover import check_choices, check_conditions
     from .model.parameters import ParameterSet
     from .report import write_report, write_result
 
+    check_choices(kw.get("fitted"), kw.get("effects"))  # bad input before the run directory is made
     trials = read_trials(paths)
-    check_conditions(trials)  # before the run directory is made
+    check_conditions(trials)
     named = None
     if kw.get("base") is None:
         named = str(start)

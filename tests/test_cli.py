@@ -286,3 +286,33 @@ def test_fit_with_an_effect_switched_on_recovers_its_parameter(tmp_path, monkeyp
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
         assert words in r.stderr and "Traceback" not in r.stderr
         assert not (tmp_path / "bad").exists()
+
+
+def test_discover_fitted_and_candidates_reach_discovery_and_bad_ones_are_one_line(tmp_path, monkeypatch):
+    """``discover --fitted … --candidates …`` hands both to discovery; an effect parameter among
+    the base's fitted ones, an unknown or augmentation candidate: one line, exit 2, no run
+    directory (checked before the trials are read)."""
+    import deccasadi.runs as runs
+
+    paths = []
+    for c in ("low", "med"):
+        paths.append(tmp_path / f"{c}.csv")
+        assert main(["simulate", "--condition", c, "--cycles", "8", "--out", str(paths[-1])]) == 0
+    seen = {}
+
+    def stop(trials, **kw):
+        seen.update(kw)
+        return 0
+
+    monkeypatch.setattr(runs, "run_discover", lambda *a, **kw: stop(a, **kw) or {"selected": None, "verdict": ""})
+    assert main(["discover", *map(str, paths), "--fitted", "g_ls, g_fs", "--candidates", "force_lag,tilt_scale",
+                 "--quiet", "--out", str(tmp_path / "d")]) == 0
+    assert seen["fitted"] == ["g_ls", "g_fs"] and seen["effects"] == ["force_lag", "tilt_scale"]
+    monkeypatch.undo()
+    for extra, words in ((["--fitted", "g_ls,tau_f"], "'tau_f' is a parameter of the effect force_lag"),
+                         (["--candidates", "force_lagg"], "did you mean 'force_lag'?"),
+                         (["--candidates", "aug_static_ankle_actuator"], "is an augmentation")):
+        r = run("discover", *map(str, paths), *extra, "--quiet", "--out", str(tmp_path / "bad"))
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+        assert words in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "bad").exists()

@@ -474,6 +474,34 @@ def check_conditions(trials) -> None:
                          f"test each candidate on data it was not fitted to); got one ({trials[0].condition})")
 
 
+def check_choices(fitted=None, effects=None) -> tuple[tuple, tuple]:
+    """discover's ``fitted`` (default the 22 of Table AI) and ``effects`` (the candidates,
+    default the library) checked, with one-line errors: registry names, no effect parameter
+    among the base's fitted ones, candidates that are effects of the model (not the aug_*
+    augmentations, which are tried by themselves)."""
+    from ..model.effects import check_effect_name
+    from ..model.parameters import FITTED as FITTED_ALL
+    from ..model.parameters import REGISTRY, check_fitted
+
+    fitted = check_fitted(fitted, "discover: fitted", default=FITTED_ALL)
+    for n in fitted:
+        if REGISTRY[n].effect:
+            raise InputError(f"discover: fitted: {n!r} is a parameter of the effect {REGISTRY[n].effect}; the base "
+                             "model is fitted without effects (name the effect among the candidates)")
+    if effects is None:
+        return fitted, tuple(LIBRARY)
+    if isinstance(effects, str):
+        effects = (effects,)
+    lib = tuple(check_effect_name(e, "discover: candidates") for e in effects)
+    if not lib:
+        raise InputError("discover: candidates is empty (leave it out for the library)")
+    aug = [e for e in lib if e in AUGMENTATIONS]
+    if aug:
+        raise InputError(f"discover: candidates: {aug[0]!r} is an augmentation; they are tried by themselves when no "
+                         "candidate explains the residual")
+    return fitted, lib
+
+
 def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=None, augment: bool = True,
              n_augment: int = 2, run_dir=None, resume=False, progress=False, workers=None, base_start=None,
              dt: float = 0.01, fitted=None, base=None, executor="local", scheduler=None, final_refit: bool = True,
@@ -496,7 +524,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     """
     from ..fit.identify import fit
     from ..fit.runner import run_tasks
-    from ..model.parameters import FITTED as FITTED_ALL
     from ..model.parameters import ParameterSet
     from .oscillation import diagnose as diagnose_oscillation
     from .oscillation import sentence as oscillation_sentence
@@ -505,6 +532,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     trials = list(trials)
     if not trials:
         raise InputError("discover: no trials given")
+    FITTED, lib = check_choices(fitted, effects)
     deadline = deadline_after(max_time, "discover")
     if all(isinstance(t, (str, os.PathLike)) for t in trials):
         trials = read_trials(trials)
@@ -527,7 +555,6 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     condsB = _conditions(trials, dt, cB)
     condsAll = _conditions(trials, dt, None)
     start_set = base if base is not None else ParameterSet.from_preset("start", trials_body(trials))
-    FITTED = tuple(fitted) if fitted else FITTED_ALL
     # the held-out condition: the largest support-surface tilt
     amp = [float(np.max(np.abs(c.stimulus.channels.get("FS", np.zeros(1))))) for c in condsAll]
     ic = int(np.argmax(amp))  # two or more conditions (check_conditions)
@@ -552,7 +579,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     floor = float(sum(sigma2_rel.values()))
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
-    lib = list(effects or LIBRARY)
+    lib = list(lib)
     # a self-sustained oscillation in the cycles: which library effect makes the loop oscillate so
     oscillation = diagnose_oscillation(trials, condsAll, base_params, lib, periodicity, dt)
     if oscillation is not None:
