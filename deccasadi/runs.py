@@ -33,13 +33,13 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     from .report import table, write_report, write_result
 
     from .model.effects import EFFECTS
-    from .model.parameters import FITTED, check_fitted
+    from .model.parameters import FITTED, REGISTRY, check_fitted
 
     effects = dict(effects or {})
     fitted = check_fitted(fitted, "--fitted", default=FITTED + tuple(p for e in effects for p in EFFECTS[e].param_names))
     for n in fitted:
-        owner = next((e for e, eff in EFFECTS.items() if n in eff.param_names), None)
-        if owner is not None and owner not in effects:
+        owner = REGISTRY[n].effect
+        if owner and owner not in effects:
             from .errors import InputError
 
             raise InputError(f"--fitted: {n!r} is a parameter of the effect {owner}, which is off; switch it on with "
