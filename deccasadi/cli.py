@@ -216,6 +216,12 @@ def cmd_discover(args):
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
                        resume=args.resume, executor=args.executor, scheduler=args.scheduler, start=args.start, **kw)
     print(f"selected: {res['selected']}")
+    fin = res.get("final") or {}
+    if res.get("selected") and fin.get("params"):  # its estimate on all the data, with the 95 % intervals
+        iv = fin.get("intervals") or {}
+        print("  " + "; ".join(f"{pn} = {v:.4g}" + (f" (95 % {iv[pn][0]:.4g} … {iv[pn][1]:.4g})"
+                                                     if isinstance(iv.get(pn), list) else " (no interval)")
+                               for pn, v in fin["params"].items()))
     print(f"  {res['verdict']}")  # why (and every caveat), as in report.md
     print(f"wrote {Path(args.out) / 'result.json'} and {Path(args.out) / 'report.md'}")
     return 0

@@ -288,10 +288,11 @@ def test_fit_with_an_effect_switched_on_recovers_its_parameter(tmp_path, monkeyp
         assert not (tmp_path / "bad").exists()
 
 
-def test_discover_fitted_and_candidates_reach_discovery_and_bad_ones_are_one_line(tmp_path, monkeypatch):
-    """``discover --fitted … --candidates …`` hands both to discovery; an effect parameter among
-    the base's fitted ones, an unknown or augmentation candidate: one line, exit 2, no run
-    directory (checked before the trials are read)."""
+def test_discover_fitted_and_candidates_reach_discovery_and_bad_ones_are_one_line(tmp_path, monkeypatch, capsys):
+    """``discover --fitted … --candidates …`` hands both to discovery, and the console shows the
+    selected effect's estimate with its interval; an effect parameter among the base's fitted
+    ones, an unknown or augmentation candidate: one line, exit 2, no run directory (checked
+    before the trials are read)."""
     import deccasadi.runs as runs
 
     paths = []
@@ -304,10 +305,14 @@ def test_discover_fitted_and_candidates_reach_discovery_and_bad_ones_are_one_lin
         seen.update(kw)
         return 0
 
-    monkeypatch.setattr(runs, "run_discover", lambda *a, **kw: stop(a, **kw) or {"selected": None, "verdict": ""})
+    found = {"selected": "torque_feedback", "verdict": "v",
+             "final": {"params": {"g_tf": 0.2843, "tau_tf": 3.483}, "intervals": {"g_tf": [0.1373, 0.5885]}}}
+    monkeypatch.setattr(runs, "run_discover", lambda *a, **kw: stop(a, **kw) or found)
+    capsys.readouterr()
     assert main(["discover", *map(str, paths), "--fitted", "g_ls, g_fs", "--candidates", "force_lag,tilt_scale",
                  "--quiet", "--out", str(tmp_path / "d")]) == 0
     assert seen["fitted"] == ["g_ls", "g_fs"] and seen["effects"] == ["force_lag", "tilt_scale"]
+    assert "  g_tf = 0.2843 (95 % 0.1373 … 0.5885); tau_tf = 3.483 (no interval)\n" in capsys.readouterr().out
     monkeypatch.undo()
     for extra, words in ((["--fitted", "g_ls,tau_f"], "'tau_f' is a parameter of the effect force_lag"),
                          (["--candidates", "force_lagg"], "did you mean 'force_lag'?"),
