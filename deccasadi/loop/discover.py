@@ -87,8 +87,11 @@ BIC_MARGIN = 10.0
 HELDOUT_GAIN = 0.10
 CONFIDENT = 0.75
 #: a refit (candidate on A, or the final fit) leaving more than this multiple of the noise floor
-#: is run again from the start set with the effect at its values (docs/model.md, "Discovery")
-RETRY_FLOOR = 1.5
+#: is run again from the start set with the effect at its values (docs/model.md, "Discovery"):
+#: at the truth the error is within 0.92–1.07× the floor on every periodic zoo case of two zoos
+#: (38), and a fitted optimum lies below the truth's error, so more than 1.15× is a fit that has
+#: not reached it (1.5 let an end at 1.42× stand, the lag 5 % off with an interval missing it)
+RETRY_FLOOR = 1.15
 #: function evaluations of the final fit's Gauss-Newton first start (single shooting)
 FINAL_MAX_NFEV = 30
 #: the options of a refit that starts at the converged base fit (with the candidate's score
