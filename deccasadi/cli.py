@@ -35,6 +35,11 @@ def cmd_params(args):
     return 0
 
 
+def _names(value):
+    """A comma-separated option → its names (None stays None)."""
+    return None if value is None else [x.strip() for x in value.split(",") if x.strip()]
+
+
 def _explicit_effects(items) -> dict:
     """--effect items → {effect: {parameter: value given}} (a bare name gives none: the caller
     decides where its values start)."""
@@ -42,25 +47,19 @@ def _explicit_effects(items) -> dict:
 
     out = {}
     for it in items or []:
-        n, vals = parse_effect_arg(it)
+        n, given = parse_effect_arg(it, defaults=False)
         if n in out:
             raise InputError(f"--effect {n} given twice")
-        given = {kv.partition("=")[0].strip() for kv in it.partition(":")[2].split(",") if kv.strip()}
-        out[n] = {k: v for k, v in vals.items() if k in given}
+        out[n] = given
     return out
 
 
 def _effects_from_args(items):
-    from .model.effects import parse_effect_arg
+    """--effect items → (names, {parameter: value}), a parameter not given at its moderate magnitude."""
+    from .model.effects import EFFECTS
 
-    names, vals = [], {}
-    for it in items or []:
-        n, v = parse_effect_arg(it)
-        if n in names:
-            raise InputError(f"--effect {n} given twice")
-        names.append(n)
-        vals.update(v)
-    return tuple(names), vals
+    given = _explicit_effects(items)
+    return tuple(given), {k: v for n, g in given.items() for k, v in {**EFFECTS[n].moderate, **g}.items()}
 
 
 def cmd_simulate(args):
@@ -113,7 +112,7 @@ def _run_dir(args):
 def _profile_arg(value):
     if value is None:
         return None
-    return True if value == "unreliable" else [n.strip() for n in value.split(",") if n.strip()]
+    return True if value == "unreliable" else _names(value)
 
 
 def cmd_fit(args):
@@ -127,7 +126,7 @@ def cmd_fit(args):
     res, result = run_fit(args.trials, args.out, args.starts, args.seed, args.method, args.workers, args.resume,
                           not args.quiet, args.executor, args.scheduler, body, _fit_options(args),
                           profile=_profile_arg(args.profile), start=args.start,
-                          fitted=None if args.fitted is None else [x.strip() for x in args.fitted.split(",") if x.strip()],
+                          fitted=_names(args.fitted),
                           effects=_explicit_effects(args.effect))
     print(f"{res['message']}")
     if res.get("vaf"):
@@ -212,7 +211,7 @@ def cmd_discover(args):
         kw["max_time"] = args.max_time
     for opt, key in (("fitted", "fitted"), ("candidates", "effects")):
         if getattr(args, opt) is not None:
-            kw[key] = [x.strip() for x in getattr(args, opt).split(",") if x.strip()]
+            kw[key] = _names(getattr(args, opt))
     res = run_discover(args.trials, args.out, starts=args.starts, seed=args.seed, progress=not args.quiet,
                        resume=args.resume, executor=args.executor, scheduler=args.scheduler, start=args.start, **kw)
     print(f"selected: {res['selected']}")
@@ -232,12 +231,12 @@ def cmd_fit_frf(args):
 
     args.resume = _run_dir(args)
     eyes = ("closed", "open") if args.eyes == "both" else (args.eyes,)
-    subjects = [x.strip() for x in args.subjects.split(",") if x.strip()] if args.subjects else None
+    subjects = _names(args.subjects) if args.subjects else None
     fitted = None
     if args.fitted is not None:
         from .model.parameters import check_fitted
 
-        fitted = check_fitted([x.strip() for x in args.fitted.split(",") if x.strip()], "--fitted")
+        fitted = check_fitted(_names(args.fitted), "--fitted")
     res = run_fit_frf(args.frfs, args.out, eyes=eyes, discover=args.discover, subjects=subjects, workers=args.workers,
                       resume=args.resume, progress=not args.quiet, executor=args.executor, scheduler=args.scheduler,
                       fitted=fitted, prior=not args.no_prior, max_time=args.max_time)

@@ -582,15 +582,16 @@ def check_effect_name(name, where: str) -> str:
     return name
 
 
-def parse_effect_arg(arg: str) -> tuple[str, dict]:
+def parse_effect_arg(arg: str, defaults: bool = True) -> tuple[str, dict]:
     """``NAME`` or ``NAME:PARAM=VALUE[,PARAM=VALUE]`` → (name, {param: value}).
 
-    A bare name takes the effect's moderate magnitude.
+    A parameter not given takes the effect's moderate magnitude (``defaults=False``: only the
+    values given, for a caller that decides where the others start).
     """
     name, _, rest = arg.partition(":")
     name = check_effect_name(name.strip(), "--effect")
     e = EFFECTS[name]
-    vals = dict(e.moderate)
+    vals = dict(e.moderate) if defaults else {}
     if rest:
         for item in rest.split(","):
             k, eq, v = item.partition("=")
