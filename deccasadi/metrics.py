@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["vaf", "error_vector", "e_tot", "robust_sd", "nanmean_stack"]
+__all__ = ["vaf", "error_vector", "cycle_error_vector", "e_tot", "robust_sd", "nanmean_stack"]
 
 
 def vaf(sim, meas) -> float:
@@ -38,6 +38,28 @@ def error_vector(sim: dict, meas: dict, weights=None, relative: bool = True) -> 
         if relative:
             d = d / np.linalg.norm(meas[k])
         parts.append(w[k] * d)
+    return np.concatenate(parts)
+
+
+def cycle_error_vector(sim, cond, weights=None, relative: bool = True) -> np.ndarray:
+    """The per-cycle error of one condition (``BalRoomObjective(per_cycle=True)``, at every
+    step): each measured cycle of ``cond.cycles`` against the same cycle of the simulation
+    ``sim``, one offset per signal over all of them, weighted w/(‖ȳ‖√K) with ȳ the measured
+    average — so that Σ r² = (1/K) Σ_k ‖m_k − y_k‖²/‖ȳ‖² per signal."""
+    w = {"LS": 1.0, "TS": 1.0, **(weights or {})}
+    idx = list(cond.cycles["indices"])
+    n = cond.stimulus.n
+    parts = []
+    for k in ("LS", "TS"):
+        y = np.asarray(cond.cycles[k], float)
+        m = np.asarray(getattr(sim, k), float)[:sim.cycles * n].reshape(sim.cycles, n)[idx]
+        d = (m - m.mean()) - (y - y.mean())
+        if w[k] == 0:
+            parts.append(np.zeros(d.size))
+            continue
+        if relative:
+            d = d / (np.linalg.norm(cond.measured[k]) * np.sqrt(len(idx)))
+        parts.append(w[k] * d.ravel())
     return np.concatenate(parts)
 
 

@@ -89,6 +89,7 @@ def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path)
     for k in ("baseline", "residual", "ranking", "selected", "after", "params", "augmentation", "indistinguishable"):
         assert k in res
     assert res["selected"] == "force_lag", res["verdict"]
+    assert res["criterion"]["compared"] == "cycle averages"  # periodic data: the thesis' objective
     chosen = [c for c in res["candidates"] if c["effect"] == "force_lag"][0]
     assert abs(chosen["params"]["tau_f"] / tau - 1) < 0.1
     assert chosen["heldout_condition_gain"] > 0.5 and chosen["heldout_gain"] > 0.5
@@ -103,8 +104,10 @@ def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path)
     assert fin["effect"] == "force_lag" and fin["params_start"]["tau_f"] == chosen["params"]["tau_f"]
     # the lower of the final fits' ends (no more than 0.1 % above the start point: the same point; a
     # converged end within 0.1 % of the lowest preferred); the second start only when the first leaves
-    # more than 1.5x the noise floor; a continuation from the chosen end only when that did not converge
-    assert fin["second_start"] == (fin["starts"][0]["objective"] > 1.5 * fin["noise_floor"])
+    # more than RETRY_FLOOR x the noise floor; a continuation from the chosen end only when that did not converge
+    from deccasadi.loop.discover import RETRY_FLOOR
+
+    assert fin["second_start"] == (fin["starts"][0]["objective"] > RETRY_FLOOR * fin["noise_floor"])
     assert len(fin["starts"]) == 1 + fin["second_start"] + fin["continued"] and fin["start"] is not None
     low = min(x["objective"] for x in fin["starts"])
     assert fin["objective"] <= low * (1 + 1e-3)

@@ -125,10 +125,14 @@ def test_a_line_that_dies_out_is_a_transient_not_an_oscillation():
     assert out[3.0][0] < 0.05 and out[3.0][1] is None
 
 
-def test_discovery_on_oscillating_sway_says_which_effect_could_make_it(tmp_path):
-    """The wiring, through the CLI entry: data whose activation lag makes them oscillate; four base
-    parameters fitted (from the thesis' start values). The result carries the diagnosis, the
-    verdict says it and the report has its section."""
+def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names_the_lag(tmp_path):
+    """Through the CLI entry: data whose activation lag makes them oscillate; four base parameters
+    fitted (from the thesis' start values). The result carries the diagnosis, the verdict says it
+    and the report has its section. And the lag is named: a cycle average cannot follow a limit
+    cycle's phase, so no refit on it could prefer the truth (the zoo's two misses; on the previous
+    code nothing was named here); fitted cycle by cycle, with the effects that make the fitted
+    base oscillate near the line refitted from just past their onset, both time constants are
+    recovered (docs/model.md, "Fitting the cycles themselves")."""
     import json
 
     from deccasadi.data.io import write_trial
@@ -149,6 +153,16 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it(tmp_path)
     assert d is not None and "activation_lag" in d["consistent"], res["verdict"]
     assert "lower bound" in res["verdict"]
     assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
+    assert res["criterion"]["compared"] == "each cycle" and "compared each cycle" in res["verdict"]
+    assert res["selected"] == "activation_lag", res["verdict"]
+    est = res["final"]["params"]
+    for k, v in LAG.items():
+        assert abs(est[k] / v - 1) < 0.02, (k, est[k])
+        lo, hi = res["final"]["intervals"][k]
+        assert lo < v < hi, (k, lo, hi)
+    assert 0.0 <= res["confidence"] <= 1.0
+    chosen = next(c for c in res["candidates"] if c["effect"] == "activation_lag")
+    assert chosen["heldout_gain"] > 0.5 and chosen["heldout_condition_gain"] > 0.5
 
 
 def test_damping_ratio_of_a_sampled_mode_and_the_resonant_base_flag(oscillating, monkeypatch):

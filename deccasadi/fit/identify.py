@@ -67,6 +67,7 @@ class ProblemSpec:
     relative: bool
     hessian: str
     fit_every: int
+    per_cycle: bool = False
 
 
 class IdentificationProblem:
@@ -84,10 +85,14 @@ class IdentificationProblem:
     hessian : "gauss-newton" (default) or "exact"
     fit_every : residual samples every ``fit_every`` model steps in the NLP
                 (default: 25 Hz); VAFs and reported errors use every step
+    per_cycle : fit each measured cycle (the conditions' ``cycles``) against the same
+                simulated cycle instead of the averages (``BalRoomObjective``; for data
+                whose cycles are not a periodic steady state); the objective and the
+                errors are then the per-cycle ones, the VAFs still the averages'
     """
 
     def __init__(self, conditions, base=None, fitted=None, spec=None, cycles=8, skip=1, weights=None, relative=True,
-                 hessian="gauss-newton", fit_every=None):
+                 hessian="gauss-newton", fit_every=None, per_cycle=False):
         if not conditions:
             raise InputError("problem: no conditions")
         names = [c.name for c in conditions]
@@ -119,6 +124,11 @@ class IdentificationProblem:
             raise InputError(f"problem: hessian must be 'gauss-newton' or 'exact', got {hessian!r}")
         self.hessian = hessian
         self.fit_every = int(fit_every) if fit_every else max(1, int(round(0.04 / self.spec.dt)))
+        self.per_cycle = bool(per_cycle)
+        if self.per_cycle:
+            for c in self.conditions:
+                if c.cycles is None:
+                    raise InputError(f"problem: condition {c.name} holds no individual cycles to fit cycle by cycle")
         self._sim = None
         self._ms = None
         self.trials = None  # the trial objects the conditions were read from (``from_trials``)
@@ -133,7 +143,8 @@ class IdentificationProblem:
                            {"dt": self.spec.dt, "smooth": self.spec.smooth, "effects": list(self.spec.effects),
                             "td_max": self.spec.td_max, "vision": self.spec.vision, "kappa": self.spec.kappa,
                             "scheme": self.spec.scheme},
-                           self.cycles, self.skip, self.weights, self.relative, self.hessian, self.fit_every)
+                           self.cycles, self.skip, self.weights, self.relative, self.hessian, self.fit_every,
+                           self.per_cycle)
 
     @classmethod
     def from_spec(cls, ps: ProblemSpec) -> "IdentificationProblem":
@@ -145,7 +156,7 @@ class IdentificationProblem:
                  for n, per, dt, ch, meas, cyc in ps.conditions]
         base = ParameterSet(Body(**ps.body), ps.base)
         return cls(conds, base, ps.fitted, ModelSpec(**{**ps.spec, "effects": tuple(ps.spec["effects"])}), ps.cycles,
-                   ps.skip, ps.weights, ps.relative, ps.hessian, ps.fit_every)
+                   ps.skip, ps.weights, ps.relative, ps.hessian, ps.fit_every, ps.per_cycle)
 
     @classmethod
     def from_trials(cls, paths, body=None, spec=None, **kw) -> "IdentificationProblem":
@@ -194,7 +205,17 @@ class IdentificationProblem:
         """The NLP's objective (``transcription.BalRoomObjective``: Eqs. 2–7)."""
         from .transcription import BalRoomObjective
 
-        return BalRoomObjective(self.conditions, self.cycles, self.skip, self.weights, self.relative, self.fit_every)
+        return BalRoomObjective(self.conditions, self.cycles, self.skip, self.weights, self.relative, self.fit_every,
+                                self.per_cycle)
+
+    def error_vector(self, sim, cond) -> np.ndarray:
+        """One condition's error vector at every step: of the averages (Eqs. 3–6), or of each
+        cycle (``per_cycle``)."""
+        from ..metrics import cycle_error_vector, error_vector
+
+        if self.per_cycle:
+            return cycle_error_vector(sim, cond, self.weights, self.relative)
+        return error_vector(sim.average(self.skip), cond.measured, self.weights, self.relative)
 
     def params(self, fitted_values: dict) -> ParameterSet:
         return self.base.replace(**{k: float(v) for k, v in fitted_values.items()})
@@ -204,23 +225,19 @@ class IdentificationProblem:
         return [self.simulator.run(ps, c.stimulus, self.cycles) for c in self.conditions]
 
     def residuals(self, params) -> np.ndarray:
-        """The concatenated error vector of Eq. 7 (Eqs. 3–6 with the norm reading)."""
-        from ..metrics import error_vector
-
+        """The concatenated error vector of Eq. 7 (Eqs. 3–6 with the norm reading; per cycle
+        with ``per_cycle``)."""
         sims = self.simulate(params)
-        return np.concatenate([error_vector(s.average(self.skip), c.measured, self.weights, self.relative)
-                               for s, c in zip(sims, self.conditions)])
+        return np.concatenate([self.error_vector(s, c) for s, c in zip(sims, self.conditions)])
 
     def evaluate(self, params) -> dict:
         """Objective E_tot and VAF per condition and signal, from a forward simulation."""
         sims = self.simulate(params)
         out = {"vaf": {}, "objective": 0.0}
-        from ..metrics import error_vector
-
         for s, c in zip(sims, self.conditions):
             avg = s.average(self.skip)
             out["vaf"][c.name] = {k: vaf(avg[k], c.measured[k]) for k in ("LS", "TS")}
-            out["objective"] += float(np.sum(error_vector(avg, c.measured, self.weights, self.relative) ** 2))
+            out["objective"] += float(np.sum(self.error_vector(s, c) ** 2))
         out["simulations"] = sims
         return out
 

@@ -51,9 +51,19 @@ class Objective:
 
 class BalRoomObjective(Objective):
     """Cycle averages (cycles after ``skip``) of LS and TS at every ``fit_every``-th step,
-    compared zero-mean with the measured averages (the thesis' Eqs. 2–7, norm reading)."""
+    compared zero-mean with the measured averages (the thesis' Eqs. 2–7, norm reading).
 
-    def __init__(self, conditions, cycles=8, skip=1, weights=None, relative=True, fit_every=1):
+    ``per_cycle=True``: each measured cycle (the conditions' ``cycles``, their own indices in
+    the trial) against the same cycle of the simulation, with one offset per signal and
+    condition and the weight w/(‖ȳ‖√K) (K cycles, ȳ the measured average): E = (1/K) Σ_k
+    ‖m_k − y_k‖²/‖ȳ‖². For a model whose cycles are equal (a periodic steady state) this is
+    E of the averages plus a constant (the data's own spread about their mean), so the two
+    objectives have the same optimum; for a model whose cycles differ (a self-sustained
+    oscillation, which the zero-mean average cannot follow in phase) it is the least-squares
+    fit to white measurement noise that the average is not (docs/model.md, "Fitting the
+    cycles themselves")."""
+
+    def __init__(self, conditions, cycles=8, skip=1, weights=None, relative=True, fit_every=1, per_cycle=False):
         self.conditions = list(conditions)
         ns = {c.stimulus.n for c in self.conditions}
         if len(ns) != 1:
@@ -67,10 +77,14 @@ class BalRoomObjective(Objective):
         self.samples = np.arange(0, n, fit_every)
         self.weights = {"LS": 1.0, "TS": 1.0, **(weights or {})}
         self.relative = relative
+        self.per_cycle = bool(per_cycle)
         ns_, C, K = len(self.samples), len(self.conditions), self.cycles - self.skip
         self.trials = [(c.name, c.stimulus.inputs(self.cycles)) for c in self.conditions]
         self.default_interval = n  # one interval per cycle (docs/model.md, "The NLP")
         N = self.cycles * n
+        if self.per_cycle:
+            self._per_cycle(N, ns_)
+            return
         rows, cols = [], []
         for ci in range(C):
             for s in range(2):
@@ -96,6 +110,45 @@ class BalRoomObjective(Objective):
                 d.append(w * y)
                 asc.append(np.full(ns_, max(float(np.sqrt(np.mean(c.measured[key] ** 2))), 1e-6)))
         self.C = sp.csr_matrix((rv, (rr, rc)), shape=(na, na + self.n_mu))
+        self.d = np.concatenate(d)
+        self.a_scale = np.concatenate(asc)
+        self.fit_samples = ns_
+
+    def _per_cycle(self, N, ns_):
+        """A, C, d of ``per_cycle``: one block of rows per condition, signal and measured cycle."""
+        n, C = self.n, len(self.conditions)
+        self.n_mu = 2 * C
+        rows, cols, rr, rc, rv, d, asc = [], [], [], [], [], [], []
+        r0 = 0
+        blocks = []
+        for ci, c in enumerate(self.conditions):
+            if c.cycles is None:
+                raise InputError(f"fit: condition {c.name} holds no individual cycles to fit cycle by cycle")
+            idx = [int(k) for k in c.cycles["indices"]]
+            if not idx or min(idx) < self.skip or max(idx) >= self.cycles:
+                raise InputError(f"fit: condition {c.name}: cycles {idx} are not among the simulated cycles "
+                                 f"{self.skip + 1}–{self.cycles} (1-based)")
+            for s, key in enumerate(("LS", "TS")):
+                y = np.asarray(c.cycles[key], float)[:, self.samples]
+                y = y - y.mean()
+                nrm = float(np.linalg.norm(c.measured[key][self.samples])) * np.sqrt(len(idx)) if self.relative else 1.0
+                w = self.weights[key] / max(nrm, 1e-300)
+                a = max(float(np.sqrt(np.mean(c.measured[key] ** 2))), 1e-6)
+                for kk, yk in zip(idx, y):
+                    ri = r0 + np.arange(ns_)
+                    rows.append(ri)
+                    cols.append(ci * 2 * N + 2 * (kk * n + self.samples) + s)
+                    blocks.append((ri, ci, s, w))
+                    d.append(w * yk)
+                    asc.append(np.full(ns_, a))
+                    r0 += ns_
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        self.A = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r0, 2 * N * C))
+        for ri, ci, s, w in blocks:  # r = w (a − μ − y)
+            rr += list(ri) * 2
+            rc += list(ri) + [r0 + 2 * ci + s] * len(ri)
+            rv += [w] * len(ri) + [-w] * len(ri)
+        self.C = sp.csr_matrix((rv, (rr, rc)), shape=(r0, r0 + self.n_mu))
         self.d = np.concatenate(d)
         self.a_scale = np.concatenate(asc)
         self.fit_samples = ns_

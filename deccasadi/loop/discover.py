@@ -120,23 +120,25 @@ def _conditions(trials, dt, cycles=None):
     return [tr.fit_condition(dt, 1, cycles) for tr in trials]
 
 
-def _problem(conds, base, fitted, effects=(), cycles=8):
+def _problem(conds, base, fitted, effects=(), cycles=8, per_cycle=False):
     from ..fit.identify import IdentificationProblem
     from ..model.dec import ModelSpec
 
-    return IdentificationProblem(conds, base=base, fitted=fitted, spec=ModelSpec(effects=tuple(effects)), cycles=cycles)
+    return IdentificationProblem(conds, base=base, fitted=fitted, spec=ModelSpec(effects=tuple(effects)), cycles=cycles,
+                                 per_cycle=per_cycle)
 
 
 def _ssr_against(prob, params, conds, with_averages=False) -> tuple:
     """(E_tot, vaf[, averages]) of ``params`` (a fitted mapping of prob) against the measured
-    averages of ``conds`` (the same stimuli as prob's, other cycles)."""
-    from ..metrics import error_vector, vaf
+    averages of ``conds`` (the same stimuli as prob's, other cycles) — against their cycles,
+    one by one, if prob fits cycle by cycle (``per_cycle``; the VAFs are the averages')."""
+    from ..metrics import vaf
 
     sims = prob.simulate(params)
     e, v, avgs = 0.0, {}, {}
     for s, c in zip(sims, conds):
         avg = s.average(prob.skip)
-        e += float(np.sum(error_vector(avg, c.measured, prob.weights, prob.relative) ** 2))
+        e += float(np.sum(prob.error_vector(s, c) ** 2))
         v[c.name] = {k: vaf(avg[k], c.measured[k]) for k in ("LS", "TS")}
         avgs[c.name] = avg
     return (e, v, avgs) if with_averages else (e, v)
@@ -156,7 +158,7 @@ def _relative_noise(condsA, condsB, nA=len(CYCLES_A), nB=len(CYCLES_B)) -> dict:
     return out
 
 
-def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
+def score_candidates(condsA, base_params, fitted, candidates, cycles=8, per_cycle=False) -> list:
     """Score test of every candidate at its null from one sensitivity pass of the model with
     all of them switched on (at their nulls it is the base model exactly). Returns one dict per
     candidate, best first: score, p-value, the predicted step, the predicted reduction and the
@@ -179,7 +181,8 @@ def score_candidates(condsA, base_params, fitted, candidates, cycles=8) -> list:
         score_params = tuple(pn for c in names for pn in EFFECTS[c].score)
         nulls = {k: v for c in names for k, v in EFFECTS[c].null().items()}
         own = () if J_base is not None else tuple(fitted)
-        prob = _problem(condsA, base_params.replace(**{**nulls, **nuisance}), own + score_params, names, cycles)
+        prob = _problem(condsA, base_params.replace(**{**nulls, **nuisance}), own + score_params, names, cycles,
+                        per_cycle)
         r, J = output_sensitivity(prob, {k: prob.base[k] for k in prob.fitted})
         if J_base is not None:
             J = np.hstack([J_base, J])
@@ -343,27 +346,66 @@ def _refit_task(shared, index, payload):
     return rec
 
 
-def _prediction(name, params, conds, base_params, fitted, cycles):
-    """Cycle averages of LS and TS predicted by candidate ``name`` (or "base") with ``params``."""
+def _prediction(name, params, conds, base_params, fitted, cycles, per_cycle=False):
+    """What candidate ``name`` (or "base") with ``params`` predicts of ``conds``: per condition,
+    {LS, TS: (records, samples)} — one record, the cycle average, or with ``per_cycle`` the
+    conditions' cycles, each (zero-mean over them all, as compared)."""
     e = EFFECTS.get(name)
     eff = (name,) if e else ()
     bp = base_params.replace(**e.null()) if e else base_params
     prob = _problem(conds, bp, tuple(fitted) + (e.param_names if e else ()), eff, cycles)
-    return [s.average(prob.skip) for s in prob.simulate(params)]
+    out = []
+    for s, c in zip(prob.simulate(params), conds):
+        if per_cycle:
+            n = c.stimulus.n
+            cyc = {k: getattr(s, k)[:s.cycles * n].reshape(s.cycles, n)[list(c.cycles["indices"])] for k in ("LS", "TS")}
+            out.append({k: v - v.mean() for k, v in cyc.items()})
+        else:
+            out.append({k: v[None, :] for k, v in s.average(prob.skip).items()})
+    return out
 
 
 def _spread(pred_a, pred_b, conds, sigma2_rel) -> float:
     """Sampling spread (SD) of the difference of two models' held-out errors on ``conds``:
-    the data's noise enters both errors only through the difference of the two predictions,
-    Var(E_a − E_b) ≈ 4 Σ (ŷ_a − ŷ_b)² σ²/‖y‖⁴ (σ² the noise variance per sample of the held-out
-    average, from the A/B cycle split)."""
+    the data's noise enters both errors only through the difference of the two predictions
+    (``_prediction``'s: K records of a condition), Var(E_a − E_b) ≈ 4 Σ (ŷ_a − ŷ_b)² σ²/(K²‖ȳ‖⁴)
+    (σ² the noise variance per sample of one record — the average, from the A/B cycle split,
+    or one cycle, the white level — ``sigma2_rel`` relative to the signal's power)."""
     var = 0.0
     for a1, a2, c in zip(pred_a, pred_b, conds):
         for k in ("LS", "TS"):
             nrm2 = float(np.sum(c.measured[k] ** 2))
             s2 = sigma2_rel[(c.name, k)] * nrm2 / len(c.measured[k])  # noise variance per sample
-            var += 4 * float(np.sum((a1[k] - a2[k]) ** 2)) * s2 / nrm2 ** 2
+            K = a1[k].shape[0]
+            var += 4 * float(np.sum((a1[k] - a2[k]) ** 2)) * s2 / (K * K * nrm2 ** 2)
     return float(np.sqrt(var))
+
+
+def _white_noise(condsA, f_noise: float | None = None) -> dict:
+    """{(condition, signal): the variance of a white measurement noise in one cycle relative to
+    the signal's power} — the expected per-cycle error of a perfect model (the floor of a fit
+    cycle by cycle): the level of the cycles' power above ``f_noise`` Hz (``WHITE_ABOVE_HZ``,
+    where sway has next to none; as ``residuals.cycle_variation`` takes it): in each 5-Hz band
+    from there to the Nyquist frequency the median periodogram line over ln 2 (a white line is
+    exponentially distributed), the lowest band's. A limit cycle's sharp turns leave power up
+    there that falls with frequency (on the zoo's case 0, at its truth, the data's mean level
+    above 10 Hz is 2.3× the noise's, the top band's median 1.3–2×): the estimate is high by
+    that, never low by a harmonic."""
+    from ..fit.identifiability import WHITE_ABOVE_HZ
+
+    out = {}
+    for c in condsA:
+        n = c.stimulus.n
+        f = np.fft.rfftfreq(n, c.stimulus.dt)
+        f0 = min(f_noise or WHITE_ABOVE_HZ, 0.5 * f[-1])
+        bands = [(f >= lo) & (f < lo + 5.0) for lo in np.arange(f0, max(f[-1], f0 + 1e-9), 5.0)]
+        bands = [b for b in bands if b.sum() >= 4] or [f >= f0]
+        for k in ("LS", "TS"):
+            y = np.asarray(c.cycles[k], float)
+            P = np.abs(np.fft.rfft(y - y.mean(axis=1, keepdims=True), axis=1)) ** 2 / n  # σ² per line if white
+            s2 = min(float(np.median(P[:, b])) for b in bands) / np.log(2)
+            out[(c.name, k)] = s2 * n / float(np.sum(c.measured[k] ** 2) + 1e-300)
+    return out
 
 
 def _describe_augmentation(name: str, params: dict) -> dict:
@@ -530,6 +572,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     from ..model.parameters import ParameterSet
     from .oscillation import diagnose as diagnose_oscillation
     from .oscillation import sentence as oscillation_sentence
+    from .oscillation import sustained_line
     from .residuals import attribute, cycle_variation, periodicity_caveat, residual_analysis, stimulus_lines
 
     trials = list(trials)
@@ -554,6 +597,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     cyc = min(tr.cycles for tr in trials)
     cA, cB = cycle_split(cyc)  # (a trial with more cycles than another: its surplus in the final fit only)
     periodicity = cycle_variation(trials)
+    # a self-sustained oscillation in the cycles: every fit and error cycle by cycle (the averages
+    # cannot follow its phase; docs/model.md, "Fitting the cycles themselves")
+    pc = sustained_line(trials, periodicity) is not None
     condsA = _conditions(trials, dt, cA)
     condsB = _conditions(trials, dt, cB)
     condsAll = _conditions(trials, dt, None)
@@ -564,7 +610,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     keepC = [i for i in range(len(condsAll)) if i != ic]
     t = time.perf_counter()
     # 2. base fit on A
-    probA = _problem(condsA, start_set, FITTED, (), cyc)
+    probA = _problem(condsA, start_set, FITTED, (), cyc, pc)
     pts = [base_start] if base_start else None
     base_fit = fit(probA, "ipopt", starts=starts, seed=seed, start_points=pts, workers=workers,
                    run_dir=(Path(run_dir) / "base") if run_dir else None, resume=resume, progress=progress,
@@ -572,14 +618,16 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if not base_fit.get("params"):
         raise InputError(f"discovery: the base fit failed ({base_fit['message']})")
     base_params = probA.params(base_fit["params"])
-    probAll = _problem(condsAll, start_set, FITTED, (), cyc)
+    probAll = _problem(condsAll, start_set, FITTED, (), cyc, pc)
     e0, v0, fit_before = _ssr_against(probAll, base_fit["params"], condsAll, True)
     before = {"objective": e0, "vaf": v0}
     ssrA0 = _ssr_against(probA, base_fit["params"], condsA)[0]
     ssrB0 = _ssr_against(probA, base_fit["params"], condsB)[0]
     # noise variance per signal (relative to its power) from the A/B split: for spreads, and the floor
-    sigma2_rel = _relative_noise(condsA, condsB, len(cA), len(cB))
+    # (cycle by cycle: the white measurement noise of one cycle, the same floor for any cycles)
+    sigma2_rel = _white_noise(condsA) if pc else _relative_noise(condsA, condsB, len(cA), len(cB))
     floor = float(sum(sigma2_rel.values()))
+    floor_all = floor if pc else floor * len(cA) / (len(cA) + len(cB))
     resid = residual_analysis(probAll, base_fit["params"])
     t = lap("base_fit", t)
     lib = list(lib)
@@ -589,9 +637,16 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         t = lap("oscillation", t)
     # 4. score tests: the library and the augmentations, one sensitivity pass
     cands = lib + (list(AUGMENTATIONS) if augment else [])
-    ranking, r_base = score_candidates(condsA, base_params, FITTED, cands, cyc)
+    ranking, r_base = score_candidates(condsA, base_params, FITTED, cands, cyc, pc)
     corr = {d["effect"]: d.pop("_correction") for d in ranking}
-    N = sum(2 * c.stimulus.n for c in condsA)
+    N = sum(2 * c.stimulus.n * (len(c.cycles["indices"]) if pc else 1) for c in condsA)  # residuals compared
+    # fitted cycle by cycle, the library effects that make the fitted base's loop oscillate near the
+    # data's line are refitted too, whatever their score (a score at the null sees a stable loop: no
+    # small lag makes a limit cycle), each from just past its onset (``oscillation_start``)
+    osc_starts = {}
+    if pc and oscillation is not None:
+        osc_starts = {n: v for n in oscillation["consistent"] if n in lib
+                      for v in [oscillation_start(oscillation, n)] if v is not None}
     t = lap("score_tests", t)
 
     # the base refitted without the held-out condition and its error there: once per discovery
@@ -614,10 +669,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         def task(name, tag):
             e = EFFECTS[name]
             conds = condsA if tag == "A" else [condsA[i] for i in keepC]
-            prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
+            prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc, pc)
             probs[(name, tag)] = prob
             if tag == "A-C" and name in restarted:  # started as the refit on A that won (a far start)
                 return prob.to_spec(), restarted[name]
+            if name in osc_starts and not any(x["effect"] == name and x["p_value"] < 0.05 for x in ranking):
+                return prob.to_spec(), {**{k: base_fit["params"][k] for k in FITTED}, **osc_starts[name]}, "ipopt", NEAR_START
             d = next(x for x in ranking if x["effect"] == name)
             start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"], d.get("nuisance"))
             return prob.to_spec(), _backtrack(prob, start, e, d["step"]), "ipopt", NEAR_START
@@ -640,14 +697,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         labels = [(name, "A") for name in names]
         specs = [task(name, "A") for name in names]
         if not base_C:
-            pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc)
+            pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc, pc)
             labels.append(("base", "A-C"))
             specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}, "ipopt", NEAR_START))
         run(labels, specs, f"refits_{names[0]}.jsonl")
         if not base_C:
             rb = fits.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
-            probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc)
+            probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc, pc)
             try:
                 base_C["ssr"] = _ssr_against(probC, pC, [condsAll[ic]])[0]
             except FallError:  # the base fitted without it predicts a fall there: its error is unbounded
@@ -734,7 +791,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             if passes:
                 rc = fits.get((name, "A-C")) or {}
                 if rc.get("params"):
-                    probCe = _problem([condsAll[ic]], base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc)
+                    probCe = _problem([condsAll[ic]], base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc, pc)
                     try:
                         ssrC = _ssr_against(probCe, rc["params"], [condsAll[ic]])[0]
                     except FallError:
@@ -762,13 +819,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     def indistinguishable(best, others):
         """(candidate, spread) of the ``others`` whose held-out error on B is within twice its
         sampling spread of ``best``'s (they explain these data equally well)."""
-        pred_best = _prediction(best["effect"], best["all_params"], condsB, base_params, FITTED, cyc)
+        pred_best = _prediction(best["effect"], best["all_params"], condsB, base_params, FITTED, cyc, pc)
         out = []
         for c in others:
             if c is best:
                 continue
             try:
-                sd = _spread(pred_best, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc),
+                sd = _spread(pred_best, _prediction(c["effect"], c["all_params"], condsB, base_params, FITTED, cyc, pc),
                              condsB, sigma2_rel)
             except FallError:
                 sd = 0.0
@@ -778,6 +835,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 
     # 5. refit the best library candidates (evidence at the null first)
     top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
+    top += [n for n in osc_starts if n not in top]
     candidates, ssrC0, library_cut = [], None, False
     try:
         if top and _past(deadline):
@@ -828,7 +886,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
             confidence = best["explained_fraction"]
             probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
-                             FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc)
+                             FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc, pc)
             e1, v1, fit_after = _ssr_against(probE, best["all_params"], condsAll, True)
             after, after_params, after_effect = {"objective": e1, "vaf": v1}, best["all_params"], best["effect"]
             if confidence >= CONFIDENT:
@@ -850,14 +908,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                            f"cycles')")
         elif final_refit and selected is not None:
             final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                               progress, floor * len(cA) / (len(cA) + len(cB)), deadline,
-                               journal_tag="" if first_demoted is None else f"{after_effect}_")
+                               progress, floor_all, deadline,
+                               journal_tag="" if first_demoted is None else f"{after_effect}_", per_cycle=pc)
             not_run += final.pop("not_run", [])
             fitted_all = final.pop("all_params", None)
             if fitted_all:
                 after_params = fitted_all
                 probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
-                                 FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc)
+                                 FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc, pc)
                 e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
                 after = {"objective": e1, "vaf": v1}
             # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
@@ -933,7 +991,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             near = max(sims, key=sims.get) if sims else None
             band = _band_of(ca_, condsA, attribute, stimulus_lines)
             probE = _problem(condsAll, base_params.replace(**EFFECTS[a["effect"]].null()),
-                             FITTED + EFFECTS[a["effect"]].param_names, (a["effect"],), cyc)
+                             FITTED + EFFECTS[a["effect"]].param_names, (a["effect"],), cyc, pc)
             e1, v1, fit_after = _ssr_against(probE, a["all_params"], condsAll, True)
             after, after_params, after_effect = {"objective": e1, "vaf": v1}, a["all_params"], a["effect"]
             augmentation = {**desc, "effect": a["effect"], "params": a["params"], "band": band,
@@ -964,13 +1022,16 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     caveat = periodicity_caveat(periodicity)
     if caveat:
         verdict += f". Caveat: {caveat}"
+    if pc:
+        verdict += ("; a lasting oscillation, so every fit and error here compared each cycle with the same "
+                    "simulated cycle, whose phase a model follows, not the averages")
     if oscillation is not None:
         verdict += f"; {oscillation_sentence(oscillation)}"
     resid_after = resid
     if after_effect is not None:
         ea = EFFECTS[after_effect]
         resid_after = residual_analysis(_problem(condsAll, base_params.replace(**ea.null()), FITTED + ea.param_names,
-                                                 (after_effect,), cyc), after_params)
+                                                 (after_effect,), cyc, pc), after_params)
     return {
         "baseline": {**before, "fit_cycles": [c + 1 for c in cA], "objective_fit": ssrA0,
                      "objective_heldout": ssrB0, "objective_heldout_condition": ssrC0,
@@ -996,6 +1057,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "periodicity": periodicity,
         "oscillation": oscillation,
         "criterion": {"fit_on_cycles": [c + 1 for c in cA], "heldout_cycles": [c + 1 for c in cB],
+                      "compared": "each cycle" if pc else "cycle averages",
                       "heldout_condition": condsAll[ic].name,
                       "bic_margin": BIC_MARGIN, "heldout_gain": HELDOUT_GAIN, "confident_explained": CONFIDENT,
                       "retry_floor": RETRY_FLOOR},
@@ -1007,6 +1069,27 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "_conds": condsAll,
         "_fits": (fit_before, fit_after),
     }
+
+
+#: an effect refitted because it can make the data's oscillation starts this far past its onset
+#: (its size there, from the null, × 1.25): just past the Hopf onset its loop oscillates near the line
+OSC_START = 1.25
+
+
+def oscillation_start(diag: dict, name: str) -> dict | None:
+    """The start of ``name``'s refit on data with a lasting oscillation: its parameters (every
+    one, the nuisances at their defaults) at ``OSC_START`` × its onset along the first direction
+    of the diagnosis ``diag`` (``loop.oscillation.diagnose``) that is consistent with the line —
+    the joint one first, then each segment alone. None when none is."""
+    e = EFFECTS[name]
+    o = next((o for o in diag["onsets"] if o["effect"] == name and o["consistent"]), None)
+    if o is None:
+        return None
+    from ..model.parameters import REGISTRY
+
+    null = e.null()
+    return {**null, **{k: float(np.clip(null[k] + OSC_START * (v - null[k]), REGISTRY[k].lower, REGISTRY[k].upper))
+                       for k, v in o["values"].items()}}
 
 
 def _from_start_set(start_set, fitted, effect, values) -> dict:
@@ -1025,7 +1108,7 @@ def intervals_given(iv, names) -> bool:
 
 
 def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, run_dir, resume, progress,
-               floor_all=None, deadline=None, journal_tag: str = "") -> dict:
+               floor_all=None, deadline=None, journal_tag: str = "", per_cycle: bool = False) -> dict:
     """The chosen model refitted on every cycle (2 on) of every condition from its fit on the
     fitting cycles; if that leaves more than ``RETRY_FLOOR`` × the noise floor of the
     all-cycle averages (``floor_all``), also from the start set the base fit began from with
@@ -1040,7 +1123,8 @@ def _final_fit(condsAll, base_params, start_set, fitted, name, start, cycles, ru
     from ..fit.runner import run_tasks
 
     e = EFFECTS[name]
-    prob = _problem(condsAll, base_params.replace(**e.null()), tuple(fitted) + e.param_names, (name,), cycles)
+    prob = _problem(condsAll, base_params.replace(**e.null()), tuple(fitted) + e.param_names, (name,), cycles,
+                    per_cycle)
     x0 = {k: start[k] for k in prob.fitted}
     x1 = _from_start_set(start_set, fitted, e, start)
     labels = [("final", "fitting cycles' estimate"), ("final", "start set with the effect's estimate")]

@@ -175,6 +175,20 @@ def onset(lin, effect, direction, base_params, gains, grid: int = 30, iters: int
     return out
 
 
+def sustained_line(trials, periodicity: dict | None) -> dict | None:
+    """The cycles' lasting line (``oscillation_peak``'s record), or None: the cycles are
+    periodic (or cannot be told), or their change is not a line (``PEAK_SHARE``) that lasts
+    (``SUSTAINED``: a transient from the start, e.g. integral control's slow mode settling, is
+    none). Such data are a self-sustained oscillation, which discovery fits cycle by cycle
+    (docs/model.md, "Fitting the cycles themselves") and whose source it diagnoses."""
+    if not periodicity or periodicity.get("periodic") is not False:
+        return None
+    peak = oscillation_peak(trials)
+    if peak is None or peak["share"] < PEAK_SHARE or (peak["sustained"] is not None and peak["sustained"] < SUSTAINED):
+        return None
+    return peak
+
+
 def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: float = 0.01,
              tol: float = FREQ_TOL, base_effects=()) -> dict | None:
     """The Hopf-onset diagnosis of the module docstring, or None when the cycles are periodic
@@ -187,10 +201,8 @@ def diagnose(trials, conds, base_params, effects, periodicity: dict | None, dt: 
     from ..model.linear import LinearizedLoop, statistical_gains
     from ..sim.simulator import Simulator
 
-    if not periodicity or periodicity.get("periodic") is not False:
-        return None
-    peak = oscillation_peak(trials)
-    if peak is None or peak["share"] < PEAK_SHARE or (peak["sustained"] is not None and peak["sustained"] < SUSTAINED):
+    peak = sustained_line(trials, periodicity)
+    if peak is None:
         return None
     base_effects = tuple(base_effects)
     spec = ModelSpec(dt=dt, effects=base_effects)
