@@ -135,7 +135,7 @@ def cmd_fit(args):
     from .loop.oscillation import sentence
     from .loop.residuals import periodicity_caveat
 
-    caveat = periodicity_caveat(result.get("periodicity"))
+    caveat = periodicity_caveat(result.get("periodicity"), result.get("compared") == "each cycle")
     if caveat:
         print(f"caveat: {caveat}")
     osc = sentence(result.get("oscillation"))

@@ -45,7 +45,7 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
             raise InputError(f"--fitted: {n!r} is a parameter of the effect {owner}, which is off; switch it on with "
                              f"--effect {owner}")
     prob = IdentificationProblem.from_trials(trials, body=body, spec=ModelSpec(effects=tuple(effects)), base=start,
-                                             fitted=fitted)
+                                             fitted=fitted, per_cycle="auto")
     given = {p: v for e, vals in effects.items() for p, v in {**EFFECTS[e].moderate, **vals}.items()
              if p in vals or p not in prob.base.overrides}
     prob.base = prob.base.replace(**given)
@@ -93,7 +93,7 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
 
     # cycle averages (Eq. 7) assume a periodic steady state: say so when the data are not one
     result["periodicity"] = cycle_variation(prob.trials, prob.skip)
-    caveat = periodicity_caveat(result["periodicity"])
+    caveat = periodicity_caveat(result["periodicity"], prob.per_cycle)
     osc, result["oscillation"] = None, None
     if res.get("params"):  # a line in the cycles' change: which library effect could make it (discover's check)
         from .loop.oscillation import diagnose, sentence
@@ -103,6 +103,7 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                                          result["periodicity"], prob.spec.dt, base_effects=prob.spec.effects)
         osc = sentence(result["oscillation"])
     result["trials"] = [str(t) for t in trials]
+    result["compared"] = "each cycle" if prob.per_cycle else "cycle averages"
     write_result(d, result, options={"method": method, "starts": starts, "start": str(start), "workers": workers,
                                      "fitted": list(prob.fitted), "effects": {e: {p: prob.base[p] for p in
                                                                                  EFFECTS[e].param_names}
@@ -110,7 +111,9 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                  seed=seed)
     rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
-        ("Result", f"{res['message']}. E_tot = {res.get('objective')}\n\n"
+        ("Result", f"{res['message']}. E_tot = {res.get('objective')}"
+         + (" (each cycle against the same simulated cycle: the cycles hold a lasting oscillation)" if prob.per_cycle
+            else "") + "\n\n"
          + (f"**Caveat**: {caveat}.\n\n" if caveat else "") + (f"**Oscillation**: {osc}.\n\n" if osc else "")
          + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
          [f.name for f in figs]),

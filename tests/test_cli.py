@@ -110,7 +110,8 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
     """Cycle averages assume periodic sway. ``deccasadi fit`` on a trial whose trunk sway carries
     a 2.7-Hz oscillation not locked to the cycle (5x the noise SD) records the cycle variation
     in result.json and says so on the console and in report.md, with the oscillation diagnosis
-    (the change is a line); on the same trial without it it says nothing."""
+    (the change is a line), and fits each cycle against the same simulated cycle (discovery's
+    rule for a lasting line); on the same trial without it it says nothing and fits the averages."""
     from deccasadi.data.io import write_trial
 
     monkeypatch.setenv("DECCASADI_INPROCESS", "1")
@@ -134,6 +135,9 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
         assert periodic or abs(res["oscillation"]["peak"]["hz"] - 2.7) < 0.05, res["oscillation"]["peak"]
         assert ("\noscillation: " in printed) is (not periodic)
         assert ("**Oscillation**" in (out / "report.md").read_text()) is (not periodic)
+        # a lasting line: fitted cycle by cycle (discovery's rule), said on the console and in the result
+        assert res["compared"] == ("cycle averages" if periodic else "each cycle")
+        assert ("compared each cycle with the same simulated cycle" in printed) is (not periodic)
 
 
 def test_resuming_another_runs_directory_warns_in_one_line_and_redoes(tmp_path):

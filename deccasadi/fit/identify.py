@@ -163,7 +163,9 @@ class IdentificationProblem:
         """From trial files (``io.py``); the body comes from the files' headers if not given
         (they must agree). ``base``: the start (every value not fitted, and the centre of the
         random starts) as a ParameterSet, or a preset name or parameter JSON file read with that
-        body (default the ``start`` preset)."""
+        body (default the ``start`` preset). ``per_cycle="auto"``: fit cycle by cycle when the
+        trials' cycles hold a lasting oscillation (``loop.oscillation.sustained_line``), as
+        discovery does."""
         from ..data.io import read_trials, trials_body
 
         trials = read_trials(paths, unweighted=[k for k, w in (kw.get("weights") or {}).items() if w == 0])
@@ -176,6 +178,11 @@ class IdentificationProblem:
         elif body is not None:
             base = base.with_body(body)
         conds = [tr.fit_condition(spec.dt, kw.get("skip", 1)) for tr in trials]
+        if kw.get("per_cycle") == "auto":
+            from ..loop.oscillation import sustained_line
+            from ..loop.residuals import cycle_variation
+
+            kw["per_cycle"] = sustained_line(trials, cycle_variation(trials, kw.get("skip", 1))) is not None
         cycles = {tr.cycles for tr in trials}
         kw.setdefault("cycles", cycles.pop())
         prob = cls(conds, base, spec=spec, **kw)

@@ -1019,12 +1019,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if not_run:
         verdict += ("; " + budget_words(max_time, not_run)
                     + (" — resuming the run directory keeps the fits done and goes on" if run_dir else ""))
-    caveat = periodicity_caveat(periodicity)
+    caveat = periodicity_caveat(periodicity, pc)
     if caveat:
         verdict += f". Caveat: {caveat}"
-    if pc:
-        verdict += ("; a lasting oscillation, so every fit and error here compared each cycle with the same "
-                    "simulated cycle, whose phase a model follows, not the averages")
     if oscillation is not None:
         verdict += f"; {oscillation_sentence(oscillation)}"
     resid_after = resid

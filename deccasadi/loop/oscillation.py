@@ -245,7 +245,7 @@ def sentence(diag: dict | None) -> str | None:
     if bm.get("resonant"):
         head += (" — the base's own loop is " + ("unstable" if bm["rho"] >= 1 else "close to its stability limit")
                  + " at the line: the base alone can make this oscillation, or its fit was bent toward it (its "
-                 "parameters then biased by it); cycle averages cannot tell which")
+                 "parameters then biased by it); the base fit alone cannot tell which")
     cons = [o for o in diag["onsets"] if o["consistent"]]
     if not cons:
         return (head + f"; no library effect of at least {100 * MIN_SCALE:.0f} % of its documented size makes that base's "

@@ -156,14 +156,17 @@ def cycle_variation(trials, skip: int = 1, f_noise: float = WHITE_ABOVE_HZ) -> d
             "periodic": worst[1]["periodic"], "by_signal": by}
 
 
-def periodicity_caveat(periodicity: dict) -> str | None:
+def periodicity_caveat(periodicity: dict, per_cycle: bool = False) -> str | None:
     """The sentence a result carries when ``cycle_variation`` finds the cycles not periodic
-    (None when they are, or when it could not tell)."""
+    (None when they are, or when it could not tell); ``per_cycle``: the fit compared each cycle
+    (a lasting oscillation), so the change was followed, not taken for noise."""
     if not periodicity or periodicity.get("periodic") is not False:
         return None
     head = (f"the cycles are not a periodic steady state — they vary {periodicity['ratio']:.0f}× as much as white "
             f"measurement noise would ({periodicity['signal']}, peak at {periodicity['peak_hz']:.2f} Hz")
-    tail = "; cycle averages carry that as noise, which raises the noise floor and can hide an effect"
+    tail = ("; it lasts, so every fit and error here compared each cycle with the same simulated cycle, whose phase a "
+            "model follows (the averages would carry it as noise, which raises the noise floor and can hide an effect)"
+            if per_cycle else "; cycle averages carry that as noise, which raises the noise floor and can hide an effect")
     lo = periodicity.get("later_over_earlier")
     if lo is not None and lo < TRANSIENT_RATIO:
         return (head + f"), and the change dies out over the cycles (the later half's {lo:.2g}× the earlier half's): "
