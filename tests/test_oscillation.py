@@ -155,6 +155,10 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
     assert res["criterion"]["compared"] == "each cycle" and "compared each cycle" in res["verdict"]
     assert res["selected"] == "activation_lag", res["verdict"]
+    # refitted because it makes the fitted base oscillate at the line (its score at the null sees no limit
+    # cycle), from just past its onset there
+    rf = d["refits"]["activation_lag"]
+    assert rf["base"] == "the fitted base" and rf["start"]["tau_act_h"] > 0
     est = res["final"]["params"]
     for k, v in LAG.items():
         assert abs(est[k] / v - 1) < 0.02, (k, est[k])

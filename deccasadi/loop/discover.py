@@ -38,7 +38,7 @@ Procedure (``discover``; docs/model.md, "Discovery")
    action with K_I = 1/τ). The **confidence** of the choice is the fraction of the
    reducible error on A it removes, clipped to [0, 1]; below 0.75 nothing is claimed.
 7. **Final estimate**: a selected library effect is refitted on every cycle, 2–8, of every
-   condition from its fit on A, and, if that leaves more than 1.5× the noise floor, also from
+   condition from its fit on A, and, if that leaves more than ``RETRY_FLOOR`` × the noise floor, also from
    the start set with the effect at A's values (the lower error wins); its values and 95 %
    intervals are reported as ``final`` (the splits were for choosing; the estimate uses all
    the data; a final fit that does not converge gives no intervals: then A's, said so). If
@@ -53,10 +53,15 @@ Procedure (``discover``; docs/model.md, "Discovery")
    the held-out errors before and after, and the library effect its correction resembles.
 
 When the cycles are not periodic because the sway holds a self-sustained oscillation (a line
-in their cycle-to-cycle change), the verdict also says which library effects make the fitted
-base's loop oscillate near that frequency and from what size on (``oscillation``;
-``loop/oscillation.py``): a fit on cycle averages cannot follow the oscillation, so none can
-be chosen by steps 4–7, but the structure can still say which could cause it.
+in their cycle-to-cycle change that lasts), a cycle average cannot follow its phase, so every
+fit and error of steps 2–7 compares **each cycle** with the same simulated cycle instead
+(``per_cycle``; the floor is then the white noise of one cycle, ``_white_noise``; result key
+``criterion.compared``), and the verdict says which library effects make the fitted base's
+loop oscillate near that frequency and from what size on (``oscillation``;
+``loop/oscillation.py``). Those effects — or, where the fitted base makes the line by itself,
+those that make the start set's loop do so — are refitted in step 5 whatever their score
+(a score at the null sees a stable loop), from just past their onset (``oscillation_start``;
+docs/model.md, "Fitting the cycles themselves").
 """
 from __future__ import annotations
 
@@ -642,11 +647,24 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     N = sum(2 * c.stimulus.n * (len(c.cycles["indices"]) if pc else 1) for c in condsA)  # residuals compared
     # fitted cycle by cycle, the library effects that make the fitted base's loop oscillate near the
     # data's line are refitted too, whatever their score (a score at the null sees a stable loop: no
-    # small lag makes a limit cycle), each from just past its onset (``oscillation_start``)
-    osc_starts = {}
+    # small lag makes a limit cycle), each from just past its onset (``oscillation_start``) with the
+    # base at its fit; where the fitted base makes the line by itself (bent toward it: nothing is
+    # consistent there), those that make the start set's loop oscillate near it, from the start set
+    osc_starts, osc_from = {}, {}  # name -> the refit's start (every fitted value); -> whose base
     if pc and oscillation is not None:
-        osc_starts = {n: v for n in oscillation["consistent"] if n in lib
-                      for v in [oscillation_start(oscillation, n)] if v is not None}
+        at_fit = {k: base_fit["params"][k] for k in FITTED}
+        for n in oscillation["consistent"]:
+            v = oscillation_start(oscillation, n) if n in lib else None
+            if v is not None:
+                osc_starts[n], osc_from[n] = {**at_fit, **v}, "the fitted base"
+        osc0 = diagnose_oscillation(trials, condsAll, start_set, lib, periodicity, dt)
+        at_set = {k: start_set[k] for k in FITTED}
+        for n in (osc0 or {}).get("consistent", []):
+            v = oscillation_start(osc0, n) if n in lib and n not in osc_starts else None
+            if v is not None:
+                osc_starts[n], osc_from[n] = {**at_set, **v}, "the start set"
+        oscillation["refits"] = {n: {"base": osc_from[n], "start": {pn: osc_starts[n][pn] for pn in EFFECTS[n].param_names}}
+                                 for n in osc_starts}
     t = lap("score_tests", t)
 
     # the base refitted without the held-out condition and its error there: once per discovery
@@ -674,7 +692,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             if tag == "A-C" and name in restarted:  # started as the refit on A that won (a far start)
                 return prob.to_spec(), restarted[name]
             if name in osc_starts and not any(x["effect"] == name and x["p_value"] < 0.05 for x in ranking):
-                return prob.to_spec(), {**{k: base_fit["params"][k] for k in FITTED}, **osc_starts[name]}, "ipopt", NEAR_START
+                # (a start from the start set is a start from afar: the package's polish tolerance)
+                return prob.to_spec(), osc_starts[name], "ipopt", NEAR_START if osc_from[name] == "the fitted base" else {}
             d = next(x for x in ranking if x["effect"] == name)
             start = score_step_start({k: base_fit["params"][k] for k in FITTED}, e, d["step"], d.get("nuisance"))
             return prob.to_spec(), _backtrack(prob, start, e, d["step"]), "ipopt", NEAR_START
