@@ -607,7 +607,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     pc = sustained_line(trials, periodicity) is not None
     condsA = _conditions(trials, dt, cA)
     condsB = _conditions(trials, dt, cB)
-    condsAll = _conditions(trials, dt, None)
+    # (cycle by cycle, a trial's cycles beyond the shortest trial's have no simulated cycle to meet)
+    condsAll = _conditions(trials, dt, tuple(range(1, cyc)) if pc else None)
     start_set = base if base is not None else ParameterSet.from_preset("start", trials_body(trials))
     # the held-out condition: the largest support-surface tilt
     amp = [float(np.max(np.abs(c.stimulus.channels.get("FS", np.zeros(1))))) for c in condsAll]
