@@ -125,18 +125,28 @@ def test_a_line_that_dies_out_is_a_transient_not_an_oscillation():
     assert out[3.0][0] < 0.05 and out[3.0][1] is None
 
 
-def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names_the_lag(tmp_path):
+@pytest.mark.parametrize("floor_high", [False, True])
+def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names_the_lag(tmp_path, monkeypatch,
+                                                                                         floor_high):
     """Through the CLI entry: data whose activation lag makes them oscillate; four base parameters
     fitted (from the thesis' start values). The result carries the diagnosis, the verdict says it
     and the report has its section. And the lag is named: a cycle average cannot follow a limit
     cycle's phase, so no refit on it could prefer the truth (the zoo's two misses; on the previous
     code nothing was named here); fitted cycle by cycle, with the effects that make the fitted
     base oscillate near the line refitted from just past their onset, both time constants are
-    recovered (docs/model.md, "Fitting the cycles themselves")."""
+    recovered (docs/model.md, "Fitting the cycles themselves"). ``floor_high``: the white-noise
+    floor of one cycle made 1000× too high — above the base fit's error, as a limit cycle's sharp
+    turns can raise it (zoo seed 4, case 0: the lag passed every held-out test and "explained
+    0 %"): the floor is then bounded by the lowest fitted error, and the lag is still named."""
     import json
 
     from deccasadi.data.io import write_trial
+    from deccasadi.loop import discover as disc
     from deccasadi.runs import run_discover
+
+    if floor_high:
+        white = disc._white_noise
+        monkeypatch.setattr(disc, "_white_noise", lambda conds: {k: 1e3 * v for k, v in white(conds).items()})
 
     fit = ("g_fs", "g_ls", "g_ga", "td_a")
     body = Body.winter()
@@ -154,6 +164,8 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     assert "lower bound" in res["verdict"]
     assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
     assert res["criterion"]["compared"] == "each cycle" and "compared each cycle" in res["verdict"]
+    if floor_high:  # the case meant: a floor above the base fit's error
+        assert res["noise_floor"] > res["baseline"]["objective_fit"]
     assert res["selected"] == "activation_lag", res["verdict"]
     # refitted because it makes the fitted base oscillate at the line (its score at the null sees no limit
     # cycle), from just past its onset there

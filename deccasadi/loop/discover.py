@@ -786,13 +786,16 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                              ssr_fit=ssr2)
                 elif ssr2 < ssr1:
                     info["reason"] = "its base part alone is below the base fit: the gain is not the effect's"
+        # fitted cycle by cycle the floor is the white level of one cycle, which a limit cycle's sharp
+        # turns raise (docs/model.md): it cannot lie above the lowest error a fitted model reached
+        floor_r = min([floor] + [c["ssr_fit"] for c in fitted_A]) if pc else floor
         for c in fitted_A:
             name, e, params, ssrA = c["effect"], EFFECTS[c["effect"]], c["all_params"], c["ssr_fit"]
             probE = probs[(name, "A")]
             ssrB = _ssr_against(probE, params, condsB)[0]
             dbic = delta_bic(ssrA, e)
             gainB = (ssrB0 - ssrB) / ssrB0 if ssrB0 > 0 else 0.0
-            reducible = ssrA0 - floor
+            reducible = ssrA0 - floor_r
             explained = float(np.clip((ssrA0 - ssrA) / reducible, 0.0, 1.0)) if reducible > 0 else 0.0
             c.update(ssr_heldout=ssrB,
                      delta_bic=float(dbic), heldout_gain=float(gainB), explained_fraction=explained,
