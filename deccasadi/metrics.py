@@ -46,13 +46,15 @@ def cycle_error_vector(sim, cond, weights=None, relative: bool = True) -> np.nda
     step): each measured cycle of ``cond.cycles`` against the same cycle of the simulation
     ``sim``, one offset per signal over all of them, weighted w/(‖ȳ‖√K) with ȳ the measured
     average — so that Σ r² = (1/K) Σ_k ‖m_k − y_k‖²/‖ȳ‖² per signal."""
+    from .sim.simulator import cycle_rows
+
     w = {"LS": 1.0, "TS": 1.0, **(weights or {})}
     idx = list(cond.cycles["indices"])
     n = cond.stimulus.n
     parts = []
     for k in ("LS", "TS"):
         y = np.asarray(cond.cycles[k], float)
-        m = np.asarray(getattr(sim, k), float)[:sim.cycles * n].reshape(sim.cycles, n)[idx]
+        m = cycle_rows(getattr(sim, k), n, sim.cycles, idx)
         d = (m - m.mean()) - (y - y.mean())
         if w[k] == 0:
             parts.append(np.zeros(d.size))

@@ -130,6 +130,8 @@ def noise_spectra(problem, params: dict, r, model_change: bool = True):
     cycle average that cannot follow it can tell. Returns ([S_b], source): S_b has one value
     per DFT line of the block's ns samples, with Σ_k S_b,k / ns the expected noise power per
     sample."""
+    from ..sim.simulator import cycle_rows
+
     ms = problem.transcription()
     samples = ms.obj.samples
     ns = len(samples)
@@ -141,7 +143,7 @@ def noise_spectra(problem, params: dict, r, model_change: bool = True):
             n = c.stimulus.n
             for key in ("LS", "TS"):
                 y = np.asarray(c.cycles[key], float)
-                yh = getattr(sim, key)[:sim.cycles * n].reshape(sim.cycles, n)[c.cycles["indices"]]
+                yh = cycle_rows(getattr(sim, key), n, sim.cycles, c.cycles["indices"])
                 d = ((y - y.mean(0)) - ((yh - yh.mean(0)) if model_change else 0.0))[:, samples]
                 d = d - d.mean(axis=1, keepdims=True)
                 K = d.shape[0]

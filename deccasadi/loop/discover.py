@@ -355,6 +355,8 @@ def _prediction(name, params, conds, base_params, fitted, cycles, per_cycle=Fals
     """What candidate ``name`` (or "base") with ``params`` predicts of ``conds``: per condition,
     {LS, TS: (records, samples)} — one record, the cycle average, or with ``per_cycle`` the
     conditions' cycles, each (zero-mean over them all, as compared)."""
+    from ..sim.simulator import cycle_rows
+
     e = EFFECTS.get(name)
     eff = (name,) if e else ()
     bp = base_params.replace(**e.null()) if e else base_params
@@ -362,8 +364,7 @@ def _prediction(name, params, conds, base_params, fitted, cycles, per_cycle=Fals
     out = []
     for s, c in zip(prob.simulate(params), conds):
         if per_cycle:
-            n = c.stimulus.n
-            cyc = {k: getattr(s, k)[:s.cycles * n].reshape(s.cycles, n)[list(c.cycles["indices"])] for k in ("LS", "TS")}
+            cyc = {k: cycle_rows(getattr(s, k), c.stimulus.n, s.cycles, c.cycles["indices"]) for k in ("LS", "TS")}
             out.append({k: v - v.mean() for k, v in cyc.items()})
         else:
             out.append({k: v[None, :] for k, v in s.average(prob.skip).items()})

@@ -19,7 +19,7 @@ from ..model.dec import INPUTS, ModelSpec, build_model
 from ..errors import FallError, InputError
 from ..metrics import vaf
 
-__all__ = ["Simulator", "SimResult", "cycle_average", "FALL_LIMITS"]
+__all__ = ["Simulator", "SimResult", "cycle_average", "cycle_rows", "FALL_LIMITS"]
 
 #: |LS| and |TS| (rad) beyond which the body is taken to have fallen.
 FALL_LIMITS = {"LS": 0.3, "TS": 0.6}
@@ -33,6 +33,11 @@ def cycle_average(x: np.ndarray, n: int, skip: int = 1, zero_mean: bool = True) 
         raise InputError(f"cycle average: {c} cycle(s) of {n} samples, need more than {skip}")
     avg = x[skip * n:c * n].reshape(c - skip, n).mean(axis=0)
     return avg - avg.mean() if zero_mean else avg
+
+
+def cycle_rows(x: np.ndarray, n: int, cycles: int, indices) -> np.ndarray:
+    """The cycles ``indices`` (0-based) of a trial of ``cycles`` cycles of ``n`` samples, one per row."""
+    return np.asarray(x, float)[:cycles * n].reshape(cycles, n)[list(indices)]
 
 
 @dataclass
