@@ -125,9 +125,9 @@ def test_a_line_that_dies_out_is_a_transient_not_an_oscillation():
     assert out[3.0][0] < 0.05 and out[3.0][1] is None
 
 
-@pytest.mark.parametrize("floor_high", [False, True])
+@pytest.mark.parametrize("floor_high, from_start_set", [(False, False), (True, False), (False, True)])
 def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names_the_lag(tmp_path, monkeypatch,
-                                                                                         floor_high):
+                                                                                         floor_high, from_start_set):
     """Through the CLI entry: data whose activation lag makes them oscillate; four base parameters
     fitted (from the thesis' start values). The result carries the diagnosis, the verdict says it
     and the report has its section. And the lag is named: a cycle average cannot follow a limit
@@ -137,7 +137,11 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     recovered (docs/model.md, "Fitting the cycles themselves"). ``floor_high``: the white-noise
     floor of one cycle made 1000× too high — above the base fit's error, as a limit cycle's sharp
     turns can raise it (zoo seed 4, case 0: the lag passed every held-out test and "explained
-    0 %"): the floor is then bounded by the lowest fitted error, and the lag is still named."""
+    0 %"): the floor is then bounded by the lowest fitted error, and the lag is still named.
+    ``from_start_set``: the diagnosis at the fitted base finds nothing consistent (as where the
+    base fit makes the line by itself, zoo case 20), so the lag is refitted from the start set;
+    its refit without the held-out condition then starts where its refit on A ended, not from
+    the start set again (zoo case 20: that second far start ended 30 000× above the first)."""
     import json
 
     from deccasadi.data.io import write_trial
@@ -147,6 +151,15 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     if floor_high:
         white = disc._white_noise
         monkeypatch.setattr(disc, "_white_noise", lambda conds: {k: 1e3 * v for k, v in white(conds).items()})
+
+    if from_start_set:
+        real, calls = osc.diagnose, []
+
+        def at_fit_nothing(*a, **k):  # the first diagnosis is the fitted base's
+            d = real(*a, **k)
+            calls.append(d)
+            return {**d, "consistent": []} if d is not None and len(calls) == 1 else d
+        monkeypatch.setattr(osc, "diagnose", at_fit_nothing)
 
     fit = ("g_fs", "g_ls", "g_ga", "td_a")
     body = Body.winter()
@@ -160,7 +173,7 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     res = json.loads((tmp_path / "run" / "result.json").read_text())
     assert res["periodicity"]["periodic"] is False
     d = res["oscillation"]
-    assert d is not None and "activation_lag" in d["consistent"], res["verdict"]
+    assert d is not None and ("activation_lag" in d["consistent"]) != from_start_set, res["verdict"]
     assert "lower bound" in res["verdict"]
     assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
     assert res["criterion"]["compared"] == "each cycle" and "compared each cycle" in res["verdict"]
@@ -170,7 +183,12 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     # refitted because it makes the fitted base oscillate at the line (its score at the null sees no limit
     # cycle), from just past its onset there
     rf = d["refits"]["activation_lag"]
-    assert rf["base"] == "the fitted base" and rf["start"]["tau_act_h"] > 0
+    assert rf["base"] == ("the start set" if from_start_set else "the fitted base") and rf["start"]["tau_act_h"] > 0
+    if from_start_set:  # the refit without the held-out condition began at the end of the refit on A
+        journal = {f.name: [json.loads(x) for x in f.read_text().splitlines()] for f in (tmp_path / "run").glob("refits_*.jsonl")}
+        on_a = next(r for r in journal["refits_activation_lag.jsonl"] if r["label"] == ["activation_lag", "A"])
+        [without_c] = journal["refits_activation_lag_C.jsonl"]
+        assert without_c["start"] == on_a["params"]
     est = res["final"]["params"]
     for k, v in LAG.items():
         assert abs(est[k] / v - 1) < 0.02, (k, est[k])

@@ -684,15 +684,19 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         def delta_bic(ssr, e):
             return N * np.log(max(ssr, 1e-300) / max(ssrA0, 1e-300)) + len(e.param_names) * np.log(N)
 
-        restarted = {}  # name -> the restart's start (the start set with the effect's values), if it won on A
+        restarted = set()  # the candidates whose restart from the start set won on A
 
         def task(name, tag):
             e = EFFECTS[name]
             conds = condsA if tag == "A" else [condsA[i] for i in keepC]
             prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc, pc)
             probs[(name, tag)] = prob
-            if tag == "A-C" and name in restarted:  # started as the refit on A that won (a far start)
-                return prob.to_spec(), restarted[name]
+            if tag == "A-C" and (name in restarted or osc_from.get(name) == "the start set"):
+                # its refit on A began from afar (the start set) and reached its basin: the refit
+                # without C starts at that end, as the base's does at the base fit — a second start
+                # from afar on less data is a second gamble (zoo case 20: from the start set it ended
+                # 30 000× above its refit on A)
+                return prob.to_spec(), dict(fits[(name, "A")]["params"]), "ipopt", NEAR_START
             if name in osc_starts and not any(x["effect"] == name and x["p_value"] < 0.05 for x in ranking):
                 # (a start from the start set is a start from afar: the package's polish tolerance)
                 return prob.to_spec(), osc_starts[name], "ipopt", NEAR_START if osc_from[name] == "the fitted base" else {}
@@ -762,7 +766,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             startsR = [_from_start_set(start_set, FITTED, EFFECTS[name], p) for name, _, p, _ in retry]
             run(labelsR, [(probs[(name, "A")].to_spec(), s0) for (name, *_), s0 in zip(retry, startsR)],
                 f"refits_{names[0]}_restart.jsonl")
-            for (name, c, _, ssr1), s0 in zip(retry, startsR):
+            for name, c, _, ssr1 in retry:
                 e, rr = EFFECTS[name], fits.get((name, "A restart")) or {}
                 info = {"start": "the start set with the effect at the first refit's values", "objective": None,
                         "won": False}
@@ -780,7 +784,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                             first_objective=float(ssr1))
                 if ssr2 < ssr1 and ssr2_null >= ssrA0:
                     info["won"] = True
-                    restarted[name] = s0
+                    restarted.add(name)
                     fits[(name, "A")] = rr
                     c.update(status=rr.get("status"), converged=rr.get("converged"), reason=rr.get("reason"),
                              params={pn: rr["params"][pn] for pn in e.param_names}, all_params=rr["params"],
