@@ -519,7 +519,7 @@ def test_a_refit_stuck_above_the_floor_is_run_again_from_the_start_set(tmp_path,
     kept — as a refit caught by the base fit's compensation for the missing effect ends, seed-3
     zoo case 0) is run again from the start set with the effect at its values. That restart is
     a real fit: it must reach the truth (τ_F within 10 %), be taken, and the refit without the
-    held-out condition must start as it did. With a base fit left off its optimum (poor_base:
+    held-out condition must start where it ended (not from afar again). With a base fit left off its optimum (poor_base:
     g_fs × 1.3 after fitting), the restart's base part alone beats the base fit, so its gain is
     not the effect's: it is not taken, and the first refit stands."""
     import json
@@ -563,7 +563,7 @@ def test_a_refit_stuck_above_the_floor_is_run_again_from_the_start_set(tmp_path,
         assert abs(c["params"]["tau_f"] / tau - 1) < 0.1 and c["ssr_fit"] == pytest.approx(r["objective"])
         runC = read_journal(tmp_path / "refits_force_lag_C.jsonl")
         startC = next(x["start"] for x in runC if tuple(x["label"]) == ("force_lag", "A-C"))
-        assert startC == s0
+        assert startC == restart[0]["params"]  # where the restart ended, not its far start again
         assert res["selected"] == "force_lag"
     else:
         assert r["objective_effect_null"] < res["baseline"]["objective_fit"]
