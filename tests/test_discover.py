@@ -90,6 +90,7 @@ def test_discovery_names_a_library_effect_at_an_undocumented_magnitude(tmp_path)
         assert k in res
     assert res["selected"] == "force_lag", res["verdict"]
     assert res["criterion"]["compared"] == "cycle averages"  # periodic data: the thesis' objective
+    assert res["baseline"]["starts"] is None  # the base fit from the start set alone
     chosen = [c for c in res["candidates"] if c["effect"] == "force_lag"][0]
     assert abs(chosen["params"]["tau_f"] / tau - 1) < 0.1
     assert chosen["heldout_condition_gain"] > 0.5 and chosen["heldout_gain"] > 0.5

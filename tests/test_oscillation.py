@@ -177,6 +177,13 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     assert "lower bound" in res["verdict"]
     assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
     assert res["criterion"]["compared"] == "each cycle" and "compared each cycle" in res["verdict"]
+    # cycle by cycle the base fit starts from the start set and from the averages' fit; the lower error
+    # on A is the base (its error there the baseline's)
+    bs = res["baseline"]["starts"]
+    assert [b["start"] for b in bs] == ["the start set", "the averages' fit"]
+    [won] = [b for b in bs if b["chosen"]]
+    assert won["objective"] == min(b["objective"] for b in bs)
+    assert res["baseline"]["objective_fit"] == pytest.approx(won["objective"], rel=1e-6)
     if floor_high:  # the case meant: a floor above the base fit's error
         assert res["noise_floor"] > res["baseline"]["objective_fit"]
     assert res["selected"] == "activation_lag", res["verdict"]

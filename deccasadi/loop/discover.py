@@ -619,11 +619,32 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     # 2. base fit on A
     probA = _problem(condsA, start_set, FITTED, (), cyc, pc)
     pts = [base_start] if base_start else None
+    base_starts = None  # cycle by cycle: the base fit's starts, (whence, error on A) each
+    if pc:
+        # cycle by cycle a limit cycle's phase is a needle: from the start set the fit can stall far
+        # from the data (zoo seed 1 case 1, seed 2 case 2: VAF below 5 %). The averages' fit is blind
+        # to the phase and gets the stimulus response; from its end the per-cycle fit is a second
+        # start, and the lower error on A wins (docs/model.md, "Fitting the cycles themselves")
+        avg_fit = fit(_problem(condsA, start_set, FITTED, (), cyc, False), "ipopt", starts=starts, seed=seed,
+                      start_points=pts, workers=workers, run_dir=(Path(run_dir) / "base_averages") if run_dir else None,
+                      resume=resume, progress=progress, executor=executor, scheduler=scheduler)
+        pts = list(pts or probA.starts(starts, seed))
+        whence = ["the start set"] * len(pts)
+        if avg_fit.get("params"):
+            pts.append({k: float(avg_fit["params"][k]) for k in FITTED})
+            whence.append("the averages' fit")
     base_fit = fit(probA, "ipopt", starts=starts, seed=seed, start_points=pts, workers=workers,
                    run_dir=(Path(run_dir) / "base") if run_dir else None, resume=resume, progress=progress,
                    executor=executor, scheduler=scheduler)
     if not base_fit.get("params"):
         raise InputError(f"discovery: the base fit failed ({base_fit['message']})")
+    if pc:  # the lowest error on A, converged or not: the base error is every candidate's reference
+        ends = [r for r in base_fit["starts"] if r.get("params") and r.get("objective") is not None]
+        best = min(ends, key=lambda r: r["objective"])
+        base_fit.update(params=best["params"], objective=best["objective"], status=best.get("status"),
+                        success=bool(best.get("success")))
+        base_starts = [{"start": whence[r["index"]], "objective": r.get("objective"), "status": r.get("status"),
+                        "chosen": r is best} for r in base_fit["starts"]]
     base_params = probA.params(base_fit["params"])
     probAll = _problem(condsAll, start_set, FITTED, (), cyc, pc)
     e0, v0, fit_before = _ssr_against(probAll, base_fit["params"], condsAll, True)
@@ -1061,7 +1082,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "baseline": {**before, "fit_cycles": [c + 1 for c in cA], "objective_fit": ssrA0,
                      "objective_heldout": ssrB0, "objective_heldout_condition": ssrC0,
                      "params": base_fit["params"], "status": base_fit.get("status"),
-                     "converged": bool(base_fit.get("success"))},
+                     "converged": bool(base_fit.get("success")), "starts": base_starts},
         "residual": {"pooled": resid["pooled"], "conditions": resid["conditions"], "f_split_hz": resid["f_split_hz"]},
         "residual_after": {"pooled": resid_after["pooled"], "effect": after_effect},
         "ranking": [{k: d[k] for k in ("effect", "library", "augmentation", "score", "p_value", "df",
