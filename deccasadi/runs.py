@@ -56,10 +56,23 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
         bad = [n for n in profile if n not in prob.fitted]
         if bad:
             raise InputError(f"--profile: {bad[0]!r} is not a fitted parameter (fitted: {', '.join(prob.fitted)})")
-    res = prob.fit(method, starts=starts, seed=seed, workers=workers, run_dir=out, resume=resume, progress=progress,
-                   executor=executor, scheduler=scheduler, **(options or {}))
+    run = {"seed": seed, "workers": workers, "resume": resume, "progress": progress, "executor": executor,
+           "scheduler": scheduler, **(options or {})}
+    averages = None
+    if prob.per_cycle:
+        # cycle by cycle a limit cycle's phase is a needle: one more start, the end of the averages' fit
+        # (blind to the phase) from the same starts — discovery's base fit does the same (docs/model.md)
+        pa = IdentificationProblem(prob.conditions, base=prob.base, fitted=prob.fitted, spec=prob.spec,
+                                   cycles=prob.cycles, skip=prob.skip, weights=prob.weights, relative=prob.relative,
+                                   hessian=prob.hessian, fit_every=prob.fit_every)
+        ra = pa.fit(method, starts=starts, run_dir=Path(out) / "averages", **run)
+        if ra.get("params"):
+            run["start_points"] = prob.starts(starts, seed) + [{k: float(ra["params"][k]) for k in prob.fitted}]
+            averages = {"objective": ra.get("objective"), "start_index": starts, "converged": bool(ra.get("success"))}
+    res = prob.fit(method, starts=starts, run_dir=out, **run)
     d = Path(out)
     result = res.to_json()
+    result["averages_start"] = averages  # cycle by cycle: the averages' fit whose end was the last start
     figs = []
     if res.get("params"):
         ev = prob.evaluate(res["params"])
@@ -113,7 +126,9 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
         ("Result", f"{res['message']}. E_tot = {res.get('objective')}"
          + (" (each cycle against the same simulated cycle: the cycles hold a lasting oscillation)" if prob.per_cycle
-            else "") + "\n\n"
+            else "")
+         + (f"; the last start was the end of the averages' fit (E_tot there {averages['objective']:.4g})"
+            if averages else "") + "\n\n"
          + (f"**Caveat**: {caveat}.\n\n" if caveat else "") + (f"**Oscillation**: {osc}.\n\n" if osc else "")
          + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
          [f.name for f in figs]),

@@ -138,6 +138,12 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
         # a lasting line: fitted cycle by cycle (discovery's rule), said on the console and in the result
         assert res["compared"] == ("cycle averages" if periodic else "each cycle")
         assert ("compared each cycle with the same simulated cycle" in printed) is (not periodic)
+        # cycle by cycle one more start: the end of the averages' fit (blind to the phase)
+        assert len(res["starts"]) == (1 if periodic else 2) and (res["averages_start"] is None) is periodic
+        if not periodic:
+            avg = json.loads(next((out / "averages").glob("starts.jsonl")).read_text().splitlines()[0])
+            assert res["starts"][1]["start"] == {k: pytest.approx(v) for k, v in avg["params"].items()}
+            assert "the end of the averages' fit" in (out / "report.md").read_text()
 
 
 def test_resuming_another_runs_directory_warns_in_one_line_and_redoes(tmp_path):
