@@ -41,13 +41,16 @@ def error_vector(sim: dict, meas: dict, weights=None, relative: bool = True) -> 
     return np.concatenate(parts)
 
 
+def cycle_rows(x: np.ndarray, n: int, cycles: int, indices) -> np.ndarray:
+    """The cycles ``indices`` (0-based) of a trial of ``cycles`` cycles of ``n`` samples, one per row."""
+    return np.asarray(x, float)[:cycles * n].reshape(cycles, n)[list(indices)]
+
+
 def cycle_error_vector(sim, cond, weights=None, relative: bool = True) -> np.ndarray:
     """The per-cycle error of one condition (``BalRoomObjective(per_cycle=True)``, at every
     step): each measured cycle of ``cond.cycles`` against the same cycle of the simulation
     ``sim``, one offset per signal over all of them, weighted w/(‖ȳ‖√K) with ȳ the measured
     average — so that Σ r² = (1/K) Σ_k ‖m_k − y_k‖²/‖ȳ‖² per signal."""
-    from .sim.simulator import cycle_rows
-
     w = {"LS": 1.0, "TS": 1.0, **(weights or {})}
     idx = list(cond.cycles["indices"])
     n = cond.stimulus.n

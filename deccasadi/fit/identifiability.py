@@ -130,7 +130,7 @@ def noise_spectra(problem, params: dict, r, model_change: bool = True):
     cycle average that cannot follow it can tell. Returns ([S_b], source): S_b has one value
     per DFT line of the block's ns samples, with Σ_k S_b,k / ns the expected noise power per
     sample."""
-    from ..sim.simulator import cycle_rows
+    from ..metrics import cycle_rows
 
     ms = problem.transcription()
     samples = ms.obj.samples

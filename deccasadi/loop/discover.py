@@ -355,7 +355,7 @@ def _prediction(name, params, conds, base_params, fitted, cycles, per_cycle=Fals
     """What candidate ``name`` (or "base") with ``params`` predicts of ``conds``: per condition,
     {LS, TS: (records, samples)} — one record, the cycle average, or with ``per_cycle`` the
     conditions' cycles, each (zero-mean over them all, as compared)."""
-    from ..sim.simulator import cycle_rows
+    from ..metrics import cycle_rows
 
     e = EFFECTS.get(name)
     eff = (name,) if e else ()

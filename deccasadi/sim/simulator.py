@@ -17,7 +17,7 @@ import numpy as np
 from .compile import BufferedFunction, compiled
 from ..model.dec import INPUTS, ModelSpec, build_model
 from ..errors import FallError, InputError
-from ..metrics import vaf
+from ..metrics import cycle_rows, vaf  # cycle_rows: re-exported beside cycle_average
 
 __all__ = ["Simulator", "SimResult", "cycle_average", "cycle_rows", "FALL_LIMITS"]
 
@@ -33,11 +33,6 @@ def cycle_average(x: np.ndarray, n: int, skip: int = 1, zero_mean: bool = True) 
         raise InputError(f"cycle average: {c} cycle(s) of {n} samples, need more than {skip}")
     avg = x[skip * n:c * n].reshape(c - skip, n).mean(axis=0)
     return avg - avg.mean() if zero_mean else avg
-
-
-def cycle_rows(x: np.ndarray, n: int, cycles: int, indices) -> np.ndarray:
-    """The cycles ``indices`` (0-based) of a trial of ``cycles`` cycles of ``n`` samples, one per row."""
-    return np.asarray(x, float)[:cycles * n].reshape(cycles, n)[list(indices)]
 
 
 @dataclass
