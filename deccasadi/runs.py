@@ -62,10 +62,7 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     if prob.per_cycle:
         # cycle by cycle a limit cycle's phase is a needle: one more start, the end of the averages' fit
         # (blind to the phase) from the same starts — discovery's base fit does the same (docs/model.md)
-        from dataclasses import replace
-
-        pa = IdentificationProblem.from_spec(replace(prob.to_spec(), per_cycle=False))
-        ra = pa.fit(method, starts=starts, run_dir=Path(out) / "averages", **run)
+        ra = prob.averaged().fit(method, starts=starts, run_dir=Path(out) / "averages", **run)
         if ra.get("params"):
             run["start_points"] = prob.starts(starts, seed) + [{k: float(ra["params"][k]) for k in prob.fitted}]
             averages = {"objective": ra.get("objective"), "start_index": starts, "converged": bool(ra.get("success"))}

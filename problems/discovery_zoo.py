@@ -27,6 +27,10 @@ library effects named right ≥ 90 % with their parameters within 10 %; clean: n
 every case; outside the library: no library effect claimed ≥ 90 %, the augmentation at the
 right entry point ≥ 2/3 with the held-out error reduced by ≥ 50 %. ``--quick``: 3 cases
 (one library effect, one outside, one clean) on 4-s cycles with four base parameters.
+
+RUN_DIR holds cases.jsonl (a line per finished case), result.json, report.md and
+confusion.png, and cases/NN: case NN's discovery run directory, every fit's journal — to trace
+a case, and so that ``--resume`` goes on inside a case that was interrupted.
 """
 from __future__ import annotations
 
@@ -182,8 +186,10 @@ def resolution_at_truth(shared, payload, case=None) -> dict | None:
             "resolved_cycle_spread": resolved(sd_c)}
 
 
-def run_case(shared, index, payload) -> dict:
-    """One case (runs in a worker)."""
+def run_case(shared, index, payload, cases_dir=None, resume=False) -> dict:
+    """One case (runs in a worker). ``cases_dir``: the discovery keeps its run directory (every
+    fit's journal) in ``cases_dir/NN``, and with ``resume`` a case interrupted part-way goes on
+    from there instead of starting again."""
     from deccasadi.loop.discover import discover
 
     effect = payload[0]
@@ -191,7 +197,8 @@ def run_case(shared, index, payload) -> dict:
     case = make_case(shared, payload)
     trials, subj, nominal, truth, eff, noise = case
     t0 = time.perf_counter()
-    res = discover(trials, fitted=fitted, base=nominal, n_refit=shared["n_refit"], workers=1, augment=True)
+    res = discover(trials, fitted=fitted, base=nominal, n_refit=shared["n_refit"], workers=1, augment=True,
+                   run_dir=Path(cases_dir) / f"{index:02d}" if cases_dir else None, resume=bool(resume and cases_dir))
     rec = {"index": index, "success": True, "truth_effect": effect, "truth_values": eff, "subject": subj,
            "noise": noise, "selected": res["selected"], "best_candidate": res["best_candidate"],
            "confidence": res["confidence"], "indistinguishable": [a["effect"] for a in res["indistinguishable"]],
@@ -296,7 +303,9 @@ def main(argv=None):
         tasks = [t for t in tasks if t[0] in keep]
     t0 = time.perf_counter()
     # --report-only: the journal's cases of this zoo (crashed ones and another run's left out), none run
-    recs = run_tasks(run_case, shared, tasks, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
+    # each case's discovery keeps its fits' journals in OUT/cases/NN (a case can be traced, and
+    # a resumed zoo goes on inside the case it was in); the fingerprint is still ``shared``'s
+    recs = run_tasks(run_case, shared, tasks, str(out / "cases"), a.resume, workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out,
                      resume=a.resume, progress=not a.report_only, label="cases", journal="cases.jsonl",
                      journalled_only=a.report_only)
     if a.report_only:

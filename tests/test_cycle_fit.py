@@ -78,11 +78,34 @@ def test_the_nlp_compares_each_cycle_as_the_forward_simulation_does(oscillating)
         np.testing.assert_allclose(r, prob.residuals(x), rtol=1e-6, atol=1e-9 * np.abs(r).max())
 
 
+def test_the_averaged_problem_is_the_same_problem_on_the_cycle_averages(oscillating):
+    """``averaged()``: per_cycle off, everything else the problem's (base, fitted, weights,
+    effects, cycles) — its residual is the averages' error computed directly from a forward
+    simulation, not the per-cycle one (which on a limit cycle is larger: the phase)."""
+    truth, trials = oscillating
+    conds = [tr.fit_condition(0.01, 1, disc.CYCLES_A) for tr in trials]
+    w = {"LS": 2.0, "TS": 0.5}
+    prob = IdentificationProblem(conds, base=truth.replace(**LAG), fitted=("tau_act_a", "g_fs"), weights=w,
+                                 spec=ModelSpec(effects=("activation_lag",)), per_cycle=True)
+    pa = prob.averaged()
+    assert not pa.per_cycle and pa.fitted == prob.fitted and pa.cycles == 8 and pa.weights == prob.weights
+    assert pa.spec.effects == ("activation_lag",) and pa.base.overrides == prob.base.overrides
+    x = {"tau_act_a": 0.015, "g_fs": 1.05}
+    sims = [prob.simulator.run(prob.params(x), c.stimulus, 8) for c in conds]
+    want = np.concatenate([error_vector(s.average(1), c.measured, w) for s, c in zip(sims, conds)])
+    np.testing.assert_allclose(pa.residuals(x), want, rtol=1e-10, atol=1e-14)
+    assert float(np.sum(prob.residuals(x) ** 2)) > float(np.sum(want ** 2))
+
+
 def test_a_problem_fitted_cycle_by_cycle_needs_the_cycles_and_says_which_condition_has_none():
     stim = condition("med", dt=0.01, period=4.0)
     c = FitCondition("med", stim, {"LS": np.sin(np.arange(stim.n)), "TS": np.cos(np.arange(stim.n))})
     with pytest.raises(Exception, match="condition med holds no individual cycles"):
         IdentificationProblem([c], per_cycle=True)
+    c = FitCondition("med", stim, c.measured, cycles={"indices": [1, 7], "LS": np.ones((2, stim.n)),
+                                                      "TS": np.ones((2, stim.n))})
+    with pytest.raises(Exception, match="condition med fits its cycle 8, but only 6 cycles are simulated"):
+        IdentificationProblem([c], per_cycle=True, cycles=6)
 
 
 def test_the_white_noise_floor_of_one_cycle_on_periodic_data():

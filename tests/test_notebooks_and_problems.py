@@ -92,6 +92,8 @@ def test_discovery_zoo_script(tmp_path):
     assert len(cases) == 3 and all(c.get("success") for c in cases)
     for c in cases:
         assert c["judged"]["right"], (c["truth_effect"], c["verdict"])
+        # each case's discovery keeps its fits' journals (to trace it, and to resume inside it)
+        assert (tmp_path / "cases" / f"{c['index']:02d}" / "base" / "starts.jsonl").stat().st_size > 0
     # a partial run is reported from its journal without running anything more
     lines = (tmp_path / "cases.jsonl").read_text().splitlines()
     (tmp_path / "cases.jsonl").write_text("\n".join(lines[:2]) + "\n")

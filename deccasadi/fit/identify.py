@@ -129,6 +129,9 @@ class IdentificationProblem:
             for c in self.conditions:
                 if c.cycles is None:
                     raise InputError(f"problem: condition {c.name} holds no individual cycles to fit cycle by cycle")
+                if max(c.cycles["indices"]) >= self.cycles:
+                    raise InputError(f"problem: condition {c.name} fits its cycle {max(c.cycles['indices']) + 1}, "
+                                     f"but only {self.cycles} cycles are simulated")
         self._sim = None
         self._ms = None
         self.trials = None  # the trial objects the conditions were read from (``from_trials``)
@@ -157,6 +160,15 @@ class IdentificationProblem:
         base = ParameterSet(Body(**ps.body), ps.base)
         return cls(conds, base, ps.fitted, ModelSpec(**{**ps.spec, "effects": tuple(ps.spec["effects"])}), ps.cycles,
                    ps.skip, ps.weights, ps.relative, ps.hessian, ps.fit_every, ps.per_cycle)
+
+    def averaged(self) -> "IdentificationProblem":
+        """The same problem fitted on the cycle averages (``per_cycle`` off): every other
+        setting, the base and the conditions are this problem's (a new problem, built anew)."""
+        from dataclasses import replace
+
+        out = IdentificationProblem.from_spec(replace(self.to_spec(), per_cycle=False))
+        out.trials = self.trials
+        return out
 
     @classmethod
     def from_trials(cls, paths, body=None, spec=None, **kw) -> "IdentificationProblem":

@@ -625,7 +625,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         # from the data (zoo seed 1 case 1, seed 2 case 2: VAF below 5 %). The averages' fit is blind
         # to the phase and gets the stimulus response; from its end the per-cycle fit is a second
         # start, and the lower error on A wins (docs/model.md, "Fitting the cycles themselves")
-        avg_fit = fit(_problem(condsA, start_set, FITTED, (), cyc, False), "ipopt", starts=starts, seed=seed,
+        avg_fit = fit(probA.averaged(), "ipopt", starts=starts, seed=seed,
                       start_points=pts, workers=workers, run_dir=(Path(run_dir) / "base_averages") if run_dir else None,
                       resume=resume, progress=progress, executor=executor, scheduler=scheduler)
         pts = list(pts or probA.starts(starts, seed))
