@@ -60,16 +60,22 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
            "scheduler": scheduler, **(options or {})}
     averages = None
     if prob.per_cycle:
-        # cycle by cycle a limit cycle's phase is a needle: one more start, the end of the averages' fit
-        # (blind to the phase) from the same starts — discovery's base fit does the same (docs/model.md)
-        ra = prob.averaged().fit(method, starts=starts, run_dir=Path(out) / "averages", **run)
-        if ra.get("params"):
-            run["start_points"] = prob.starts(starts, seed) + [{k: float(ra["params"][k]) for k in prob.fitted}]
-            averages = {"objective": ra.get("objective"), "start_index": starts, "converged": bool(ra.get("success"))}
+        # cycle by cycle a limit cycle's phase is a needle: more starts, the ends of the averages' fit
+        # (blind to the phase) from the start's own values and the same random starts — each of them,
+        # since which leads to the phase is luck — as discovery's base fit does (docs/model.md)
+        pts = prob.starts(starts, seed)
+        ra = prob.averaged().fit(method, starts=starts, run_dir=Path(out) / "averages",
+                                 **{**run, "start_points": [{k: float(prob.base[k]) for k in prob.fitted}] + pts})
+        ends = [r for r in sorted(ra.get("starts", []), key=lambda r: r["index"]) if r.get("params")]
+        if ends:
+            run["start_points"] = pts + [{k: float(r["params"][k]) for k in prob.fitted} for r in ends]
+            averages = [{"from": "the start's own values" if r["index"] == 0 else f"random start {r['index']}",
+                         "objective": r.get("objective"), "start_index": starts + j, "converged": bool(r.get("success"))}
+                        for j, r in enumerate(ends)]
     res = prob.fit(method, starts=starts, run_dir=out, **run)
     d = Path(out)
     result = res.to_json()
-    result["averages_start"] = averages  # cycle by cycle: the averages' fit whose end was the last start
+    result["averages_starts"] = averages  # cycle by cycle: the averages' fits whose ends were the last starts
     figs = []
     if res.get("params"):
         ev = prob.evaluate(res["params"])
@@ -120,12 +126,13 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
                                                                              for e in effects}, **(options or {})},
                  seed=seed)
     rows = [[c, f"{100 * v['LS']:.2f}", f"{100 * v['TS']:.2f}"] for c, v in (res.get("vaf") or {}).items()]
+    avg_e = ", ".join(f"{a['objective']:.4g}" for a in averages or [] if a["objective"] is not None)
     write_report(d, f"Fit ({method}, {starts} start(s), seed {seed})", [
         ("Result", f"{res['message']}. E_tot = {res.get('objective')}"
          + (" (each cycle against the same simulated cycle: the cycles hold a lasting oscillation)" if prob.per_cycle
             else "")
-         + (f"; the last start was the end of the averages' fit (E_tot there {averages['objective']:.4g})"
-            if averages else "") + "\n\n"
+         + (f"; the last {len(averages)} starts were the ends of the averages' fit from the start's own values "
+            f"and the random starts (E_tot of the averages there {avg_e})" if averages else "") + "\n\n"
          + (f"**Caveat**: {caveat}.\n\n" if caveat else "") + (f"**Oscillation**: {osc}.\n\n" if osc else "")
          + table(rows, ["condition", "VAF LS %", "VAF TS %"]),
          [f.name for f in figs]),

@@ -8,7 +8,7 @@ import pytest
 
 from deccasadi.cli import main
 from deccasadi.data.io import read_trial
-from deccasadi.model.parameters import PRESETS
+from deccasadi.model.parameters import PRESETS, ParameterSet
 
 
 def run(*args):
@@ -138,12 +138,18 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
         # a lasting line: fitted cycle by cycle (discovery's rule), said on the console and in the result
         assert res["compared"] == ("cycle averages" if periodic else "each cycle")
         assert ("compared each cycle with the same simulated cycle" in printed) is (not periodic)
-        # cycle by cycle one more start: the end of the averages' fit (blind to the phase)
-        assert len(res["starts"]) == (1 if periodic else 2) and (res["averages_start"] is None) is periodic
+        # cycle by cycle more starts: the ends of the averages' fit (blind to the phase), which starts from
+        # the start's own values and from the random start
+        assert len(res["starts"]) == (1 if periodic else 3) and (res["averages_starts"] is None) is periodic
         if not periodic:
-            avg = json.loads(next((out / "averages").glob("starts.jsonl")).read_text().splitlines()[0])
-            assert res["starts"][1]["start"] == {k: pytest.approx(v) for k, v in avg["params"].items()}
-            assert "the end of the averages' fit" in (out / "report.md").read_text()
+            avg = {r["index"]: r for r in map(json.loads, (out / "averages" / "starts.jsonl").read_text().splitlines())}
+            start = ParameterSet.from_preset("start")  # the default --start: the centre of the random start
+            assert avg[0]["start"] == {k: pytest.approx(start[k]) for k in avg[0]["start"]}
+            assert avg[1]["start"] == {k: pytest.approx(v) for k, v in res["starts"][0]["start"].items()}
+            for j in (0, 1):
+                assert res["starts"][1 + j]["start"] == {k: pytest.approx(v) for k, v in avg[j]["params"].items()}
+            assert [a["from"] for a in res["averages_starts"]] == ["the start's own values", "random start 1"]
+            assert "the last 2 starts were the ends of the averages' fit" in (out / "report.md").read_text()
 
 
 def test_resuming_another_runs_directory_warns_in_one_line_and_redoes(tmp_path):

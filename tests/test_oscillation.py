@@ -177,10 +177,14 @@ def test_discovery_on_oscillating_sway_says_which_effect_could_make_it_and_names
     assert "lower bound" in res["verdict"]
     assert "Self-sustained oscillation" in (tmp_path / "run" / "report.md").read_text()
     assert res["criterion"]["compared"] == "each cycle" and "compared each cycle" in res["verdict"]
-    # cycle by cycle the base fit starts from the start set and from the averages' fit; the lower error
-    # on A is the base (its error there the baseline's)
+    # cycle by cycle the base fit starts from the start set and from each end of the averages' fit (which
+    # starts from the start set's own values and the random start); the lower error on A is the base
+    # (its error there the baseline's)
     bs = res["baseline"]["starts"]
-    assert [b["start"] for b in bs] == ["the start set", "the averages' fit"]
+    assert [b["start"] for b in bs] == ["the start set", "the averages' fit from the start set's own values",
+                                        "the averages' fit from a start of the start set"]
+    avg = {r["index"]: r for r in map(json.loads, (tmp_path / "run" / "base_averages" / "starts.jsonl").read_text().splitlines())}
+    assert avg[0]["start"] == {k: pytest.approx(base[k]) for k in fit}
     [won] = [b for b in bs if b["chosen"]]
     assert won["objective"] == min(b["objective"] for b in bs)
     assert res["baseline"]["objective_fit"] == pytest.approx(won["objective"], rel=1e-6)
