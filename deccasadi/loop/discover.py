@@ -623,8 +623,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if pc:
         # cycle by cycle a limit cycle's phase is a needle: from the start set the fit can stall far
         # from the data (zoo seed 1 case 1, seed 2 case 2: VAF below 5 %). The averages' fit is blind
-        # to the phase and gets the stimulus response; from its end the per-cycle fit is a second
-        # start, and the lower error on A wins (docs/model.md, "Fitting the cycles themselves")
+        # to the phase and gets the stimulus response; its ends are more starts of the per-cycle
+        # fit, and the lowest error on A wins (docs/model.md, "Fitting the cycles themselves")
         # Which averages' end leads the per-cycle fit to the phase is luck, not the averages' error
         # (round 2's case 2: ends at E 0.18 and 1.60 both reached the noise, one at 0.87 did not),
         # so each of them is a start; the averages' fit also starts from the start set itself
