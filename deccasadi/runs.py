@@ -70,8 +70,8 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
         if ends:
             run["start_points"] = pts + [{k: float(r["params"][k]) for k in prob.fitted} for r in ends]
             averages = [{"from": "the start's own values" if r["index"] == 0 else f"random start {r['index']}",
-                         "objective": r.get("objective"), "start_index": starts + j, "converged": bool(r.get("success"))}
-                        for j, r in enumerate(ends)]
+                         "objective": r.get("objective"), "start_index": starts + j,
+                         "converged": bool(r.get("success"))} for j, r in enumerate(ends)]
     res = prob.fit(method, starts=starts, run_dir=out, **run)
     d = Path(out)
     result = res.to_json()

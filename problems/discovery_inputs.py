@@ -74,8 +74,8 @@ def main(argv=None):
         keep = zoo.case_indices(a.cases, len(cases))
         tasks = [t for t in tasks if t[0] in keep]
     t0 = time.perf_counter()
-    recs = run_tasks(zoo.run_case, shared, tasks, str(out / "cases"), a.resume, workers=a.workers or min(len(tasks), os.cpu_count() or 1),
-                     run_dir=out, resume=a.resume, progress=True, label="cases", journal="cases.jsonl")
+    recs = run_tasks(zoo.run_case, shared, tasks, str(out / "cases"), a.resume,
+                     workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out, resume=a.resume, progress=True, label="cases", journal="cases.jsonl")
     recs = sorted(recs, key=lambda r: r["index"])
     ok = [r for r in recs if r.get("success")]
     for r in ok:
