@@ -306,8 +306,8 @@ def main(argv=None):
     # each case's discovery keeps its fits' journals in OUT/cases/NN (a case can be traced, and
     # a resumed zoo goes on inside the case it was in); the fingerprint is still ``shared``'s
     recs = run_tasks(run_case, shared, tasks, str(out / "cases"), a.resume,
-                     workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out, resume=a.resume, progress=not a.report_only, label="cases", journal="cases.jsonl",
-                     journalled_only=a.report_only)
+                     workers=a.workers or min(len(tasks), os.cpu_count() or 1), run_dir=out, resume=a.resume,
+                     progress=not a.report_only, label="cases", journal="cases.jsonl", journalled_only=a.report_only)
     if a.report_only:
         have = {r["index"] for r in recs}
         tasks = [t for t in tasks if t[0] in have]
