@@ -64,14 +64,12 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
         # (blind to the phase) from the start's own values and the same random starts — each of them,
         # since which leads to the phase is luck — as discovery's base fit does (docs/model.md)
         pts = prob.starts(starts, seed)
-        ra = prob.averaged().fit(method, starts=starts, run_dir=Path(out) / "averages",
-                                 **{**run, "start_points": [{k: float(prob.base[k]) for k in prob.fitted}] + pts})
-        ends = [r for r in sorted(ra.get("starts", []), key=lambda r: r["index"]) if r.get("params")]
+        ends = prob.averages_ends(method, pts, starts=starts, run_dir=Path(out) / "averages", **run)
         if ends:
-            run["start_points"] = pts + [{k: float(r["params"][k]) for k in prob.fitted} for r in ends]
-            averages = [{"from": "the start's own values" if r["index"] == 0 else f"random start {r['index']}",
+            run["start_points"] = pts + [{k: float(r["params"][k]) for k in prob.fitted} for _, r in ends]
+            averages = [{"from": "the start's own values" if own else f"random start {r['index']}",
                          "objective": r.get("objective"), "start_index": starts + j,
-                         "converged": bool(r.get("success"))} for j, r in enumerate(ends)]
+                         "converged": bool(r.get("success"))} for j, (own, r) in enumerate(ends)]
     res = prob.fit(method, starts=starts, run_dir=out, **run)
     d = Path(out)
     result = res.to_json()

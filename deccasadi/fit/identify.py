@@ -170,6 +170,17 @@ class IdentificationProblem:
         out.trials = self.trials
         return out
 
+    def averages_ends(self, method: str, points, own: bool = True, **kw) -> list:
+        """The ends of the averages' fit (``averaged()``) from the base's own fitted values
+        (``own``) and ``points``, in start order: (from the own values?, start record with
+        params) each. Cycle by cycle these are starts of the per-cycle fit — blind to the phase,
+        the averages get the stimulus response, and which end then finds the phase is luck, so
+        every end is one (docs/model.md, "Fitting the cycles themselves"). ``kw`` go to ``fit``."""
+        first = [{k: float(self.base[k]) for k in self.fitted}] if own else []
+        ra = self.averaged().fit(method, start_points=first + list(points), **kw)
+        return [(own and r["index"] == 0, r) for r in sorted(ra.get("starts", []), key=lambda r: r["index"])
+                if r.get("params")]
+
     @classmethod
     def from_trials(cls, paths, body=None, spec=None, **kw) -> "IdentificationProblem":
         """From trial files (``io.py``); the body comes from the files' headers if not given

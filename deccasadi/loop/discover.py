@@ -623,24 +623,19 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if pc:
         # cycle by cycle a limit cycle's phase is a needle: from the start set the fit can stall far
         # from the data (zoo seed 1 case 1, seed 2 case 2: VAF below 5 %). The averages' fit is blind
-        # to the phase and gets the stimulus response; its ends are more starts of the per-cycle
-        # fit, and the lowest error on A wins (docs/model.md, "Fitting the cycles themselves")
-        # Which averages' end leads the per-cycle fit to the phase is luck, not the averages' error
-        # (round 2's case 2: ends at E 0.18 and 1.60 both reached the noise, one at 0.87 did not),
-        # so each of them is a start; the averages' fit also starts from the start set itself
-        # (without a given base start), the centre of the random draws
+        # to the phase and gets the stimulus response; every end of it (from the start set's own
+        # values, without a given base start, and from the random starts: which end finds the phase
+        # is luck, not the averages' error — round 2's case 2) is a start of the per-cycle fit, and
+        # the lowest error on A wins (docs/model.md, "Fitting the cycles themselves")
         pts = list(pts or probA.starts(starts, seed))
-        avg_pts = pts if base_start else [{k: float(start_set[k]) for k in FITTED}] + pts
-        avg_fit = fit(probA.averaged(), "ipopt", starts=starts, seed=seed,
-                      start_points=avg_pts, workers=workers,
-                      run_dir=(Path(run_dir) / "base_averages") if run_dir else None,
-                      resume=resume, progress=progress, executor=executor, scheduler=scheduler)
+        ends = probA.averages_ends("ipopt", pts, own=not base_start, starts=starts, seed=seed, workers=workers,
+                                   run_dir=(Path(run_dir) / "base_averages") if run_dir else None, resume=resume,
+                                   progress=progress, executor=executor, scheduler=scheduler)
         whence = ["the start set"] * len(pts)
-        for r in sorted(avg_fit.get("starts", []), key=lambda r: r["index"]):
-            if r.get("params"):
-                pts.append({k: float(r["params"][k]) for k in FITTED})
-                whence.append("the averages' fit from the start set's own values" if r["index"] == 0 and not base_start
-                              else "the averages' fit from a start of the start set")
+        for own, r in ends:
+            pts.append({k: float(r["params"][k]) for k in FITTED})
+            whence.append("the averages' fit from the start set's own values" if own
+                          else "the averages' fit from a start of the start set")
     base_fit = fit(probA, "ipopt", starts=starts, seed=seed, start_points=pts, workers=workers,
                    run_dir=(Path(run_dir) / "base") if run_dir else None, resume=resume, progress=progress,
                    executor=executor, scheduler=scheduler)
