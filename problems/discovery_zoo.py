@@ -206,7 +206,12 @@ def run_case(shared, index, payload, cases_dir=None, resume=False) -> dict:
            "heldout_before": res["baseline"]["objective_heldout"],
            "heldout_condition_before": res["baseline"]["objective_heldout_condition"],
            "ranking_top": [r["effect"] for r in res["ranking"][:5]], "demoted": res.get("demoted"),
-           "periodicity": {k: res["periodicity"][k] for k in ("ratio", "peak_hz", "signal", "periodic")}}
+           "periodicity": {k: res["periodicity"][k] for k in ("ratio", "peak_hz", "signal", "periodic")},
+           # every refitted candidate's held-out tests (which one decided, and whether the held-out
+           # condition could tell: its difference from the base beyond twice its sampling spread)
+           "candidates": [{k: c.get(k) for k in ("effect", "passes", "delta_bic", "heldout_gain", "heldout_condition_gain",
+                                                 "heldout_condition_spread", "heldout_condition_informative")}
+                          for c in res["candidates"]]}
     osc = res.get("oscillation")
     if osc:  # the Hopf-onset diagnosis of a self-sustained oscillation (loop/oscillation.py)
         rec["oscillation"] = {"hz": osc["peak"]["hz"], "consistent": osc["consistent"],

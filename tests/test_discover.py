@@ -419,7 +419,12 @@ def test_the_refit_without_the_heldout_condition_runs_for_the_candidates_that_pa
     for c in cands:
         assert (c.get("ssr_heldout_condition") is not None) is (c["effect"] in ab)
         assert c["heldout_condition_refit"] is (c["effect"] in runC)
-        assert c["passes"] is (c["effect"] in ab and c["heldout_condition_gain"] > HELDOUT_GAIN)
+        if c["effect"] in ab:  # the held-out condition decides unless it cannot tell (within twice its spread)
+            informative = abs(c["ssr_heldout_condition"] - res["baseline"]["objective_heldout_condition"]) \
+                >= 2 * c["heldout_condition_spread"]
+            assert c["heldout_condition_informative"] is informative and c["heldout_condition_spread"] > 0
+        assert c["passes"] is (c["effect"] in ab and (c["heldout_condition_gain"] > HELDOUT_GAIN
+                                                      or not c["heldout_condition_informative"]))
     assert res["selected"] == "force_lag"
     # the report's table says "not run" for exactly the candidates not refitted without it
     from deccasadi.runs import discovery_report_sections
@@ -681,3 +686,70 @@ def test_the_sine_sum_design_has_its_lines_peak_and_rates():
         d = (np.roll(fs, -1) - np.roll(fs, 1)) / (2 * st.dt)
         assert np.max(np.abs(st.channels["FS_dot"] - d)) < 2e-3 * np.max(np.abs(d))
         assert ("F_h" in st.channels) is (cond == "med")
+
+
+@pytest.mark.parametrize("per_cycle", [False, True])
+def test_the_heldout_condition_spread_agrees_with_a_forward_simulation_linearization(per_cycle):
+    """``_estimate_spread`` (exact sensitivities of the transcription, the sandwich covariance of
+    a fit on one condition, the gradient of the other condition's error) against the same
+    quantity built independently: central differences of the forward simulation's error vectors
+    and errors, a diagonal noise (σ²_rel/rows per row, the rows of each signal counted from the
+    error vector), Cov = (JᵀJ)⁻¹ JᵀVJ (JᵀJ)⁻¹. Both on every model step (``fit_every=1``); and
+    four times the noise gives twice the spread."""
+    import deccasadi.loop.discover as D
+    from deccasadi.fit.identify import IdentificationProblem
+
+    trials, base = _trials("force_lag", {"tau_f": 0.1}, seed=3)
+    cA, cB = D.cycle_split(8)
+    condsA, condsB = D._conditions(trials, 0.01, cA), D._conditions(trials, 0.01, cB)
+    condsAll = D._conditions(trials, 0.01, tuple(range(1, 8)))
+    params = {k: base[k] * f for k, f in zip(FIT, (1.1, 0.9, 1.2, 1.05))}  # off the truth: a misfit too
+    mk = lambda conds: IdentificationProblem(conds, base=base, fitted=FIT, cycles=8, fit_every=1,  # noqa: E731
+                                             per_cycle=per_cycle)
+    fit, pred = mk(condsA[:1]), mk(condsAll[1:])
+    s2 = D._white_noise(condsA) if per_cycle else D._relative_noise(condsA, condsB)
+    sd = D._estimate_spread(fit, params, pred, s2)
+
+    def fd(f):
+        cols = []
+        for k in FIT:
+            h = 1e-5 * abs(params[k])
+            cols.append((f({**params, k: params[k] + h}) - f({**params, k: params[k] - h})) / (2 * h))
+        return np.array(cols).T
+
+    J = fd(fit.residuals)
+    g = fd(lambda p: np.array([np.sum(pred.residuals(p) ** 2)]))[0]
+    c, n = condsA[0], len(fit.residuals(params)) // 2  # one condition: LS rows, then TS rows
+    v = np.concatenate([np.full(n, s2[(c.name, k)] / n) for k in ("LS", "TS")])
+    Ainv = np.linalg.inv(J.T @ J)
+    cov = Ainv @ (J.T * v) @ J @ Ainv
+    assert sd == pytest.approx(float(np.sqrt(g @ cov @ g)), rel=1e-3)
+    assert sd > 0
+    assert D._estimate_spread(fit, params, pred, {k: 4 * x for k, x in s2.items()}) == pytest.approx(2 * sd, rel=1e-9)
+
+
+def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_conditions(tmp_path, monkeypatch):
+    """The held-out condition refutes a candidate only where its error differs from the base's by
+    more than twice its sampling spread. Force lag is named; resumed from the same journals with
+    the held-out condition's gain made −50 %, it is refused while the spread is its own (the
+    difference is far outside it), and named again — "cannot tell" in the verdict and the report's
+    table — when the spread is made wider than the difference."""
+    import deccasadi.loop.discover as D
+    from deccasadi.runs import discovery_report_sections
+
+    trials, base = _trials("force_lag", {"tau_f": 1.5 * EFFECTS["force_lag"].moderate["tau_f"]}, seed=17)
+    kw = dict(fitted=FIT, base=base, n_refit=1, augment=False, final_refit=False, run_dir=tmp_path, workers=1)
+    res = D.discover(trials, **kw)
+    assert res["selected"] == "force_lag", res["verdict"]
+    c = next(c for c in res["candidates"] if c["effect"] == "force_lag")
+    assert c["heldout_condition_informative"] is True and "cannot tell" not in res["verdict"]
+    monkeypatch.setattr(D, "heldout_gain", lambda before, after: -0.5)
+    refused = D.discover(trials, **kw, resume=True)
+    assert refused["selected"] is None and not any(c["passes"] for c in refused["candidates"])
+    monkeypatch.setattr(D, "_estimate_spread", lambda *a: 1e3)
+    loose = D.discover(trials, **kw, resume=True)
+    c = next(c for c in loose["candidates"] if c["effect"] == "force_lag")
+    assert c["heldout_condition_informative"] is False and c["passes"] and c["heldout_condition_gain"] == -0.5
+    assert loose["selected"] == "force_lag" and "cannot tell" in loose["verdict"], loose["verdict"]
+    text = "\n".join(body for _, body, _ in discovery_report_sections(loose, [tmp_path / "a.png"] * 3))
+    assert "cannot tell" in text

@@ -31,7 +31,8 @@ Procedure (``discover``; docs/model.md, "Discovery")
    the score tests left out of the refits is refitted too (``refit_because``).
 6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
    its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
-   base refitted on the same conditions). Candidates whose held-out errors differ by less
+   base refitted on the same conditions) — unless C cannot tell: the difference lies within
+   twice its sampling spread (``_estimate_spread``), and then A and B decide, said so. Candidates whose held-out errors differ by less
    than twice their sampling spread are **indistinguishable on these data**: they are
    reported together, the one with the fewest parameters is preferred, and the known
    equivalences between library effects are named (torque feedback with G → 1 is integral
@@ -385,6 +386,39 @@ def _spread(pred_a, pred_b, conds, sigma2_rel) -> float:
             K = a1[k].shape[0]
             var += 4 * float(np.sum((a1[k] - a2[k]) ** 2)) * s2 / (K * K * nrm2 ** 2)
     return float(np.sqrt(var))
+
+
+def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
+    """Sampling spread (SD) of a model's error on ``prob_pred``'s data (a condition it was not
+    fitted to) that comes from the noise in its fit on ``prob_fit``'s data, at the fit's
+    ``params``: linearized, δE ≈ 2 r_Pᵀ J_P δθ with Cov δθ = (JᵀJ)⁺ Jᵀ V J (JᵀJ)⁺ from the fit's
+    residual Jacobian J and a white noise V per residual row (``sigma2_rel`` per condition and
+    signal, relative to the signal's power, spread over that signal's rows: the fit's own
+    residual would count a misfit as noise). A model whose prediction depends on parameters the
+    fitted conditions leave loose (a limit cycle's phase on weakly determined gains) has a wide
+    spread: its held-out error then says little either way."""
+    from ..fit.identifiability import output_sensitivity
+
+    r, J = output_sensitivity(prob_fit, params)
+    w = {"LS": 1.0, "TS": 1.0, **(prob_fit.weights or {})}
+    v = []
+    for c in prob_fit.conditions:  # rows per condition: LS then TS, each K cycles (1: the average) of samples
+        rows = len(r) // (2 * len(prob_fit.conditions))
+        for k in ("LS", "TS"):
+            v.append(np.full(rows, sigma2_rel[(c.name, k)] * w[k] ** 2 / rows))
+    v = np.concatenate(v)
+    if len(v) != len(r):
+        raise ValueError(f"spread: {len(r)} residual rows do not split into {2 * len(prob_fit.conditions)} signals")
+    rP, JP = output_sensitivity(prob_pred, params)
+    scale = np.linalg.norm(J, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    Js = J / scale
+    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    keep = sv > 1e-10 * sv[0]
+    Ainv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]
+    cov = Ainv @ ((Js * v[:, None]).T @ Js) @ Ainv / np.outer(scale, scale)
+    g = 2 * JP.T @ rP
+    return float(np.sqrt(max(float(g @ cov @ g), 0.0)))
 
 
 def _white_noise(condsA, f_noise: float | None = None) -> dict:
@@ -745,12 +779,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 
         labels = [(name, "A") for name in names]
         specs = [task(name, "A") for name in names]
-        if not base_C:
+        first = not base_C
+        if first:
             pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc, pc)
             labels.append(("base", "A-C"))
             specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}, "ipopt", NEAR_START))
         run(labels, specs, f"refits_{names[0]}.jsonl")
-        if not base_C:
+        if first:
             rb = fits.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
             probC = _problem([condsAll[ic]], start_set, FITTED, (), cyc, pc)
@@ -758,7 +793,34 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 base_C["ssr"] = _ssr_against(probC, pC, [condsAll[ic]])[0]
             except FallError:  # the base fitted without it predicts a fall there: its error is unbounded
                 base_C["ssr"] = np.inf
+            base_C.update(params=pC, problem=pb, pred_problem=probC)
         ssrC0 = base_C.get("ssr")
+
+        def condition_spread(name, prob_fit, prob_pred, params, ssrC):
+            """The sampling spread of the candidate's held-out condition error less the base's
+            (each model's from the noise in its fit without C, ``_estimate_spread``, and the
+            held-out condition's own noise through the two predictions' difference, ``_spread``;
+            independent, so their variances add); ∞ where either falls there (a fall is no noise)."""
+            if not (np.isfinite(ssrC) and np.isfinite(ssrC0)):
+                return np.inf
+            # the noise, no higher than the lowest error a fitted model reached (``floor_r``: cycle by
+            # cycle the white level is raised by a limit cycle's sharp turns — 13× on round 2's case 2)
+            scale = min(1.0, floor_r / floor) if floor > 0 else 1.0
+            s2 = {k: v * scale for k, v in sigma2_rel.items()}
+            sd_base = base_C.setdefault("sd", {})  # by noise scale (a later round's floor_r may be lower)
+            if scale not in sd_base:
+                sd_base[scale] = _estimate_spread(base_C["problem"], base_C["params"], base_C["pred_problem"], s2)
+            # the held-out condition's noise: all its cycles (an average of more cycles than A's)
+            s2C = {k: v * (1.0 if pc else len(cA) / (len(cA) + len(cB))) for k, v in s2.items()}
+            try:
+                pred = [_prediction(m, p, [condsAll[ic]], base_params, FITTED, cyc, pc)
+                        for m, p in ((name, params), ("base", base_C["params"]))]
+                sd_noise = _spread(*pred, [condsAll[ic]], s2C)
+            except FallError:
+                return np.inf
+            sd = _estimate_spread(prob_fit, params, prob_pred, s2)
+            return float(np.sqrt(sd ** 2 + sd_base[scale] ** 2 + sd_noise ** 2))
+
         out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
         retry = []  # (name, candidate, params, error on A) of the refits run again from the start set
         for name in names:
@@ -849,9 +911,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                     except FallError:
                         ssrC = np.inf
                     gainC = heldout_gain(ssrC0, ssrC)
+                    sdC = condition_spread(name, probs[(name, "A-C")], probCe, rc["params"], ssrC)
+                    informative = not (np.isfinite(sdC) and abs(ssrC - ssrC0) < 2 * sdC)
                     c.update(ssr_heldout_condition=float(ssrC), heldout_condition_gain=float(gainC),
-                             heldout_condition=condsAll[ic].name)
-                    passes = passes and gainC > HELDOUT_GAIN
+                             heldout_condition=condsAll[ic].name, heldout_condition_spread=sdC,
+                             heldout_condition_informative=bool(informative))
+                    # a difference from the base within twice its sampling spread is no evidence
+                    # either way: the choice then rests on A and B (said so)
+                    passes = passes and (gainC > HELDOUT_GAIN or not informative)
                 else:
                     passes = False
             c["on_bound"] = on_bound(e, params)  # judged on the reported estimate, after the final fit
@@ -884,6 +951,17 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             if abs(c["ssr_heldout"] - best["ssr_heldout"]) < 2 * sd:
                 out.append((c, sd))
         return out
+
+    def condition_words(c):
+        """The held-out condition's part of a verdict."""
+        if c.get("heldout_condition_gain") is None:
+            return ""
+        if c.get("heldout_condition_informative") is False:
+            return (f"; the held-out condition cannot tell (its error {base_C['ssr']:.3g} → {c['ssr_heldout_condition']:.3g}, "
+                    f"{100 * c['heldout_condition_gain']:+.0f} %, within twice its sampling spread "
+                    f"±{c['heldout_condition_spread']:.2g}: the fitted conditions leave its prediction loose), "
+                    "so the choice rests on the fitted conditions' held-out cycles")
+        return f" and the held-out condition's by {100 * c['heldout_condition_gain']:.0f} %"
 
     # 5. refit the best library candidates (evidence at the null first)
     top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
@@ -945,8 +1023,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 selected = best["effect"]
                 verdict = (f"{selected} explains {100 * confidence:.0f} % of the reducible error, lowers BIC by "
                            f"{-best['delta_bic']:.0f}, the held-out cycles' error by {100 * best['heldout_gain']:.0f} %"
-                           + (f" and the held-out condition's by {100 * best['heldout_condition_gain']:.0f} %"
-                              if best.get("heldout_condition_gain") is not None else ""))
+                           + condition_words(best))
             else:
                 verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
                            f"{100 * confidence:.0f} % of the reducible error: not claimed")
@@ -1050,12 +1127,14 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                             "heldout_error_before": ssrB0, "heldout_error_after": a["ssr_heldout"],
                             "heldout_condition_error_before": ssrC0,
                             "heldout_condition_error_after": a.get("ssr_heldout_condition"),
+                            "heldout_condition_informative": a.get("heldout_condition_informative"),
                             "explained_fraction": a["explained_fraction"],
                             "resembles": near if near and sims[near] > 0.8 else None,
                             "similarity": sims, "indistinguishable": alternatives}
             verdict = ((verdict + "; ") if verdict else "") + (
                 f"no library effect explains the residual; an augmentation at the {desc['where']} does: "
                 f"{desc['shape']}; held-out error {ssrB0:.3g} → {a['ssr_heldout']:.3g}"
+                + condition_words(a).replace(" and the held-out condition's by", ", the held-out condition's by")
                 + (f", resembling {near}" if augmentation["resembles"] else "")
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
