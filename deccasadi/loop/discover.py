@@ -75,6 +75,7 @@ from scipy.optimize import lsq_linear
 from scipy.stats import chi2
 
 from ..errors import FallError, InputError
+from ..fit.identifiability import WEAK_RATIO
 from ..fit.runner import budget_words, deadline_after, past_deadline as _past
 from ..data.io import read_trials, trials_body
 from ..model.effects import AUGMENTATIONS, ENTRY_POINTS, EFFECTS, LIBRARY, entry_words
@@ -388,6 +389,13 @@ def _spread(pred_a, pred_b, conds, sigma2_rel) -> float:
     return float(np.sqrt(var))
 
 
+#: directions of a fit's parameters whose singular value (columns scaled to unit norm) is below
+#: this fraction of the largest are left out of a held-out error's spread: the identifiability
+#: report's weak directions, where a linearization is not to be trusted (zoo case 8, a vestibular
+#: dead zone: the base's spread with them 1.64 on a held-out error of 0.0225, without 1.5e-4)
+SPREAD_RCOND = WEAK_RATIO
+
+
 def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
     """Sampling spread (SD) of a model's error on ``prob_pred``'s data (a condition it was not
     fitted to) that comes from the noise in its fit on ``prob_fit``'s data, at the fit's
@@ -414,7 +422,7 @@ def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
     U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
-    keep = sv > 1e-10 * sv[0]
+    keep = sv > SPREAD_RCOND * sv[0]
     Ainv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]
     cov = Ainv @ ((Js * v[:, None]).T @ Js) @ Ainv / np.outer(scale, scale)
     g = 2 * JP.T @ rP
