@@ -209,9 +209,9 @@ def run_case(shared, index, payload, cases_dir=None, resume=False) -> dict:
            "periodicity": {k: res["periodicity"][k] for k in ("ratio", "peak_hz", "signal", "periodic")},
            # every refitted candidate's held-out tests (which one decided, and whether the held-out
            # condition could tell: its difference from the base beyond twice its sampling spread)
-           "candidates": [{k: c.get(k) for k in ("effect", "passes", "delta_bic", "heldout_gain", "heldout_condition_gain",
-                                                 "heldout_condition_spread", "heldout_condition_informative")}
-                          for c in res["candidates"]]}
+           "candidates": [{k: c.get(k) for k in ("effect", "passes", "delta_bic", "heldout_gain",
+                                                 "heldout_condition_gain", "heldout_condition_spread",
+                                                 "heldout_condition_informative")} for c in res["candidates"]]}
     osc = res.get("oscillation")
     if osc:  # the Hopf-onset diagnosis of a self-sustained oscillation (loop/oscillation.py)
         rec["oscillation"] = {"hz": osc["peak"]["hz"], "consistent": osc["consistent"],

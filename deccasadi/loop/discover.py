@@ -32,8 +32,9 @@ Procedure (``discover``; docs/model.md, "Discovery")
 6. **Choose**: a candidate passes if its BIC on A is lower than the base's by more than 10,
    its error on B lower by more than 10 %, and its error on C lower by more than 10 % (the
    base refitted on the same conditions) — unless C cannot tell: the difference lies within
-   twice its sampling spread (``_estimate_spread``), and then A and B decide, said so. Candidates whose held-out errors differ by less
-   than twice their sampling spread are **indistinguishable on these data**: they are
+   twice its sampling spread (``_estimate_spread``), and then A and B decide, said so.
+   Candidates whose held-out errors differ by less than twice their sampling spread are
+   **indistinguishable on these data**: they are
    reported together, the one with the fewest parameters is preferred, and the known
    equivalences between library effects are named (torque feedback with G → 1 is integral
    action with K_I = 1/τ). The **confidence** of the choice is the fraction of the
@@ -421,7 +422,7 @@ def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
     scale = np.linalg.norm(J, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     Js = J / scale
-    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
     keep = sv > SPREAD_RCOND * sv[0]
     Ainv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]
     cov = Ainv @ ((Js * v[:, None]).T @ Js) @ Ainv / np.outer(scale, scale)
@@ -965,7 +966,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         if c.get("heldout_condition_gain") is None:
             return ""
         if c.get("heldout_condition_informative") is False:
-            return (f"; the held-out condition cannot tell (its error {base_C['ssr']:.3g} → {c['ssr_heldout_condition']:.3g}, "
+            return (f"; the held-out condition cannot tell (its error {base_C['ssr']:.3g} → "
+                    f"{c['ssr_heldout_condition']:.3g}, "
                     f"{100 * c['heldout_condition_gain']:+.0f} %, within twice its sampling spread "
                     f"±{c['heldout_condition_spread']:.2g}: the fitted conditions leave its prediction loose), "
                     "so the choice rests on the fitted conditions' held-out cycles")
