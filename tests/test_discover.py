@@ -419,7 +419,9 @@ def test_the_refit_without_the_heldout_condition_runs_for_the_candidates_that_pa
     for c in cands:
         assert (c.get("ssr_heldout_condition") is not None) is (c["effect"] in ab)
         assert c["heldout_condition_refit"] is (c["effect"] in runC)
-        if c["effect"] in ab:  # the held-out condition decides unless it cannot tell (within twice its spread)
+        if c["effect"] in ab and c["heldout_condition_gain"] > HELDOUT_GAIN:  # confirmed: no spread needed
+            assert c["heldout_condition_spread"] is None and c["heldout_condition_informative"] is None
+        elif c["effect"] in ab:  # it refuses unless it cannot tell (a difference within twice its spread)
             informative = abs(c["ssr_heldout_condition"] - res["baseline"]["objective_heldout_condition"]) \
                 >= 2 * c["heldout_condition_spread"]
             assert c["heldout_condition_informative"] is informative and c["heldout_condition_spread"] > 0
@@ -730,7 +732,7 @@ def test_the_heldout_condition_spread_agrees_with_a_forward_simulation_lineariza
 
 def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_conditions(tmp_path, monkeypatch):
     """The held-out condition refutes a candidate only where its error differs from the base's by
-    more than twice its sampling spread. Force lag is named; resumed from the same journals with
+    more than twice its sampling spread (computed only where it would refuse). Force lag is named; resumed from the same journals with
     the held-out condition's gain made −50 %, it is refused while the spread is its own (the
     difference is far outside it), and named again — "cannot tell" in the verdict and the report's
     table — when the spread is made wider than the difference."""
@@ -742,10 +744,12 @@ def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_co
     res = D.discover(trials, **kw)
     assert res["selected"] == "force_lag", res["verdict"]
     c = next(c for c in res["candidates"] if c["effect"] == "force_lag")
-    assert c["heldout_condition_informative"] is True and "cannot tell" not in res["verdict"]
+    assert c["heldout_condition_informative"] is None and "cannot tell" not in res["verdict"]  # confirmed
     monkeypatch.setattr(D, "heldout_gain", lambda before, after: -0.5)
     refused = D.discover(trials, **kw, resume=True)
     assert refused["selected"] is None and not any(c["passes"] for c in refused["candidates"])
+    c = next(c for c in refused["candidates"] if c["effect"] == "force_lag")
+    assert c["heldout_condition_informative"] is True and c["heldout_condition_spread"] > 0
     monkeypatch.setattr(D, "_estimate_spread", lambda *a: 1e3)
     loose = D.discover(trials, **kw, resume=True)
     c = next(c for c in loose["candidates"] if c["effect"] == "force_lag")

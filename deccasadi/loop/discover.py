@@ -920,14 +920,16 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                     except FallError:
                         ssrC = np.inf
                     gainC = heldout_gain(ssrC0, ssrC)
-                    sdC = condition_spread(name, probs[(name, "A-C")], probCe, rc["params"], ssrC)
-                    informative = not (np.isfinite(sdC) and abs(ssrC - ssrC0) < 2 * sdC)
+                    sdC = informative = None
+                    if not gainC > HELDOUT_GAIN:
+                        # a refusal only where the difference from the base is beyond twice its
+                        # sampling spread; within it, no evidence either way: A and B decide (said so)
+                        sdC = condition_spread(name, probs[(name, "A-C")], probCe, rc["params"], ssrC)
+                        informative = not (np.isfinite(sdC) and abs(ssrC - ssrC0) < 2 * sdC)
                     c.update(ssr_heldout_condition=float(ssrC), heldout_condition_gain=float(gainC),
                              heldout_condition=condsAll[ic].name, heldout_condition_spread=sdC,
-                             heldout_condition_informative=bool(informative))
-                    # a difference from the base within twice its sampling spread is no evidence
-                    # either way: the choice then rests on A and B (said so)
-                    passes = passes and (gainC > HELDOUT_GAIN or not informative)
+                             heldout_condition_informative=informative)
+                    passes = passes and (gainC > HELDOUT_GAIN or informative is False)
                 else:
                     passes = False
             c["on_bound"] = on_bound(e, params)  # judged on the reported estimate, after the final fit
