@@ -732,23 +732,27 @@ def test_the_heldout_condition_spread_agrees_with_a_forward_simulation_lineariza
 
 def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_conditions(tmp_path, monkeypatch):
     """The held-out condition refutes a candidate only where its error differs from the base's by
-    more than twice its sampling spread (computed only where it would refuse). Force lag is named; resumed from the same journals with
-    the held-out condition's gain made −50 %, it is refused while the spread is its own (the
-    difference is far outside it), and named again — "cannot tell" in the verdict and the report's
-    table — when the spread is made wider than the difference."""
+    more than twice its sampling spread (computed only where it would refuse). Force lag is named
+    (activation lag, refitted beside it, explains 17 %). Resumed from the same journals with every
+    held-out condition gain made −50 %: refused while the spread is its own (the difference is far
+    outside it); named again — "cannot tell" in the verdict and the report's table — when the spread
+    is made wider than the difference; and when activation lag's gain is made +50 % instead, the
+    candidate the condition confirmed is preferred to the one it could not tell about."""
     import deccasadi.loop.discover as D
     from deccasadi.runs import discovery_report_sections
 
     trials, base = _trials("force_lag", {"tau_f": 1.5 * EFFECTS["force_lag"].moderate["tau_f"]}, seed=17)
-    kw = dict(fitted=FIT, base=base, n_refit=1, augment=False, final_refit=False, run_dir=tmp_path, workers=1)
+    kw = dict(fitted=FIT, base=base, n_refit=2, augment=False, final_refit=False, run_dir=tmp_path, workers=1)
     res = D.discover(trials, **kw)
     assert res["selected"] == "force_lag", res["verdict"]
-    c = next(c for c in res["candidates"] if c["effect"] == "force_lag")
-    assert c["heldout_condition_informative"] is None and "cannot tell" not in res["verdict"]  # confirmed
+    by = {c["effect"]: c for c in res["candidates"]}
+    assert set(by) == {"force_lag", "activation_lag"} and by["activation_lag"]["explained_fraction"] < 0.5
+    assert by["force_lag"]["heldout_condition_informative"] is None and "cannot tell" not in res["verdict"]  # confirmed
+    fl_C = by["force_lag"]["ssr_heldout_condition"]
     monkeypatch.setattr(D, "heldout_gain", lambda before, after: -0.5)
     refused = D.discover(trials, **kw, resume=True)
-    assert refused["selected"] is None and not any(c["passes"] for c in refused["candidates"])
     c = next(c for c in refused["candidates"] if c["effect"] == "force_lag")
+    assert refused["selected"] is None and not c["passes"]
     assert c["heldout_condition_informative"] is True and c["heldout_condition_spread"] > 0
     monkeypatch.setattr(D, "_estimate_spread", lambda *a: 1e3)
     loose = D.discover(trials, **kw, resume=True)
@@ -757,3 +761,9 @@ def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_co
     assert loose["selected"] == "force_lag" and "cannot tell" in loose["verdict"], loose["verdict"]
     text = "\n".join(body for _, body, _ in discovery_report_sections(loose, [tmp_path / "a.png"] * 3))
     assert "cannot tell" in text
+    monkeypatch.setattr(D, "heldout_gain", lambda before, after: -0.5 if after == fl_C else 0.5)
+    firm = D.discover(trials, **kw, resume=True)
+    by = {c["effect"]: c for c in firm["candidates"]}
+    assert by["force_lag"]["passes"] and by["force_lag"]["heldout_condition_informative"] is False
+    assert by["activation_lag"]["passes"] and by["activation_lag"]["heldout_condition_informative"] is None
+    assert firm["best_candidate"] == "activation_lag" and firm["selected"] is None, firm["verdict"]

@@ -963,6 +963,12 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 out.append((c, sd))
         return out
 
+    def firm(cands):
+        """The candidates the held-out condition confirmed, if any passed so; else all: one it
+        could not tell about is never preferred to one it confirmed (not for fewer parameters
+        either, when the two are indistinguishable on the held-out cycles)."""
+        return [c for c in cands if c.get("heldout_condition_informative") is not False] or list(cands)
+
     def condition_words(c):
         """The held-out condition's part of a verdict."""
         if c.get("heldout_condition_gain") is None:
@@ -1019,12 +1025,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         selected, confidence, verdict, ambiguous = None, None, "", []
         after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
         if pool:
-            best = min(pool, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
+            ranked = firm(pool)
+            best = min(ranked, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
             # indistinguishable: held-out errors within twice their sampling spread of the best
             ambiguous = [{"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd}
-                         for c, sd in indistinguishable(best, pool)]
+                         for c, sd in indistinguishable(best, ranked)]
             if ambiguous:  # prefer the fewest parameters among the indistinguishable
-                group = [best] + [c for c in pool if c["effect"] in {a["effect"] for a in ambiguous}]
+                group = [best] + [c for c in ranked if c["effect"] in {a["effect"] for a in ambiguous}]
                 best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
             confidence = best["explained_fraction"]
             probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
@@ -1120,6 +1127,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         candidates += aug_cands
         aug_pass = [c for c in aug_cands if c.get("passes")]
         if aug_pass:
+            aug_pass = firm(aug_pass)
             a = min(aug_pass, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
             desc = _describe_augmentation(a["effect"], a["params"])
             # other entry points that explain the data as well (within twice the sampling spread)
