@@ -59,6 +59,10 @@ def run_fit(trials, out, starts=1, seed=0, method="ipopt", workers=None, resume=
     run = {"seed": seed, "workers": workers, "resume": resume, "progress": progress, "executor": executor,
            "scheduler": scheduler, **(options or {})}
     averages = None
+    if run.get("max_time") is not None:  # one budget for the averages' fit and the fit
+        from .fit.runner import deadline_after
+
+        run["deadline"] = deadline_after(run["max_time"], "fit")
     if prob.per_cycle:
         # cycle by cycle a limit cycle's phase is a needle: more starts, the ends of the averages' fit
         # (blind to the phase) from the start's own values and the same random starts — each of them,

@@ -152,6 +152,29 @@ def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, caps
             assert "the last 2 starts were the ends of the averages' fit" in (out / "report.md").read_text()
 
 
+def test_fit_cycle_by_cycle_spends_one_time_budget_on_the_averages_fit_and_the_fit(tmp_path, monkeypatch):
+    """``--max-time`` is the whole fit's budget: cycle by cycle the averages' fit comes first, and
+    when it used the budget up (here made to take 1.5 s of a 1-s budget) the fit begins no start
+    (before, each had its own budget: up to twice the time asked for)."""
+    import time
+
+    from deccasadi.data.io import write_trial
+    from deccasadi.fit.identify import IdentificationProblem
+
+    monkeypatch.setenv("DECCASADI_INPROCESS", "1")
+    src = tmp_path / "low.csv"
+    assert main(["simulate", "--condition", "low", "--cycles", "3", "--noise", "2e-4", "--out", str(src)]) == 0
+    tr = read_trial(src)
+    data = dict(tr.data)
+    data["TS"] = data["TS"] + 5 * 2e-4 * np.sin(2 * np.pi * 2.7 * tr.t)
+    osc = write_trial(tmp_path / "osc" / "low.csv", tr.t, data, tr.meta)
+    monkeypatch.setattr(IdentificationProblem, "averages_ends", lambda *a, **k: time.sleep(1.5) or [])
+    assert main(["fit", str(osc), "--workers", "1", "--quiet", "--max-time", "1", "--out", str(tmp_path / "r")]) == 1
+    res = json.loads((tmp_path / "r" / "result.json").read_text())
+    assert res["compared"] == "each cycle" and res["starts"] == [] and res["not_run"] == [0]
+    assert "the time budget (1 s) ran out" in res["message"]
+
+
 def test_resuming_another_runs_directory_warns_in_one_line_and_redoes(tmp_path):
     """``--resume`` on a run directory written with other settings: its start is redone (one
     line on stderr naming the journal), not read as this run's; the same settings resumed: no

@@ -384,7 +384,7 @@ def run_start(ps: ProblemSpec, index: int, start: dict, method: str, options: di
 
 
 def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, workers=None, run_dir=None, resume=False,
-        progress=False, start_points=None, executor="local", scheduler=None, max_time=None,
+        progress=False, start_points=None, executor="local", scheduler=None, max_time=None, deadline=None,
         **options) -> IdentificationResult:
     """Fit ``problem`` from ``starts`` random starts (or the given ``start_points``).
 
@@ -393,7 +393,8 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     starts already recorded there. ``executor="dask"`` with ``scheduler`` sends the
     starts to a Dask cluster instead. ``max_time`` (s): no start begins after it (one begun
     runs to its end); the starts not run are listed in ``not_run`` and the message, and a
-    resumed run does them.
+    resumed run does them. ``deadline`` (``time.time()``): that budget's end when it began
+    earlier (one budget for several fits: ``deccasadi fit``'s averages' fit and its fit).
     """
     from .runner import deadline_after, run_tasks
 
@@ -409,7 +410,8 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
     options = dict(options)
     options.setdefault("threads", max(1, ncpu // workers))
     options.setdefault("seed", seed)
-    deadline = deadline_after(max_time, "fit")
+    if deadline is None:
+        deadline = deadline_after(max_time, "fit")
     t0 = time.perf_counter()
     tasks = [(i, s) for i, s in enumerate(start_points)]
     records = run_tasks(run_start, ps, tasks, method, options, workers=workers, run_dir=run_dir, resume=resume,
