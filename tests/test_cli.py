@@ -106,21 +106,27 @@ def test_fit_profile_of_a_parameter_that_is_not_fitted_exits_2_before_fitting(tm
     assert not (tmp_path / "run" / "starts.jsonl").exists()  # refused before any fitting
 
 
+def _oscillating_trial(tmp_path):
+    """(a simulated low-tilt trial, the same with a 2.7-Hz trunk oscillation not locked to the
+    cycle, 5x the noise SD, added): the second's cycles hold a lasting line."""
+    from deccasadi.data.io import write_trial
+
+    src = tmp_path / "low.csv"
+    assert main(["simulate", "--condition", "low", "--cycles", "3", "--noise", "2e-4", "--out", str(src)]) == 0
+    tr = read_trial(src)
+    data = dict(tr.data)
+    data["TS"] = data["TS"] + 5 * 2e-4 * np.sin(2 * np.pi * 2.7 * tr.t)
+    return src, write_trial(tmp_path / "osc" / "low.csv", tr.t, data, tr.meta)
+
+
 def test_fit_says_when_the_cycles_are_not_a_periodic_steady_state(tmp_path, capsys, monkeypatch):
     """Cycle averages assume periodic sway. ``deccasadi fit`` on a trial whose trunk sway carries
     a 2.7-Hz oscillation not locked to the cycle (5x the noise SD) records the cycle variation
     in result.json and says so on the console and in report.md, with the oscillation diagnosis
     (the change is a line), and fits each cycle against the same simulated cycle (discovery's
     rule for a lasting line); on the same trial without it it says nothing and fits the averages."""
-    from deccasadi.data.io import write_trial
-
     monkeypatch.setenv("DECCASADI_INPROCESS", "1")
-    src = tmp_path / "low.csv"
-    assert main(["simulate", "--condition", "low", "--cycles", "3", "--noise", "2e-4", "--out", str(src)]) == 0
-    tr = read_trial(src)
-    data = dict(tr.data)
-    data["TS"] = data["TS"] + 5 * 2e-4 * np.sin(2 * np.pi * 2.7 * tr.t)
-    osc = write_trial(tmp_path / "osc" / "low.csv", tr.t, data, tr.meta)
+    src, osc = _oscillating_trial(tmp_path)
     for trial, periodic in ((src, True), (osc, False)):
         out = tmp_path / f"run_{periodic}"
         capsys.readouterr()
@@ -158,16 +164,10 @@ def test_fit_cycle_by_cycle_spends_one_time_budget_on_the_averages_fit_and_the_f
     (before, each had its own budget: up to twice the time asked for)."""
     import time
 
-    from deccasadi.data.io import write_trial
     from deccasadi.fit.identify import IdentificationProblem
 
     monkeypatch.setenv("DECCASADI_INPROCESS", "1")
-    src = tmp_path / "low.csv"
-    assert main(["simulate", "--condition", "low", "--cycles", "3", "--noise", "2e-4", "--out", str(src)]) == 0
-    tr = read_trial(src)
-    data = dict(tr.data)
-    data["TS"] = data["TS"] + 5 * 2e-4 * np.sin(2 * np.pi * 2.7 * tr.t)
-    osc = write_trial(tmp_path / "osc" / "low.csv", tr.t, data, tr.meta)
+    src, osc = _oscillating_trial(tmp_path)
     monkeypatch.setattr(IdentificationProblem, "averages_ends", lambda *a, **k: time.sleep(1.5) or [])
     assert main(["fit", str(osc), "--workers", "1", "--quiet", "--max-time", "1", "--out", str(tmp_path / "r")]) == 1
     res = json.loads((tmp_path / "r" / "result.json").read_text())
