@@ -817,17 +817,17 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             scale = min(1.0, floor_r / floor) if floor > 0 else 1.0
             s2 = {k: v * scale for k, v in sigma2_rel.items()}
             sd_base = base_C.setdefault("sd", {})  # by noise scale (a later round's floor_r may be lower)
-            if scale not in sd_base:
-                sd_base[scale] = _estimate_spread(base_C["problem"], base_C["params"], base_C["pred_problem"], s2)
             # the held-out condition's noise: all its cycles (an average of more cycles than A's)
             s2C = {k: v * (1.0 if pc else len(cA) / (len(cA) + len(cB))) for k, v in s2.items()}
             try:
+                if scale not in sd_base:
+                    sd_base[scale] = _estimate_spread(base_C["problem"], base_C["params"], base_C["pred_problem"], s2)
                 pred = [_prediction(m, p, [condsAll[ic]], base_params, FITTED, cyc, pc)
                         for m, p in ((name, params), ("base", base_C["params"]))]
                 sd_noise = _spread(*pred, [condsAll[ic]], s2C)
-            except FallError:
+                sd = _estimate_spread(prob_fit, params, prob_pred, s2)
+            except (FallError, ValueError, np.linalg.LinAlgError):  # no spread: the condition's gain decides
                 return np.inf
-            sd = _estimate_spread(prob_fit, params, prob_pred, s2)
             return float(np.sqrt(sd ** 2 + sd_base[scale] ** 2 + sd_noise ** 2))
 
         out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
