@@ -204,10 +204,14 @@ def discovery_report_sections(res: dict, figs) -> list:
              f"{r['score']:.3g}", f"{r['p_value']:.2g}",
              ", ".join(f"{k} = {v:g}" for k, v in (r.get("nuisance") or {}).items()) or "-"] for r in res["ranking"][:12]]
     has_c = bool(res.get("criterion", {}).get("heldout_condition"))
-    hcg = lambda c: ("not run" if has_c and c.get("heldout_condition_refit") is False  # noqa: E731
-                     else f"{c['heldout_condition_gain']:.3g} (cannot tell: "
-                          f"within ±{c['heldout_condition_spread']:.2g})"
-                     if c.get("heldout_condition_informative") is False else c.get("heldout_condition_gain"))
+
+    def hcg(c):  # the held-out condition's gain: not run, cannot tell, or the number
+        if has_c and c.get("heldout_condition_refit") is False:
+            return "not run"
+        if c.get("heldout_condition_informative") is False:
+            return f"{c['heldout_condition_gain']:.3g} (cannot tell: within ±{c['heldout_condition_spread']:.2g})"
+        return c.get("heldout_condition_gain")
+
     restart = lambda c: ("-" if not c.get("restart") else  # noqa: E731
                          f"{c['restart']['first_objective']:.4g} → {c['restart']['objective']:.4g}, "
                          + ("taken" if c["restart"]["won"] else "not taken")

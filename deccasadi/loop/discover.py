@@ -409,13 +409,9 @@ def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
     from ..fit.identifiability import output_sensitivity
 
     r, J = output_sensitivity(prob_fit, params)
-    w = {"LS": 1.0, "TS": 1.0, **(prob_fit.weights or {})}
-    v = []
-    for c in prob_fit.conditions:  # rows per condition: LS then TS, each K cycles (1: the average) of samples
-        rows = len(r) // (2 * len(prob_fit.conditions))
-        for k in ("LS", "TS"):
-            v.append(np.full(rows, sigma2_rel[(c.name, k)] * w[k] ** 2 / rows))
-    v = np.concatenate(v)
+    rows = len(r) // (2 * len(prob_fit.conditions))  # per condition: LS then TS, each K cycles (1: the average)
+    v = np.concatenate([np.full(rows, sigma2_rel[(c.name, k)] * prob_fit.weights[k] ** 2 / rows)
+                        for c in prob_fit.conditions for k in ("LS", "TS")])
     if len(v) != len(r):
         raise ValueError(f"spread: {len(r)} residual rows do not split into {2 * len(prob_fit.conditions)} signals")
     rP, JP = output_sensitivity(prob_pred, params)
@@ -812,23 +808,23 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             independent, so their variances add); ∞ where either falls there (a fall is no noise)."""
             if not (np.isfinite(ssrC) and np.isfinite(ssrC0)):
                 return np.inf
-            # the noise, no higher than the lowest error a fitted model reached (``floor_r``: cycle by
-            # cycle the white level is raised by a limit cycle's sharp turns — 13× on round 2's case 2)
-            scale = min(1.0, floor_r / floor) if floor > 0 else 1.0
-            s2 = {k: v * scale for k, v in sigma2_rel.items()}
-            sd_base = base_C.setdefault("sd", {})  # by noise scale (a later round's floor_r may be lower)
             # the held-out condition's noise: all its cycles (an average of more cycles than A's)
-            s2C = {k: v * (1.0 if pc else len(cA) / (len(cA) + len(cB))) for k, v in s2.items()}
+            s2C = {k: v * (1.0 if pc else len(cA) / (len(cA) + len(cB))) for k, v in sigma2_rel.items()}
             try:
-                if scale not in sd_base:
-                    sd_base[scale] = _estimate_spread(base_C["problem"], base_C["params"], base_C["pred_problem"], s2)
-                pred = [_prediction(m, p, [condsAll[ic]], base_params, FITTED, cyc, pc)
-                        for m, p in ((name, params), ("base", base_C["params"]))]
-                sd_noise = _spread(*pred, [condsAll[ic]], s2C)
-                sd = _estimate_spread(prob_fit, params, prob_pred, s2)
+                if "sd" not in base_C:  # the base's part and prediction: once per discovery
+                    base_C["pred"] = _prediction("base", base_C["params"], [condsAll[ic]], base_params, FITTED, cyc, pc)
+                    base_C["sd"] = _estimate_spread(base_C["problem"], base_C["params"], base_C["pred_problem"],
+                                                    sigma2_rel)
+                pred = _prediction(name, params, [condsAll[ic]], base_params, FITTED, cyc, pc)
+                sd_noise = _spread(pred, base_C["pred"], [condsAll[ic]], s2C)
+                sd = _estimate_spread(prob_fit, params, prob_pred, sigma2_rel)
             except (FallError, ValueError, np.linalg.LinAlgError):  # no spread: the condition's gain decides
                 return np.inf
-            return float(np.sqrt(sd ** 2 + sd_base[scale] ** 2 + sd_noise ** 2))
+            # every part grows with the noise's SD; the noise no higher than the lowest error a fitted
+            # model reached (``floor_r``: cycle by cycle the white level is raised by a limit cycle's
+            # sharp turns — 13× on round 2's case 2)
+            scale = min(1.0, floor_r / floor) if floor > 0 else 1.0
+            return float(np.sqrt(scale * (sd ** 2 + base_C["sd"] ** 2 + sd_noise ** 2)))
 
         out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
         retry = []  # (name, candidate, params, error on A) of the refits run again from the start set
@@ -969,8 +965,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         either, when the two are indistinguishable on the held-out cycles)."""
         return [c for c in cands if c.get("heldout_condition_informative") is not False] or list(cands)
 
-    def condition_words(c):
-        """The held-out condition's part of a verdict."""
+    def condition_words(c, joiner=" and"):
+        """The held-out condition's part of a verdict (after the held-out cycles', ``joiner``)."""
         if c.get("heldout_condition_gain") is None:
             return ""
         if c.get("heldout_condition_informative") is False:
@@ -979,7 +975,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                     f"{100 * c['heldout_condition_gain']:+.0f} %, within twice its sampling spread "
                     f"±{c['heldout_condition_spread']:.2g}: the fitted conditions leave its prediction loose), "
                     "so the choice rests on the fitted conditions' held-out cycles")
-        return f" and the held-out condition's by {100 * c['heldout_condition_gain']:.0f} %"
+        return f"{joiner} the held-out condition's by {100 * c['heldout_condition_gain']:.0f} %"
 
     # 5. refit the best library candidates (evidence at the null first)
     top = [d["effect"] for d in ranking if d["library"] and d["p_value"] < 0.05][:n_refit]
@@ -1154,7 +1150,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             verdict = ((verdict + "; ") if verdict else "") + (
                 f"no library effect explains the residual; an augmentation at the {desc['where']} does: "
                 f"{desc['shape']}; held-out error {ssrB0:.3g} → {a['ssr_heldout']:.3g}"
-                + condition_words(a).replace(" and the held-out condition's by", ", the held-out condition's by")
+                + condition_words(a, joiner=",")
                 + (f", resembling {near}" if augmentation["resembles"] else "")
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
