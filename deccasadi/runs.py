@@ -285,7 +285,9 @@ def discovery_report_sections(res: dict, figs) -> list:
          + ("\n\nA refit that lowers the BIC but stays above " + f"{res['criterion'].get('retry_floor', 0):g}"
             + " × the noise floor is run again from the start set with the effect at its values (\"restart\"): "
             "the lower error is taken, unless the restart's base part alone is below the base fit."
-            if any(c.get("restart") for c in res["candidates"]) else ""),
+            if any(c.get("restart") for c in res["candidates"]) else "")
+         + "".join(f"\n\nWhy {c['effect']} was refitted: {c['refit_because']}." for c in res["candidates"]
+                   if c.get("refit_because")),
          []),
     ]
     if res.get("timing_s"):

@@ -767,3 +767,62 @@ def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_co
     assert by["force_lag"]["passes"] and by["force_lag"]["heldout_condition_informative"] is False
     assert by["activation_lag"]["passes"] and by["activation_lag"]["heldout_condition_informative"] is None
     assert firm["best_candidate"] == "activation_lag" and firm["selected"] is None, firm["verdict"]
+
+
+def test_the_library_effect_an_augmentation_resembles_is_refitted_from_its_fit(tmp_path, monkeypatch):
+    """Where the score tests at the base fit rank no library effect (made so here: every library
+    p at the base fit set to 1, as torque feedback's was on round 6's case 1, whose base fit had
+    not found the limit cycle's phase), an augmentation passes; the library effect its correction
+    resembles (torque feedback, > 0.8) is then refitted from the augmentation's fit — without the
+    held-out condition first, then on every fitting condition — with its known equivalent
+    (integral control), and judged by the same tests. One of them must be named, the other
+    refitted beside it; torque feedback, the truth, must pass; the augmentation is then not
+    reported. Unpatched, the library round names the effect and no seeded refit runs."""
+    import deccasadi.loop.discover as D
+
+    real = D.score_candidates
+
+    def ranked_low(condsA, base, fitted, cands, *a, **k):
+        ranking, r = real(condsA, base, fitted, cands, *a, **k)
+        if len(cands) > 2:  # the score tests at the base fit (the seeded refit scores two effects)
+            for d in ranking:
+                if d["library"]:
+                    d["p_value"] = 1.0
+        return ranking, r
+
+    truth = dict(EFFECTS["torque_feedback"].moderate)
+    trials, base = _trials("torque_feedback", truth, seed=17)
+    kw = dict(fitted=FIT, base=base, n_refit=1, augment=True, workers=1)
+    monkeypatch.setattr(D, "score_candidates", ranked_low)
+    res = D.discover(trials, run_dir=tmp_path / "low", **kw)
+    by = {c["effect"]: c for c in res["candidates"]}
+    assert {"torque_feedback", "integral_control"} <= set(by), list(by)
+    assert "resembles it" in by["torque_feedback"]["refit_because"]
+    assert "known equivalent of torque_feedback" in by["integral_control"]["refit_because"]
+    assert any(c["augmentation"] and c["passes"] for c in res["candidates"])
+    assert by["torque_feedback"]["passes"], by["torque_feedback"]
+    assert res["selected"] in ("torque_feedback", "integral_control") and res["augmentation"] is None, res["verdict"]
+    assert "refitted" in res["verdict"] and "resembles" in res["verdict"]
+    # the refit found the truth's basin: its error on A no higher than the truth's own (a forward
+    # simulation at the truth), and the reported intervals contain the truth (these short cycles
+    # resolve G_tf and τ_tf only to about ±50 %: their ratio, integral action, is what they fix)
+    cA, _ = D.cycle_split(8)
+    condsA = D._conditions(trials, 0.01, cA)
+    e = EFFECTS["torque_feedback"]
+    probA = D._problem(condsA, base.replace(**e.null()), FIT + e.param_names, (e.name,), 8)
+    at_truth = {**{k: ParameterSet.from_preset("subject2", Body.winter())[k] for k in FIT}, **truth}
+    assert by["torque_feedback"]["ssr_fit"] <= 1.02 * D._ssr_against(probA, at_truth, condsA)[0]
+    if res["selected"] == "torque_feedback":
+        for pn, v in truth.items():
+            lo, hi = res["final"]["intervals"][pn]
+            assert lo <= v <= hi, (pn, lo, v, hi)
+    assert (tmp_path / "low" / "refits_seeded_torque_feedback_seed.jsonl").exists()
+    from deccasadi.runs import discovery_report_sections
+    text = "\n".join(body for _, body, _ in discovery_report_sections(res, [tmp_path / "a.png"] * 3))
+    assert "Why torque_feedback was refitted: the augmentation at" in text
+    assert "resemblance_refits" in res["timing_s"]
+    monkeypatch.setattr(D, "score_candidates", real)
+    plain = D.discover(trials, run_dir=tmp_path / "plain", **kw)
+    assert plain["selected"] in ("torque_feedback", "integral_control"), plain["verdict"]
+    assert not any("refit_because" in c and "resembles" in c["refit_because"] for c in plain["candidates"])
+    assert not list((tmp_path / "plain").glob("refits_seeded_*"))

@@ -111,6 +111,24 @@ def test_discovery_inputs_script(tmp_path):
     assert res["summary"]["right"] == 1.0
 
 
+def test_heldout_spread_mc_script(tmp_path):
+    """The Monte Carlo of the held-out condition's spread: per candidate the reported empirical SD
+    of its held-out error less the base's is the one computed here from the draws' journal, the
+    quoted spread is positive, the truth's model (force lag) predicts the held-out condition
+    better than the base in every draw, and ``--resume`` keeps every draw (none drawn again)."""
+    res = _run("heldout_spread_mc.py", tmp=tmp_path)
+    lines = (tmp_path / "draws.jsonl").read_text().splitlines()
+    recs = [json.loads(x) for x in lines]
+    assert [r["draw"] for r in recs] == [1, 2, 3]
+    for n in ("force_lag", "activation_lag"):
+        m = res["models"][n]
+        assert m["sd_difference"] == pytest.approx(np.std([r[n]["E_C"] - r["base"]["E_C"] for r in recs], ddof=1))
+        assert m["quoted_spread_median"] > 0 and m["ratio_quoted_to_empirical"] > 0
+    assert all(r["force_lag"]["E_C"] < r["base"]["E_C"] for r in recs)
+    again = _run("heldout_spread_mc.py", "--resume", tmp=tmp_path)
+    assert (tmp_path / "draws.jsonl").read_text().splitlines() == lines and again["models"] == res["models"]
+
+
 def test_hessian_study_script(tmp_path):
     res = _run("hessian_study.py", tmp=tmp_path)
     assert res["runs"]

@@ -736,13 +736,18 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     # (shared by the library and the augmentation rounds)
     base_C = {}
 
-    def refit_round(names):
+    def refit_round(names, seeds=None, tag=""):
         """Refit the candidates ``names`` on A (all conditions), and the base on A without the
         held-out condition; judge each on A (BIC) and B; refit the ones that pass those two on
         A without the held-out condition and judge them on it. (A candidate that fails on A or
         B fails whatever C says, so its refit without C is not run — the same choice, at 3 to 5
-        fits instead of 7 for three candidates.)"""
+        fits instead of 7 for three candidates.) ``seeds``: {name: a start (every fitted value)}
+        of a continuation over conditions — the candidate is fitted on A without the held-out
+        condition from there first, and on A from that end (fewer conditions, fewer phases to
+        meet: round 6's case 1), its refit without C then from its A end; ``tag``: its journals'
+        prefix."""
         probs, fits = {}, {}
+        seeds = seeds or {}
 
         def delta_bic(ssr, e):
             return N * np.log(max(ssr, 1e-300) / max(ssrA0, 1e-300)) + len(e.param_names) * np.log(N)
@@ -751,10 +756,15 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
 
         def task(name, tag):
             e = EFFECTS[name]
-            conds = condsA if tag == "A" else [condsA[i] for i in keepC]
+            conds = condsA if tag == "A" else [condsA[i] for i in keepC]  # A-C, A-C seed: without C
             prob = _problem(conds, base_params.replace(**e.null()), FITTED + e.param_names, (name,), cyc, pc)
             probs[(name, tag)] = prob
-            if tag == "A-C" and (name in restarted or osc_from.get(name) == "the start set"):
+            if tag == "A" and name in seeds:  # the continuation's second stage, from its first's end
+                first = fits.get((name, "A-C seed")) or {}
+                return prob.to_spec(), dict(first.get("params") or seeds[name]), "ipopt", NEAR_START
+            if tag == "A-C seed":
+                return prob.to_spec(), seeds[name], "ipopt", NEAR_START
+            if tag == "A-C" and (name in restarted or name in seeds or osc_from.get(name) == "the start set"):
                 # its refit on A began from afar (the start set) and reached its basin: the refit
                 # without C starts at that end, as the base's does at the base fit — a second start
                 # from afar on less data is a second gamble (zoo case 20: from the start set it ended
@@ -782,6 +792,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             if any(lab not in fits for lab in labels):  # the budget ran out before they all started
                 raise _OutOfTime
 
+        if seeds:
+            pre = [(name, "A-C seed") for name in names if name in seeds]
+            run(pre, [task(name, "A-C seed") for name, _ in pre], f"refits_{tag}{names[0]}_seed.jsonl")
         labels = [(name, "A") for name in names]
         specs = [task(name, "A") for name in names]
         first = not base_C
@@ -789,7 +802,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             pb = _problem([condsA[i] for i in keepC], start_set, FITTED, (), cyc, pc)
             labels.append(("base", "A-C"))
             specs.append((pb.to_spec(), {k: base_fit["params"][k] for k in FITTED}, "ipopt", NEAR_START))
-        run(labels, specs, f"refits_{names[0]}.jsonl")
+        run(labels, specs, f"refits_{tag}{names[0]}.jsonl")
         if first:
             rb = fits.get(("base", "A-C"))
             pC = rb["params"] if rb and rb.get("params") else {k: base_fit["params"][k] for k in FITTED}
@@ -856,7 +869,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
             labelsR = [(name, "A restart") for name, *_ in retry]
             startsR = [_from_start_set(start_set, FITTED, EFFECTS[name], p) for name, _, p, _ in retry]
             run(labelsR, [(probs[(name, "A")].to_spec(), s0) for (name, *_), s0 in zip(retry, startsR)],
-                f"refits_{names[0]}_restart.jsonl")
+                f"refits_{tag}{names[0]}_restart.jsonl")
             for name, c, _, ssr1 in retry:
                 e, rr = EFFECTS[name], fits.get((name, "A restart")) or {}
                 info = {"start": "the start set with the effect at the first refit's values", "objective": None,
@@ -901,7 +914,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         labelsC = [(c["effect"], "A-C") for c in fitted_A if c["passes"]]
         for c in fitted_A:  # which were refitted without the held-out condition (the report's "not run")
             c["heldout_condition_refit"] = (c["effect"], "A-C") in labelsC
-        run(labelsC, [task(name, "A-C") for name, _ in labelsC], f"refits_{names[0]}_C.jsonl")
+        run(labelsC, [task(name, "A-C") for name, _ in labelsC], f"refits_{tag}{names[0]}_C.jsonl")
         for c in fitted_A:
             e, name, params = EFFECTS[c["effect"]], c["effect"], c["all_params"]
             probE = probs[(name, "A")]
@@ -923,6 +936,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                         sdC = condition_spread(name, probs[(name, "A-C")], probCe, rc["params"], ssrC)
                         informative = not (np.isfinite(sdC) and abs(ssrC - ssrC0) < 2 * sdC)
                     c.update(ssr_heldout_condition=float(ssrC), heldout_condition_gain=float(gainC),
+                             all_params_C=rc["params"],
                              heldout_condition=condsAll[ic].name, heldout_condition_spread=sdC,
                              heldout_condition_informative=informative)
                     passes = passes and (gainC > HELDOUT_GAIN or informative is False)
@@ -1016,98 +1030,177 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     # 6–7. choose, estimate on all the data, and check the bounds; a choice whose estimate sits on a
     # bound that is the limit where it becomes a known equivalent (G_tf → 1: integral action) is
     # that equivalent, if it passed too: it is chosen instead, with its own final estimate and check
-    pool, first_demoted = passing, None
-    for _attempt in range(2):
-        selected, confidence, verdict, ambiguous = None, None, "", []
-        after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
-        if pool:
-            ranked = firm(pool)
-            best = min(ranked, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
-            # indistinguishable: held-out errors within twice their sampling spread of the best
-            ambiguous = [{"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd}
-                         for c, sd in indistinguishable(best, ranked)]
-            if ambiguous:  # prefer the fewest parameters among the indistinguishable
-                group = [best] + [c for c in ranked if c["effect"] in {a["effect"] for a in ambiguous}]
-                best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
-            confidence = best["explained_fraction"]
-            probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
-                             FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc, pc)
-            e1, v1, fit_after = _ssr_against(probE, best["all_params"], condsAll, True)
-            after, after_params, after_effect = {"objective": e1, "vaf": v1}, best["all_params"], best["effect"]
-            if confidence >= CONFIDENT:
-                selected = best["effect"]
-                verdict = (f"{selected} explains {100 * confidence:.0f} % of the reducible error, lowers BIC by "
-                           f"{-best['delta_bic']:.0f}, the held-out cycles' error by {100 * best['heldout_gain']:.0f} %"
-                           + condition_words(best))
-            else:
-                verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
-                           f"{100 * confidence:.0f} % of the reducible error: not claimed")
-        equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
-                        and any(a["effect"] in q["effects"] for a in ambiguous)]
-        # 7. the selected library effect's final estimate, on every cycle (2 on) of every condition: the
-        # splits were for choosing; the reported values use all the data (tighter by about √(7/4) on 8 cycles)
-        final = None
-        if final_refit and selected is not None and _past(deadline):
-            not_run.append(f"the final estimate of {selected} on every cycle (its values are the fit on the fitting "
-                           f"cycles')")
-        elif final_refit and selected is not None:
-            final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir, resume,
-                               progress, floor_all, deadline,
-                               journal_tag="" if first_demoted is None else f"{after_effect}_", per_cycle=pc)
-            not_run += final.pop("not_run", [])
-            fitted_all = final.pop("all_params", None)
-            if fitted_all:
-                after_params = fitted_all
-                probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
-                                 FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc, pc)
-                e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
-                after = {"objective": e1, "vaf": v1}
-            # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
-            # cycles, so wider; at its own values), said so — but only if they contain the reported
-            # estimate: an interval that excludes its own value says nothing about it (seen where the fit
-            # on A was bent, −16 % and −20 % off, and the unconverged final fit moved on to within 2 %)
-            chosen = next((c for c in candidates if c["effect"] == after_effect), {})
-            names = EFFECTS[after_effect].param_names
-            if not intervals_given(final.get("intervals"), names) and intervals_given(chosen.get("intervals"), names):
-                est = final.get("params") or {}
-                if all(pn in est and chosen["intervals"][pn][0] <= est[pn] <= chosen["intervals"][pn][1] for pn in names):
-                    final["intervals"] = chosen["intervals"]
-                    final["intervals_from"] = (f"the fit on the fitting cycles ({', '.join(str(c + 1) for c in cA)}), at its "
-                                               "values: the final fit did not converge, so it gives none")
+    def choose(passing, tag=""):
+        """Steps 6–7 for the candidates that ``passing`` lists: the choice among them, its final
+        estimate on all the data and the bound check (with the fallback to a known equivalent);
+        returns the choice's state (a dict of what the result reports). ``tag``: its final fit's
+        journals' prefix."""
+        nonlocal t
+        pool, first_demoted = passing, None
+        for _attempt in range(2):
+            selected, confidence, verdict, ambiguous = None, None, "", []
+            after, after_params, fit_after, best, after_effect = before, base_fit["params"], None, None, None
+            if pool:
+                ranked = firm(pool)
+                best = min(ranked, key=lambda c: c.get("ssr_heldout_condition", c["ssr_heldout"]))
+                # indistinguishable: held-out errors within twice their sampling spread of the best
+                ambiguous = [{"effect": c["effect"], "ssr_heldout": c["ssr_heldout"], "spread": sd}
+                             for c, sd in indistinguishable(best, ranked)]
+                if ambiguous:  # prefer the fewest parameters among the indistinguishable
+                    group = [best] + [c for c in ranked if c["effect"] in {a["effect"] for a in ambiguous}]
+                    best = min(group, key=lambda c: (len(EFFECTS[c["effect"]].param_names), c["ssr_heldout"]))
+                confidence = best["explained_fraction"]
+                probE = _problem(condsAll, base_params.replace(**EFFECTS[best["effect"]].null()),
+                                 FITTED + EFFECTS[best["effect"]].param_names, (best["effect"],), cyc, pc)
+                e1, v1, fit_after = _ssr_against(probE, best["all_params"], condsAll, True)
+                after, after_params, after_effect = {"objective": e1, "vaf": v1}, best["all_params"], best["effect"]
+                if confidence >= CONFIDENT:
+                    selected = best["effect"]
+                    verdict = (f"{selected} explains {100 * confidence:.0f} % of the reducible error, lowers BIC by "
+                               f"{-best['delta_bic']:.0f}, the held-out cycles' error by "
+                               f"{100 * best['heldout_gain']:.0f} %"
+                               + condition_words(best))
                 else:
-                    final["no_intervals"] = ("the final fit did not converge, so it gives none, and the intervals of the "
-                                             "fit on the fitting cycles (at its values) do not contain its estimate")
-            t = lap("final_estimate", t)
-        # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
-        # parameter on a bound of its range other than its null is standing in for something else
-        src = final if (final or {}).get("params") else best  # both carry on_bound of their params
-        reported = (src or {}).get("params") or {}
-        bound = ((src or {}).get("on_bound") or []) if selected is not None else []
-        demoted = None
-        if bound:
-            demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
-            verdict = (f"{selected} would explain {100 * confidence:.0f} % of the reducible error, but its estimate"
-                       + (" on all the data" if (final or {}).get("params") else "") + " puts "
-                       + ", ".join(f"{pn} = {reported[pn]:.4g}" for pn in bound)
-                       + " on the bound of its range: it stands in for something else; not claimed")
-            selected = None
-            after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
-        if demoted is None or first_demoted is not None:
-            break
-        limits = [q for q in EQUIVALENCES if demoted["effect"] in q.get("limit", {})
-                  and set(demoted["on_bound"]) <= set(q["limit"][demoted["effect"]])]
-        twins = {o for q in limits for o in q["effects"]} - {demoted["effect"]}
-        fallback = [c for c in passing if c["effect"] in twins and not c.get("on_bound")]
-        if not fallback:
-            break
-        first_demoted, pool = demoted, fallback[:1]
-    if first_demoted is not None:
-        demoted = first_demoted
-        equivalences = [q for q in EQUIVALENCES if {demoted["effect"], pool[0]["effect"]} <= set(q["effects"])]
-        verdict = (f"{demoted['effect']} would explain it at " + ", ".join(f"{pn} = {demoted['params'][pn]:.4g}"
-                                                                          for pn in demoted["on_bound"])
-                   + f", on the bound of its range — the limit where it is its known equivalent {pool[0]['effect']}, "
-                   + "which passed too: " + (verdict if selected is not None else verdict[0].lower() + verdict[1:]))
+                    verdict = (f"best candidate {best['effect']} passes the held-out tests but explains only "
+                               f"{100 * confidence:.0f} % of the reducible error: not claimed")
+            equivalences = [q for q in EQUIVALENCES if best and best["effect"] in q["effects"]
+                            and any(a["effect"] in q["effects"] for a in ambiguous)]
+            # 7. the selected library effect's final estimate, on every cycle (2 on) of every condition: the
+            # splits were for choosing; the reported values use all the data (tighter by about √(7/4) on 8 cycles)
+            final = None
+            if final_refit and selected is not None and _past(deadline):
+                not_run.append(f"the final estimate of {selected} on every cycle (its values are the fit on the "
+                               f"fitting cycles')")
+            elif final_refit and selected is not None:
+                final = _final_fit(condsAll, base_params, start_set, FITTED, after_effect, after_params, cyc, run_dir,
+                                   resume, progress, floor_all, deadline,
+                                   journal_tag=tag + ("" if first_demoted is None else f"{after_effect}_"),
+                                   per_cycle=pc)
+                not_run.extend(final.pop("not_run", []))
+                fitted_all = final.pop("all_params", None)
+                if fitted_all:
+                    after_params = fitted_all
+                    probE = _problem(condsAll, base_params.replace(**EFFECTS[after_effect].null()),
+                                     FITTED + EFFECTS[after_effect].param_names, (after_effect,), cyc, pc)
+                    e1, v1, fit_after = _ssr_against(probE, after_params, condsAll, True)
+                    after = {"objective": e1, "vaf": v1}
+                # a final fit that did not converge gives no intervals: then the selected fit's on A (fewer
+                # cycles, so wider; at its own values), said so — but only if they contain the reported
+                # estimate: an interval that excludes its own value says nothing about it (seen where the fit
+                # on A was bent, −16 % and −20 % off, and the unconverged final fit moved on to within 2 %)
+                chosen = next((c for c in candidates if c["effect"] == after_effect), {})
+                names = EFFECTS[after_effect].param_names
+                iv = chosen.get("intervals")
+                if not intervals_given(final.get("intervals"), names) and intervals_given(iv, names):
+                    est = final.get("params") or {}
+                    if all(pn in est and iv[pn][0] <= est[pn] <= iv[pn][1] for pn in names):
+                        final["intervals"] = iv
+                        cyc_words = ", ".join(str(c + 1) for c in cA)
+                        final["intervals_from"] = (f"the fit on the fitting cycles ({cyc_words}), at its values: the "
+                                                   "final fit did not converge, so it gives none")
+                    else:
+                        final["no_intervals"] = ("the final fit did not converge, so it gives none, and the "
+                                                 "intervals of the fit on the fitting cycles (at its values) do "
+                                                 "not contain its estimate")
+                t = lap("final_estimate", t)
+            # a selected effect whose reported estimate (on all the data; without a final fit, on A) has a
+            # parameter on a bound of its range other than its null is standing in for something else
+            src = final if (final or {}).get("params") else best  # both carry on_bound of their params
+            reported = (src or {}).get("params") or {}
+            bound = ((src or {}).get("on_bound") or []) if selected is not None else []
+            demoted = None
+            if bound:
+                demoted = {"effect": selected, "on_bound": bound, "params": dict(reported)}
+                verdict = (f"{selected} would explain {100 * confidence:.0f} % of the reducible error, but its estimate"
+                           + (" on all the data" if (final or {}).get("params") else "") + " puts "
+                           + ", ".join(f"{pn} = {reported[pn]:.4g}" for pn in bound)
+                           + " on the bound of its range: it stands in for something else; not claimed")
+                selected = None
+                after, after_params, fit_after, after_effect = before, base_fit["params"], None, None
+            if demoted is None or first_demoted is not None:
+                break
+            limits = [q for q in EQUIVALENCES if demoted["effect"] in q.get("limit", {})
+                      and set(demoted["on_bound"]) <= set(q["limit"][demoted["effect"]])]
+            twins = {o for q in limits for o in q["effects"]} - {demoted["effect"]}
+            fallback = [c for c in passing if c["effect"] in twins and not c.get("on_bound")]
+            if not fallback:
+                break
+            first_demoted, pool = demoted, fallback[:1]
+        if first_demoted is not None:
+            demoted = first_demoted
+            equivalences = [q for q in EQUIVALENCES if {demoted["effect"], pool[0]["effect"]} <= set(q["effects"])]
+            verdict = (f"{demoted['effect']} would explain it at " + ", ".join(f"{pn} = {demoted['params'][pn]:.4g}"
+                                                                              for pn in demoted["on_bound"])
+                       + ", on the bound of its range — the limit where it is its known equivalent "
+                       + f"{pool[0]['effect']}, "
+                       + "which passed too: " + (verdict if selected is not None else verdict[0].lower() + verdict[1:]))
+        return {"selected": selected, "confidence": confidence, "verdict": verdict, "ambiguous": ambiguous,
+                "after": after, "after_params": after_params, "fit_after": fit_after, "best": best,
+                "after_effect": after_effect, "equivalences": equivalences, "final": final, "demoted": demoted}
+
+    def seeded_resemblance(a, augmentation, desc):
+        """The library effect X the passing augmentation ``a`` resembles, refitted from its fit: a
+        continuation over conditions from the augmentation's fit without the held-out condition
+        (its base part, X from its score test there), judged by the same tests (``refit_round``).
+        Run only where X's own refit from the base fit (if the score tests ranked it) ended above
+        the augmentation's error on A: where the base fit is far from the data, its score tests
+        rank poorly (round 6's case 1, torque feedback on a self-oscillating base: p = 1 at the
+        base fit, while the augmentation at the ankle PD command found the limit cycle's phase on
+        two conditions, its base part there within 5 % of the truth's gains). Returns the choice
+        (``choose``) if X passes and is selected, else None (X stays among the candidates)."""
+        nonlocal candidates, t
+        X = augmentation["resembles"]
+        if X is None or X not in lib:
+            return None
+        earlier = [c for c in candidates if c["effect"] == X and c.get("ssr_fit") is not None]
+        if any(c["ssr_fit"] <= a["ssr_fit"] for c in earlier):
+            return None
+        why = (f"the augmentation at the {desc['where']} resembles it: refitted from that augmentation's fit "
+               "without the held-out condition, then on every fitting condition")
+        if _past(deadline):
+            not_run.append(f"the refit of {X} ({why})")
+            return None
+        # with its known equivalents (as a library choice's are, 5b): the two are then compared
+        names = [X] + [o for q in EQUIVALENCES if X in q["effects"] for o in q["effects"] if o != X and o in lib]
+        src = a.get("all_params_C") or a["all_params"]
+        at = base_params.replace(**{k: src[k] for k in FITTED})
+        condsAC = [condsA[i] for i in keepC]
+        seeds = {}
+        for d in score_candidates(condsAC, at, FITTED, names, cyc, pc)[0]:
+            e = EFFECTS[d["effect"]]
+            probAC = _problem(condsAC, at.replace(**e.null()), FITTED + e.param_names, (e.name,), cyc, pc)
+            start = score_step_start({k: src[k] for k in FITTED}, e, d["step"], d.get("nuisance"))
+            seeds[e.name] = _backtrack(probAC, start, e, d["step"])
+        try:
+            more, _ = refit_round(names, seeds=seeds, tag="seeded_")
+        except _OutOfTime:
+            not_run.append(f"the refit of {', '.join(names)} ({why})")
+            return None
+        t = lap("resemblance_refits", t)
+        for c in more:
+            c["refit_because"] = why if c["effect"] == X else (f"a known equivalent of {X}, which the augmentation at "
+                                                               f"the {desc['where']} resembles: refitted the same way")
+        candidates += more
+        passed = [c for c in more if c.get("passes")]
+        chosen = choose(passed, tag="seeded_") if passed else None
+        if chosen is None or chosen["selected"] is None:
+            return None
+        sel = next(c for c in more if c["effect"] == chosen["selected"])
+        chosen["verdict"] += (f" ({sel['refit_because']}; at the base fit its score test ranked it "
+                              f"{rank_of(sel['effect'])})")
+        return chosen
+
+    def rank_of(name):
+        """``name``'s place among the library's score tests at the base fit (words)."""
+        order = [d["effect"] for d in ranking if d["library"]]
+        p = next((d["p_value"] for d in ranking if d["effect"] == name), None)
+        return (f"{order.index(name) + 1} of {len(order)}" + (f", p {p:.2g}" if p is not None else "")
+                if name in order else "nowhere")
+
+    choice = choose(passing)
+    (selected, confidence, verdict, ambiguous, after, after_params, fit_after, best, after_effect, equivalences,
+     final, demoted) = (choice[k] for k in CHOICE_KEYS)
+
     # 8. beyond the library
     augmentation = None
     if selected is None and augment:
@@ -1154,6 +1247,13 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 + (f", resembling {near}" if augmentation["resembles"] else "")
                 + (" (indistinguishable on these data from the same shape at: "
                    + ", ".join(entry_words(x["entry_point"]) for x in alternatives) + ")" if alternatives else ""))
+            # 8b. the library effect whose correction the augmentation's resembles, refitted from the
+            # augmentation's fit where its own refit (if the score ranked it) did not get as close
+            chosen = seeded_resemblance(a, augmentation, desc)
+            if chosen is not None:
+                (selected, confidence, verdict, ambiguous, after, after_params, fit_after, best, after_effect,
+                 equivalences, final, demoted) = (chosen[k] for k in CHOICE_KEYS)
+                augmentation = None
         t = lap("augmentation_refits", t)
     if library_cut:  # nothing was judged: no verdict either way
         verdict = "undecided"
@@ -1185,7 +1285,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "residual_after": {"pooled": resid_after["pooled"], "effect": after_effect},
         "ranking": [{k: d[k] for k in ("effect", "library", "augmentation", "score", "p_value", "df",
                                         "predicted_reduction_fraction", "step", "nuisance")} for d in ranking],
-        "candidates": [{k: v for k, v in c.items() if k != "all_params"} for c in candidates],
+        "candidates": [{k: v for k, v in c.items() if k not in ("all_params", "all_params_C")} for c in candidates],
         "selected": selected,
         "demoted": demoted,
         "best_candidate": best["effect"] if best else None,
@@ -1214,6 +1314,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         "_fits": (fit_before, fit_after),
     }
 
+
+#: the state of a choice among passing candidates (``discover``'s ``choose``), in the order unpacked
+CHOICE_KEYS = ("selected", "confidence", "verdict", "ambiguous", "after", "after_params", "fit_after", "best",
+               "after_effect", "equivalences", "final", "demoted")
 
 #: an effect refitted because it can make the data's oscillation starts this far past its onset
 #: (its size there, from the null, × 1.25): just past the Hopf onset its loop oscillates near the line
