@@ -6,9 +6,10 @@
 
 Discovery judges a candidate on the held-out condition C (the largest tilt) by the change of its
 error there against the base's, E_C(candidate) − E_C(base), and calls that change informative only
-beyond twice its sampling spread: each model's fit without C carries the noise of its data into
-its prediction of C (``discover._estimate_spread``, linearized), and C's own noise enters the
-difference of the two predictions (``discover._spread``); the variances are added. This study
+beyond twice its sampling spread: the two models' fits without C carry the noise of their data
+(one noise: the same data) into their predictions of C (``discover._estimate_spread``,
+linearized), and C's own noise enters the difference of the two predictions
+(``discover._spread``); those two parts' variances are added. This study
 draws the measurement noise again and again on one truth (three BalRoom-like conditions of
 ``--period`` s, 8 cycles, four base parameters fitted — the tests' size): per draw it fits the
 base and each candidate on the conditions without C (warm from their noise-free fits), takes
@@ -89,10 +90,16 @@ def one_draw(a, body, truth, values, names, draw, starts):
         theta = {k: float(sol.params[k]) for k in fitted}
         pc = D._problem([condC], bp, fitted, eff, 8)
         preds[name] = D._prediction(name, theta, [condC], truth, FIT, 8)
-        out[name] = {"params": theta, "E_C": D._ssr_against(pc, theta, [condC])[0], "status": sol.status,
-                     "sd_fit": D._estimate_spread(pf, theta, pc, s2) if draw is not None else 0.0}
-    for name in names[1:]:
-        out[name]["sd_noise"] = D._spread(preds[name], preds["base"], [condC], s2C)
+        out[name] = {"params": theta, "E_C": D._ssr_against(pc, theta, [condC])[0], "status": sol.status}
+        if draw is None:
+            continue
+        rows = D._spread_rows(pf, theta, pc, s2)
+        out[name]["sd_fit"] = float(np.sqrt(np.sum(rows[1] * rows[0] ** 2)))
+        if name == "base":
+            rows_base = rows
+        else:  # discovery's: the two fits' part of the difference (one noise), and C's own noise
+            out[name]["sd_fit_difference"] = D._estimate_spread(pf, theta, pc, s2, other=rows_base)
+            out[name]["sd_noise"] = D._spread(preds[name], preds["base"], [condC], s2C)
     return out
 
 
@@ -105,8 +112,10 @@ def summarize(records, names) -> dict:
     for n in names[1:]:
         c = np.array([r[n]["E_C"] for r in records])
         d = c - b
-        quoted = np.array([np.sqrt(r[n]["sd_fit"] ** 2 + r["base"]["sd_fit"] ** 2 + r[n]["sd_noise"] ** 2)
-                           for r in records])
+        quoted = np.array([np.hypot(r[n]["sd_fit_difference"], r[n]["sd_noise"]) for r in records])
+        # the two fits' parts added as if independent (discovery's rule until the forty-first stop)
+        added = np.array([np.sqrt(r[n]["sd_fit"] ** 2 + r["base"]["sd_fit"] ** 2 + r[n]["sd_noise"] ** 2)
+                          for r in records])
         sd = float(np.std(d, ddof=1))
         res[n] = {"sd_E_C": float(np.std(c, ddof=1)),
                   "quoted_sd_fit_median": float(np.median([r[n]["sd_fit"] for r in records])),
@@ -114,6 +123,8 @@ def summarize(records, names) -> dict:
                   "mean_difference": float(np.mean(d)), "sd_difference": sd,
                   "quoted_spread_median": float(np.median(quoted)),
                   "ratio_quoted_to_empirical": float(np.median(quoted) / sd) if sd > 0 else None,
+                  "added_spread_median": float(np.median(added)),
+                  "ratio_added_to_empirical": float(np.median(added) / sd) if sd > 0 else None,
                   "corr_with_base": float(np.corrcoef(c, b)[0, 1]) if np.std(c) > 0 and np.std(b) > 0 else None,
                   "informative_share": float(np.mean(np.abs(d) >= 2 * quoted))}
     return res
@@ -171,13 +182,17 @@ def main(argv=None):
     write_result(out, {"effect": a.effect, "values": values, "draws": len(recs),
                        "noise_free_E_C": {n: ref[n]["E_C"] for n in names}, "models": models}, options=vars(a))
     rows = [[n, m["mean_difference"], m["sd_difference"], m["quoted_spread_median"], m["ratio_quoted_to_empirical"],
-             m["corr_with_base"], m["informative_share"]] for n, m in models.items() if n != "base"]
+             m["ratio_added_to_empirical"], m["corr_with_base"], m["informative_share"]]
+            for n, m in models.items() if n != "base"]
     write_report(out, "The held-out condition's sampling spread, by Monte Carlo", [
         ("Setting", f"Truth: subject 2 with {a.effect} {values}; noise {a.noise:g} rad ({a.noisy}); "
                     f"{len(recs)} draws; cycles of {a.period:g} s; C = the {CONDS[-1]} condition.", []),
         ("Quoted against empirical", table(rows, ["candidate", "mean E_C − E_C(base)", "empirical SD",
-                                                  "quoted (median)", "quoted / empirical", "corr. with base",
-                                                  "informative share"]),
+                                                  "quoted (median)", "quoted / empirical",
+                                                  "parts added as independent / empirical", "corr. with base",
+                                                  "informative share"])
+         + "\n\nQuoted: discovery's spread (the two fits' part of the difference from one noise, and the "
+           "held-out condition's own noise); added as independent: each fit's part alone, the variances added.",
          [fig.name])])
     return 0
 

@@ -728,6 +728,29 @@ def test_the_heldout_condition_spread_agrees_with_a_forward_simulation_lineariza
     assert sd == pytest.approx(float(np.sqrt(g @ cov @ g)), rel=1e-3)
     assert sd > 0
     assert D._estimate_spread(fit, params, pred, {k: 4 * x for k, x in s2.items()}) == pytest.approx(2 * sd, rel=1e-9)
+    # two models fitted to the same data see one noise: the spread of their errors' difference is
+    # Var((w₁ − w₂)ᵀ ε), w = J (JᵀJ)⁻¹ g each — here the base above and force lag (its τ_F a fifth column)
+    from deccasadi.model.dec import ModelSpec
+
+    mk2 = lambda conds: IdentificationProblem(conds, base=base, fitted=FIT + ("tau_f",), cycles=8,  # noqa: E731
+                                              fit_every=1, per_cycle=per_cycle, spec=ModelSpec(effects=("force_lag",)))
+    fit2, pred2 = mk2(condsA[:1]), mk2(condsAll[1:])
+    p2 = {**params, "tau_f": 0.08}
+    sd_diff = D._estimate_spread(fit2, p2, pred2, s2, other=D._spread_rows(fit, params, pred, s2))
+
+    def fd2(f):
+        cols = []
+        for k in p2:
+            h = 1e-5 * abs(p2[k])
+            cols.append((f({**p2, k: p2[k] + h}) - f({**p2, k: p2[k] - h})) / (2 * h))
+        return np.array(cols).T
+
+    J2 = fd2(fit2.residuals)
+    g2 = fd2(lambda p: np.array([np.sum(pred2.residuals(p) ** 2)]))[0]
+    w = J @ Ainv @ g - J2 @ np.linalg.inv(J2.T @ J2) @ g2
+    assert sd_diff == pytest.approx(float(np.sqrt(np.sum(v * w ** 2))), rel=1e-3)
+    sd2 = D._estimate_spread(fit2, p2, pred2, s2)
+    assert sd_diff < np.hypot(sd, sd2)  # positively correlated here: less than the two added
 
 
 def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_conditions(tmp_path, monkeypatch):
@@ -754,7 +777,7 @@ def test_a_heldout_condition_that_cannot_tell_leaves_the_choice_to_the_fitted_co
     c = next(c for c in refused["candidates"] if c["effect"] == "force_lag")
     assert refused["selected"] is None and not c["passes"]
     assert c["heldout_condition_informative"] is True and c["heldout_condition_spread"] > 0
-    monkeypatch.setattr(D, "_estimate_spread", lambda *a: 1e3)
+    monkeypatch.setattr(D, "_estimate_spread", lambda *a, **k: 1e3)
     loose = D.discover(trials, **kw, resume=True)
     c = next(c for c in loose["candidates"] if c["effect"] == "force_lag")
     assert c["heldout_condition_informative"] is False and c["passes"] and c["heldout_condition_gain"] == -0.5

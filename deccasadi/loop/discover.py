@@ -397,15 +397,15 @@ def _spread(pred_a, pred_b, conds, sigma2_rel) -> float:
 SPREAD_RCOND = WEAK_RATIO
 
 
-def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
-    """Sampling spread (SD) of a model's error on ``prob_pred``'s data (a condition it was not
-    fitted to) that comes from the noise in its fit on ``prob_fit``'s data, at the fit's
-    ``params``: linearized, δE ≈ 2 r_Pᵀ J_P δθ with Cov δθ = (JᵀJ)⁺ Jᵀ V J (JᵀJ)⁺ from the fit's
-    residual Jacobian J and a white noise V per residual row (``sigma2_rel`` per condition and
-    signal, relative to the signal's power, spread over that signal's rows: the fit's own
-    residual would count a misfit as noise). A model whose prediction depends on parameters the
-    fitted conditions leave loose (a limit cycle's phase on weakly determined gains) has a wide
-    spread: its held-out error then says little either way."""
+def _spread_rows(prob_fit, params, prob_pred, sigma2_rel) -> tuple:
+    """(u, v): to first order, the change of a model's error on ``prob_pred``'s data (a condition
+    it was not fitted to) that the noise ε in its fit on ``prob_fit``'s data makes is uᵀε, v the
+    variance of ε per residual row. Linearized, δE ≈ 2 r_Pᵀ J_P δθ, δθ = (JᵀJ)⁺ Jᵀ ε from the fit's
+    residual Jacobian J (columns scaled to unit norm, its weak directions left out), so
+    u = J (JᵀJ)⁺ 2 J_Pᵀ r_P; v: a white noise per row (``sigma2_rel`` per condition and signal,
+    relative to the signal's power, spread over that signal's rows — the fit's own residual would
+    count a misfit as noise). Two models fitted to the same data see the same ε: the spread of
+    their errors' difference is √(Σ v (u₁ − u₂)²) (``_estimate_spread``'s ``other``)."""
     from ..fit.identifiability import output_sensitivity
 
     r, J = output_sensitivity(prob_fit, params)
@@ -421,9 +421,26 @@ def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel) -> float:
     _, sv, Vt = np.linalg.svd(Js, full_matrices=False)
     keep = sv > SPREAD_RCOND * sv[0]
     Ainv = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep]
-    cov = Ainv @ ((Js * v[:, None]).T @ Js) @ Ainv / np.outer(scale, scale)
-    g = 2 * JP.T @ rP
-    return float(np.sqrt(max(float(g @ cov @ g), 0.0)))
+    return Js @ (Ainv @ (2 * JP.T @ rP / scale)), v
+
+
+def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel, other=None) -> float:
+    """Sampling spread (SD) of a model's error on ``prob_pred``'s data (a condition it was not
+    fitted to) that comes from the noise in its fit on ``prob_fit``'s data, at the fit's
+    ``params`` (``_spread_rows``; equal to √(gᵀ Cov δθ g) with the sandwich covariance
+    (JᵀJ)⁺ JᵀVJ (JᵀJ)⁺). With ``other`` — (u, v) of a second model fitted to the same data — the
+    spread of the difference of the two errors: both fits see the same noise, so their changes
+    are correlated (on the Monte Carlo of ``problems/heldout_spread_mc.py``, 0.7–0.97 for a
+    wrong candidate and the base; adding the two variances overstated that spread up to 3×).
+    A model whose prediction depends on parameters the fitted conditions leave loose (a limit
+    cycle's phase on weakly determined gains) has a wide spread: its held-out error then says
+    little either way."""
+    u, v = _spread_rows(prob_fit, params, prob_pred, sigma2_rel)
+    if other is not None:
+        if len(other[0]) != len(u):
+            raise ValueError(f"spread: {len(u)} and {len(other[0])} residual rows: not the same data")
+        u = u - other[0]
+    return float(np.sqrt(float(np.sum(v * u ** 2))))
 
 
 def _white_noise(condsA, f_noise: float | None = None) -> dict:
@@ -815,29 +832,31 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         ssrC0 = base_C.get("ssr")
 
         def condition_spread(name, prob_fit, prob_pred, params, ssrC):
-            """The sampling spread of the candidate's held-out condition error less the base's
-            (each model's from the noise in its fit without C, ``_estimate_spread``, and the
-            held-out condition's own noise through the two predictions' difference, ``_spread``;
-            independent, so their variances add); ∞ where either falls there (a fall is no noise)."""
+            """The sampling spread of the candidate's held-out condition error less the base's:
+            the noise in the two fits without C (one noise: they fit the same data, so the
+            difference of their changes, ``_estimate_spread`` with ``other``), and the held-out
+            condition's own noise through the two predictions' difference (``_spread``; other
+            data, so the variances add); ∞ where either falls there (a fall is no noise)."""
             if not (np.isfinite(ssrC) and np.isfinite(ssrC0)):
                 return np.inf
             # the held-out condition's noise: all its cycles (an average of more cycles than A's)
             s2C = {k: v * (1.0 if pc else len(cA) / (len(cA) + len(cB))) for k, v in sigma2_rel.items()}
             try:
-                if "sd" not in base_C:  # the base's part and prediction: once per discovery
+                if "rows" not in base_C:  # the base's part and prediction: once per discovery
                     base_C["pred"] = _prediction("base", base_C["params"], [condsAll[ic]], base_params, FITTED, cyc, pc)
-                    base_C["sd"] = _estimate_spread(base_C["problem"], base_C["params"], base_C["pred_problem"],
-                                                    sigma2_rel)
+                    base_C["rows"] = _spread_rows(base_C["problem"], base_C["params"], base_C["pred_problem"],
+                                                  sigma2_rel)
                 pred = _prediction(name, params, [condsAll[ic]], base_params, FITTED, cyc, pc)
                 sd_noise = _spread(pred, base_C["pred"], [condsAll[ic]], s2C)
-                sd = _estimate_spread(prob_fit, params, prob_pred, sigma2_rel)
+                # the two fits' part: both are fitted to the same conditions' data, one noise
+                sd = _estimate_spread(prob_fit, params, prob_pred, sigma2_rel, other=base_C["rows"])
             except (FallError, ValueError, np.linalg.LinAlgError):  # no spread: the condition's gain decides
                 return np.inf
             # every part grows with the noise's SD; the noise no higher than the lowest error a fitted
             # model reached (``floor_r``: cycle by cycle the white level is raised by a limit cycle's
             # sharp turns — 13× on round 2's case 2)
             scale = min(1.0, floor_r / floor) if floor > 0 else 1.0
-            return float(np.sqrt(scale * (sd ** 2 + base_C["sd"] ** 2 + sd_noise ** 2)))
+            return float(np.sqrt(scale * (sd ** 2 + sd_noise ** 2)))
 
         out, fitted_A = [], []  # every candidate; those whose refit on A gave parameters (judged on A and B)
         retry = []  # (name, candidate, params, error on A) of the refits run again from the start set
@@ -1088,7 +1107,7 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
                 # cycles, so wider; at its own values), said so — but only if they contain the reported
                 # estimate: an interval that excludes its own value says nothing about it (seen where the fit
                 # on A was bent, −16 % and −20 % off, and the unconverged final fit moved on to within 2 %)
-                chosen = next((c for c in candidates if c["effect"] == after_effect), {})
+                chosen = best  # its record (an effect refitted twice, from the base and seeded, has two)
                 names = EFFECTS[after_effect].param_names
                 iv = chosen.get("intervals")
                 if not intervals_given(final.get("intervals"), names) and intervals_given(iv, names):
