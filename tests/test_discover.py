@@ -598,6 +598,12 @@ def test_a_time_budget_stops_discovery_between_fits_and_resuming_goes_on(tmp_pat
     kw = dict(fitted=FIT, base=base, n_refit=1, run_dir=tmp_path, workers=1, effects=NO_TWIN)
     with pytest.raises(D.InputError, match="max_time"):
         D.discover(trials, max_time=-1, **kw)
+    with pytest.raises(D.InputError, match="starts must be a positive integer"):
+        D.discover(trials, starts=0, **kw)
+    # the base fit always runs, but from its first start only once the budget is spent
+    three = D.discover(trials, max_time=1e-3, starts=3, **{**kw, "run_dir": tmp_path / "three"})
+    assert len(read_journal(tmp_path / "three" / "base" / "starts.jsonl")) == 1
+    assert three["budget"]["not_run"][0].startswith("2 of the base fit's 3 starts"), three["budget"]
     res = D.discover(trials, max_time=1e-3, **kw)
     assert res["selected"] is None and res["verdict"].startswith("undecided"), res["verdict"]
     assert res["budget"]["complete"] is False and "library candidates (force_lag)" in res["budget"]["not_run"][0]

@@ -419,7 +419,8 @@ def fit(problem: IdentificationProblem, method="ipopt", starts=1, seed=0, worker
                         identity=(ps, method, {k: v for k, v in options.items() if k != "threads"}),
                         deadline=deadline)
     not_run = sorted(set(range(len(tasks))) - {r["index"] for r in records})
-    budget = (f"; {len(not_run)} of {len(tasks)} start(s) not run: the time budget ({max_time:g} s) ran out "
+    size = f" ({max_time:g} s)" if max_time is not None else ""  # (a deadline given: its budget began earlier)
+    budget = (f"; {len(not_run)} of {len(tasks)} start(s) not run: the time budget{size} ran out "
               "(a resumed run does them)" if not_run else "")
     records = sorted(records, key=lambda r: r["index"])
     good = [r for r in records if r.get("success") and r.get("objective") is not None]

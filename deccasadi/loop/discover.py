@@ -623,10 +623,10 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     on every cycle of every condition for the reported values (``final``; the choice itself
     uses the splits only).
 
-    ``max_time``: a time budget (s) for the run. Checked between fits: no refit starts after
-    it (the base fit always runs; a fit begun runs to its end), and what was not evaluated is
-    named in ``budget`` and in the verdict, which is then undecided where the missing fits
-    would have decided. Nothing is lost: resumed from its run directory (``run_dir``,
+    ``max_time``: a time budget (s) for the run. Checked between fits: no fit starts after it
+    (the base fit always runs, from its first start at least; a fit begun runs to its end), and
+    what was not evaluated is named in ``budget`` and in the verdict, which is then undecided
+    where the missing fits would have decided. Nothing is lost: resumed from its run directory (``run_dir``,
     ``resume=True``), the run keeps the finished fits and goes on.
     """
     from ..fit.identify import fit
@@ -641,6 +641,8 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
     if not trials:
         raise InputError("discover: no trials given")
     FITTED, lib = check_choices(fitted, effects)
+    if isinstance(starts, bool) or not isinstance(starts, int) or starts < 1:
+        raise InputError(f"discover: starts must be a positive integer, got {starts!r}")
     deadline = deadline_after(max_time, "discover")
     if all(isinstance(t, (str, os.PathLike)) for t in trials):
         trials = read_trials(trials)
@@ -686,15 +688,24 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         pts = list(pts or probA.starts(starts, seed))
         ends = probA.averages_ends("ipopt", pts, own=not base_start, starts=starts, seed=seed, workers=workers,
                                    run_dir=(Path(run_dir) / "base_averages") if run_dir else None, resume=resume,
-                                   progress=progress, executor=executor, scheduler=scheduler)
+                                   progress=progress, executor=executor, scheduler=scheduler, deadline=deadline)
+        if _past(deadline) and len(ends) < len(pts) + (not base_start):
+            not_run.append("some starts of the averages' fit that begins the base fit")
         whence = ["the start set"] * len(pts)
         for own, r in ends:
             pts.append({k: float(r["params"][k]) for k in FITTED})
             whence.append("the averages' fit from the start set's own values" if own
                           else "the averages' fit from a start of the start set")
-    base_fit = fit(probA, "ipopt", starts=starts, seed=seed, start_points=pts, workers=workers,
-                   run_dir=(Path(run_dir) / "base") if run_dir else None, resume=resume, progress=progress,
-                   executor=executor, scheduler=scheduler)
+    pts = pts or probA.starts(starts, seed)
+    base_kw = dict(seed=seed, workers=workers, run_dir=(Path(run_dir) / "base") if run_dir else None, resume=resume,
+                   progress=progress, executor=executor, scheduler=scheduler)
+    base_fit = fit(probA, "ipopt", start_points=pts, deadline=deadline, **base_kw)
+    if len(base_fit.get("not_run") or []) == len(pts):  # the budget ran out before it began: it runs, from one start
+        base_fit = fit(probA, "ipopt", start_points=pts[:1], **base_kw)
+        base_fit["not_run"] = list(range(1, len(pts)))
+    if base_fit.get("not_run"):
+        not_run.append(f"{len(base_fit['not_run'])} of the base fit's {len(pts)} starts (it always runs, from one "
+                       "start at least)")
     if not base_fit.get("params"):
         raise InputError(f"discovery: the base fit failed ({base_fit['message']})")
     if pc:  # the lowest error on A, converged or not: the base error is every candidate's reference
