@@ -718,15 +718,15 @@ def test_the_heldout_condition_spread_agrees_with_a_forward_simulation_lineariza
     s2 = D._white_noise(condsA) if per_cycle else D._relative_noise(condsA, condsB)
     sd = D._estimate_spread(fit, params, pred, s2)
 
-    def fd(f):
+    def fd(f, at):  # central differences of f at the point ``at``, a column per parameter
         cols = []
-        for k in FIT:
-            h = 1e-5 * abs(params[k])
-            cols.append((f({**params, k: params[k] + h}) - f({**params, k: params[k] - h})) / (2 * h))
+        for k in at:
+            h = 1e-5 * abs(at[k])
+            cols.append((f({**at, k: at[k] + h}) - f({**at, k: at[k] - h})) / (2 * h))
         return np.array(cols).T
 
-    J = fd(fit.residuals)
-    g = fd(lambda p: np.array([np.sum(pred.residuals(p) ** 2)]))[0]
+    J = fd(fit.residuals, params)
+    g = fd(lambda p: np.array([np.sum(pred.residuals(p) ** 2)]), params)[0]
     c, n = condsA[0], len(fit.residuals(params)) // 2  # one condition: LS rows, then TS rows
     v = np.concatenate([np.full(n, s2[(c.name, k)] / n) for k in ("LS", "TS")])
     Ainv = np.linalg.inv(J.T @ J)
@@ -743,16 +743,8 @@ def test_the_heldout_condition_spread_agrees_with_a_forward_simulation_lineariza
     fit2, pred2 = mk2(condsA[:1]), mk2(condsAll[1:])
     p2 = {**params, "tau_f": 0.08}
     sd_diff = D._estimate_spread(fit2, p2, pred2, s2, other=D._spread_rows(fit, params, pred, s2))
-
-    def fd2(f):
-        cols = []
-        for k in p2:
-            h = 1e-5 * abs(p2[k])
-            cols.append((f({**p2, k: p2[k] + h}) - f({**p2, k: p2[k] - h})) / (2 * h))
-        return np.array(cols).T
-
-    J2 = fd2(fit2.residuals)
-    g2 = fd2(lambda p: np.array([np.sum(pred2.residuals(p) ** 2)]))[0]
+    J2 = fd(fit2.residuals, p2)
+    g2 = fd(lambda p: np.array([np.sum(pred2.residuals(p) ** 2)]), p2)[0]
     w = J @ Ainv @ g - J2 @ np.linalg.inv(J2.T @ J2) @ g2
     assert sd_diff == pytest.approx(float(np.sqrt(np.sum(v * w ** 2))), rel=1e-3)
     sd2 = D._estimate_spread(fit2, p2, pred2, s2)

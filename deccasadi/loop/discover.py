@@ -1196,7 +1196,11 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         at = base_params.replace(**{k: src[k] for k in FITTED})
         condsAC = [condsA[i] for i in keepC]
         seeds = {}
-        for d in score_candidates(condsAC, at, FITTED, names, cyc, pc)[0]:
+        try:
+            scored = score_candidates(condsAC, at, FITTED, names, cyc, pc)[0]
+        except (FallError, ValueError, np.linalg.LinAlgError):  # its base part alone falls there: no start
+            return None
+        for d in scored:
             e = EFFECTS[d["effect"]]
             probAC = _problem(condsAC, at.replace(**e.null()), FITTED + e.param_names, (e.name,), cyc, pc)
             start = score_step_start({k: src[k] for k in FITTED}, e, d["step"], d.get("nuisance"))
