@@ -1176,8 +1176,9 @@ def discover(trials, starts: int = 1, seed: int = 0, n_refit: int = 3, effects=N
         the augmentation's error on A: where the base fit is far from the data, its score tests
         rank poorly (round 6's case 1, torque feedback on a self-oscillating base: p = 1 at the
         base fit, while the augmentation at the ankle PD command found the limit cycle's phase on
-        two conditions, its base part there within 5 % of the truth's gains). Returns the choice
-        (``choose``) if X passes and is selected, else None (X stays among the candidates)."""
+        two conditions, its base part's estimate gains there within 6 % of the truth's). Returns
+        the choice (``choose``) if X passes and is selected, else None (X stays among the
+        candidates)."""
         nonlocal candidates, t
         X = augmentation["resembles"]
         if X is None or X not in lib:
