@@ -89,16 +89,16 @@ def one_draw(a, body, truth, values, names, draw, starts):
         sol = ms.solve(params_start={**dict(zip(ms.model.param_names, ms.p_base)), **starts[name]})
         theta = {k: float(sol.params[k]) for k in fitted}
         pc = D._problem([condC], bp, fitted, eff, 8)
-        preds[name] = D._prediction(name, theta, [condC], truth, FIT, 8)
         out[name] = {"params": theta, "E_C": D._ssr_against(pc, theta, [condC])[0], "status": sol.status}
-        if draw is None:
+        if draw is None:  # the noise-free fits: only the draws' starts
             continue
+        preds[name] = D._prediction(name, theta, [condC], truth, FIT, 8)
         rows = D._spread_rows(pf, theta, pc, s2)
-        out[name]["sd_fit"] = float(np.sqrt(np.sum(rows[1] * rows[0] ** 2)))
+        out[name]["sd_fit"] = D._spread_of(rows)
         if name == "base":
             rows_base = rows
         else:  # discovery's: the two fits' part of the difference (one noise), and C's own noise
-            out[name]["sd_fit_difference"] = D._estimate_spread(pf, theta, pc, s2, other=rows_base)
+            out[name]["sd_fit_difference"] = D._spread_of(rows, rows_base)
             out[name]["sd_noise"] = D._spread(preds[name], preds["base"], [condC], s2C)
     return out
 

@@ -435,7 +435,13 @@ def _estimate_spread(prob_fit, params, prob_pred, sigma2_rel, other=None) -> flo
     A model whose prediction depends on parameters the fitted conditions leave loose (a limit
     cycle's phase on weakly determined gains) has a wide spread: its held-out error then says
     little either way."""
-    u, v = _spread_rows(prob_fit, params, prob_pred, sigma2_rel)
+    return _spread_of(_spread_rows(prob_fit, params, prob_pred, sigma2_rel), other)
+
+
+def _spread_of(rows, other=None) -> float:
+    """The spread √(Σ v u²) of a model's (u, v) (``_spread_rows``), or with ``other`` — (u, v) of a
+    second model fitted to the same data — of the difference of their errors, √(Σ v (u − u₂)²)."""
+    u, v = rows
     if other is not None:
         if len(other[0]) != len(u):
             raise ValueError(f"spread: {len(u)} and {len(other[0])} residual rows: not the same data")
